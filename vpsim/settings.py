@@ -1,0 +1,249 @@
+"""Settings of the scene and plan stages, and the scene file (TOML) that carries them.
+
+A scene file looks like::
+
+    [scene]
+    mesh = "statue.ply"        # relative to the scene file
+    up = "z"                   # up axis of the mesh file: x, y or z
+    height = 1.68              # rescale so the target is this tall (m); or: scale = 0.001
+    patches = 2500
+
+    [camera]
+    focal_35mm = 30.0          # or fx, fy, cx, cy (pixels)
+    pixels = [3000, 2000]
+
+    [plan]
+    method = "sampling"
+    gamma = 2
+    fod = [0.5, 5.0]
+    max_incidence_deg = 80.0
+    min_altitude_m = 0.0
+
+    [variants."5m-70deg"]      # named overrides of [plan]/[camera] (e.g. the paper's tables)
+    max_incidence_deg = 70.0
+
+Angles are degrees in files; the dataclasses below hold what the file says (degrees), and the code
+converts to radians where it computes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from vpsim.errors import InputError
+
+UP_AXES = ("x", "y", "z")
+METHODS = ("sampling", "offset", "sphere")
+
+
+@dataclass(frozen=True)
+class SceneSettings:
+    """How a mesh file becomes the world-frame target and its patches."""
+
+    up: str = "z"
+    scale: float | None = None  # source units -> metres
+    height: float | None = None  # or: rescale so the target is this tall (m)
+    patches: int = 2500
+    texture_seed: int = 0
+    texture_size: int = 2048  # pixels per side of a generated texture atlas
+    keep_position: bool = False  # True: keep the file's coordinates (after units/up) as they are
+
+    def validate(self, source: Path | None = None) -> None:
+        if self.up not in UP_AXES:
+            raise InputError(f"up axis must be one of x, y, z, not {self.up!r}", source)
+        if self.scale is not None and self.height is not None:
+            raise InputError("give either a scale or a height, not both", source)
+        if self.scale is not None and not (self.scale > 0 and _finite(self.scale)):
+            raise InputError(f"scale must be a positive number, not {self.scale}", source)
+        if self.height is not None and not (self.height > 0 and _finite(self.height)):
+            raise InputError(f"height must be a positive number of metres, not {self.height}",
+                             source)
+        if self.patches < 4:
+            raise InputError(f"the patch count must be at least 4, not {self.patches}", source)
+        if not 64 <= self.texture_size <= 16384:
+            raise InputError(f"texture size must be within [64, 16384], not {self.texture_size}",
+                             source)
+
+
+@dataclass(frozen=True)
+class CameraSettings:
+    """Pinhole camera: a 35 mm-equivalent focal length, or explicit fx, fy, cx, cy (pixels)."""
+
+    width: int = 3000
+    height: int = 2000
+    focal_35mm: float | None = 30.0
+    fx: float | None = None
+    fy: float | None = None
+    cx: float | None = None
+    cy: float | None = None
+
+    def validate(self, source: Path | None = None) -> None:
+        if self.width <= 0 or self.height <= 0:
+            raise InputError(f"pixels must be positive, not {self.width}x{self.height}", source)
+        explicit = [self.fx, self.fy]
+        if any(v is not None for v in explicit):
+            if any(v is None for v in explicit):
+                raise InputError("give both fx and fy", source)
+            if not (self.fx > 0 and self.fy > 0 and _finite(self.fx) and _finite(self.fy)):
+                raise InputError(f"focal length must be positive, not fx={self.fx} fy={self.fy}",
+                                 source)
+        elif self.focal_35mm is None or not (self.focal_35mm > 0 and _finite(self.focal_35mm)):
+            raise InputError(f"focal length must be positive, not {self.focal_35mm} mm", source)
+
+
+@dataclass(frozen=True)
+class PlanSettings:
+    """The planner's constraints and effort (Section III; Tables I, II, V)."""
+
+    method: str = "sampling"
+    gamma: int = 2
+    seed: int = 0
+    fod_min_m: float = 0.5
+    fod_max_m: float = 5.0
+    max_incidence_deg: float = 80.0
+    min_altitude_m: float = 0.0
+    iterations: int = 3
+    candidates_per_iteration: int = 1000
+    direction_noise: float = 0.1  # std dev of the Gaussian added to the unit direction (Eq. 4)
+    attraction_radius_m: float | None = None  # d_max of Eq. 3; None: fod_max_m
+    undercovered_below: int | None = None  # later iterations attract patches seen < this; None: gamma
+    voxel_m: float | None = None  # sampling-space voxel size; None: automatic
+    offset_distance_m: float | None = None  # offset baseline; None: middle of the FOD
+    sphere_radius_m: float | None = None  # view-sphere baseline; None: automatic
+    sphere_count: int | None = None  # view-sphere baseline; None: same as patches
+
+    def validate(self, source: Path | None = None) -> None:
+        if self.method not in METHODS:
+            raise InputError(f"method must be one of {', '.join(METHODS)}, not {self.method!r}",
+                             source)
+        if self.gamma < 1:
+            raise InputError(f"coverage frequency gamma must be at least 1, not {self.gamma}",
+                             source)
+        if not (_finite(self.fod_min_m) and _finite(self.fod_max_m)) or self.fod_min_m < 0:
+            raise InputError(f"FOD must be finite and non-negative, not "
+                             f"({self.fod_min_m}, {self.fod_max_m})", source)
+        if self.fod_min_m >= self.fod_max_m:
+            raise InputError(f"FOD min ({self.fod_min_m} m) must be less than FOD max "
+                             f"({self.fod_max_m} m)", source)
+        if not (0 < self.max_incidence_deg <= 90):
+            raise InputError(f"viewing angle must be in (0, 90] degrees, not "
+                             f"{self.max_incidence_deg}", source)
+        if self.iterations < 1:
+            raise InputError(f"iterations must be at least 1, not {self.iterations}", source)
+        if self.candidates_per_iteration < 1:
+            raise InputError("candidates per iteration must be at least 1", source)
+        if self.direction_noise < 0:
+            raise InputError("direction noise must be non-negative", source)
+
+
+@dataclass(frozen=True)
+class SceneFile:
+    """A parsed scene file: the mesh it names and the settings of each section."""
+
+    path: Path
+    mesh: Path
+    name: str
+    scene: SceneSettings
+    camera: CameraSettings
+    plan: PlanSettings
+    variants: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+
+def _finite(value: float) -> bool:
+    return value == value and abs(value) != float("inf")
+
+
+def _build(cls: type, table: dict[str, Any], section: str, source: Path) -> Any:
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - names)
+    if unknown:
+        raise InputError(f"unknown key {unknown[0]!r} in [{section}]", source)
+    try:
+        obj = cls(**table)
+    except TypeError as exc:
+        raise InputError(f"bad [{section}] table: {exc}", source) from exc
+    obj.validate(source)
+    return obj
+
+
+def camera_from_table(table: dict[str, Any], source: Path) -> CameraSettings:
+    table = dict(table)
+    if "pixels" in table:
+        pixels = table.pop("pixels")
+        if not (isinstance(pixels, list) and len(pixels) == 2):
+            raise InputError("[camera] pixels must be [width, height]", source)
+        table["width"], table["height"] = int(pixels[0]), int(pixels[1])
+    if "fx" in table and "focal_35mm" not in table:
+        table["focal_35mm"] = None
+    return _build(CameraSettings, table, "camera", source)
+
+
+def plan_from_table(table: dict[str, Any], source: Path) -> PlanSettings:
+    table = dict(table)
+    if "fod" in table:
+        fod = table.pop("fod")
+        if not (isinstance(fod, list) and len(fod) == 2):
+            raise InputError("[plan] fod must be [min, max] in metres", source)
+        table["fod_min_m"], table["fod_max_m"] = float(fod[0]), float(fod[1])
+    return _build(PlanSettings, table, "plan", source)
+
+
+def load_scene_file(path: Path) -> SceneFile:
+    """Parse a scene TOML file; errors name the file and the key."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise InputError("no such file", path) from exc
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"not a valid TOML scene file ({exc})", path) from exc
+    unknown = sorted(set(data) - {"scene", "camera", "plan", "variants", "name", "description"})
+    if unknown:
+        raise InputError(f"unknown table or key {unknown[0]!r}", path)
+    scene_table = dict(data.get("scene", {}))
+    mesh = scene_table.pop("mesh", None)
+    if not mesh:
+        raise InputError("[scene] has no mesh = \"...\" entry", path)
+    variants = data.get("variants", {})
+    for name, table in variants.items():
+        bad = sorted(set(table) - {f.name for f in dataclasses.fields(PlanSettings)}
+                     - {f.name for f in dataclasses.fields(CameraSettings)} - {"fod", "pixels"})
+        if bad:
+            raise InputError(f"unknown key {bad[0]!r} in [variants.{name}]", path)
+    return SceneFile(
+        path=path,
+        mesh=(path.parent / mesh).resolve(),
+        name=str(data.get("name", path.stem)),
+        scene=_build(SceneSettings, scene_table, "scene", path),
+        camera=camera_from_table(data.get("camera", {}), path),
+        plan=plan_from_table(data.get("plan", {}), path),
+        variants=dict(variants),
+    )
+
+
+def apply_variant(scene_file: SceneFile, variant: str) -> tuple[CameraSettings, PlanSettings]:
+    """Camera and plan settings of the scene file with one named variant applied."""
+    if variant not in scene_file.variants:
+        raise InputError(f"no variant {variant!r} (has: {', '.join(scene_file.variants)})",
+                         scene_file.path)
+    table = dict(scene_file.variants[variant])
+    cam_keys = {f.name for f in dataclasses.fields(CameraSettings)} | {"pixels"}
+    cam = {k: v for k, v in table.items() if k in cam_keys}
+    plan = {k: v for k, v in table.items() if k not in cam_keys}
+    camera = camera_from_table({**_asdict_set(scene_file.camera), **cam}, scene_file.path)
+    plan_settings = plan_from_table({**dataclasses.asdict(scene_file.plan), **plan},
+                                    scene_file.path)
+    return camera, plan_settings
+
+
+def _asdict_set(obj: Any) -> dict[str, Any]:
+    return {k: v for k, v in dataclasses.asdict(obj).items() if v is not None}
