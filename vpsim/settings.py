@@ -115,7 +115,7 @@ class PlanSettings:
     candidates_per_iteration: int = 1000
     direction_noise: float = 0.1  # std dev of the Gaussian added to the unit direction (Eq. 4)
     attraction_radius_m: float | None = None  # d_max of Eq. 3; None: fod_max_m
-    undercovered_below: int | None = None  # later iterations attract patches seen < this; None: gamma
+    undercovered_below: int | None = None  # later iterations attract patches seen < this
     voxel_m: float | None = None  # sampling-space voxel size; None: automatic
     offset_distance_m: float | None = None  # offset baseline; None: middle of the FOD
     sphere_radius_m: float | None = None  # view-sphere baseline; None: automatic

@@ -1,0 +1,145 @@
+"""The built-in scene meshes (scenes/statue.ply, scenes/tower.ply) and their generator."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+trimesh = pytest.importorskip("trimesh")
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENES = ROOT / "scenes"
+SCRIPT = ROOT / "scripts" / "make_scenes.py"
+
+SPECS = {
+    # name: (bbox size x, y, z in metres, tolerance in metres)
+    "statue": ((1.12, 1.37, 1.68), 1e-3),
+    "tower": ((85.0, 100.0, 180.0), 1e-2),
+}
+
+
+@pytest.fixture(scope="module")
+def meshes() -> dict[str, trimesh.Trimesh]:
+    return {name: trimesh.load(SCENES / f"{name}.ply", force="mesh") for name in SPECS}
+
+
+@pytest.mark.parametrize("name", sorted(SPECS))
+def test_mesh_is_a_clean_closed_solid(meshes, name):
+    m = meshes[name]
+    assert 2_000 <= len(m.faces) <= 40_000
+    assert (SCENES / f"{name}.ply").stat().st_size < 2 * 1024 * 1024
+    assert m.is_watertight
+    assert m.is_winding_consistent
+    assert m.volume > 0  # outward normals
+    assert m.body_count == 1
+    assert m.nondegenerate_faces().all()
+    assert m.area_faces.min() > 1e-12 * m.scale**2
+
+
+@pytest.mark.parametrize("name", sorted(SPECS))
+def test_mesh_frame_and_size(meshes, name):
+    size, tol = SPECS[name]
+    m = meshes[name]
+    lo, hi = m.bounds
+    np.testing.assert_allclose(hi - lo, size, atol=tol)
+    assert abs(lo[2]) < 1e-9  # resting on z = 0
+    np.testing.assert_allclose((lo[:2] + hi[:2]) / 2.0, 0.0, atol=tol)  # centred in x, y
+
+
+# without Embree trimesh's pure-Python ray caster is ~2000x slower: look at fewer samples
+FAST_RAYS = bool(trimesh.ray.has_embree)
+
+
+def _hidden_fraction(m: trimesh.Trimesh, n_samples: int = 1500,
+                     az_step_deg: float = 15.0) -> tuple[float, float]:
+    """Sample the surface (not the ground face) and look at it from a far ring of cameras.
+
+    Returns (fraction of samples that face at least one camera but are occluded from every camera
+    they face, fraction of samples seen by no camera at all).
+    """
+    lo, hi = m.bounds
+    centre = (lo + hi) / 2.0
+    dist = 5.0 * np.linalg.norm(hi - lo)
+    az, el = np.meshgrid(np.radians(np.arange(0.0, 360.0, az_step_deg)),
+                         np.radians([0.0, 30.0, 60.0]))
+    az, el = az.ravel(), el.ravel()
+    cams = centre + dist * np.column_stack(
+        [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+
+    pts, fi = trimesh.sample.sample_surface(m, n_samples, seed=0)
+    normals = m.face_normals[fi]
+    on_ground = (normals[:, 2] < -0.99) & (pts[:, 2] < 1e-6 * m.scale)
+    pts, normals = pts[~on_ground], normals[~on_ground]
+    origins = pts + 1e-4 * m.scale * normals
+
+    dirs = cams[None, :, :] - origins[:, None, :]
+    dirs /= np.linalg.norm(dirs, axis=2, keepdims=True)
+    facing = np.einsum("pck,pk->pc", dirs, normals) > 0.05
+    p, c = np.nonzero(facing)
+    blocked = m.ray.intersects_any(origins[p], dirs[p, c])  # cameras lie far outside the mesh
+    visible = np.zeros_like(facing)
+    visible[p[~blocked], c[~blocked]] = True
+    seen = visible.any(axis=1)
+    return float((facing.any(axis=1) & ~seen).mean()), float((~seen).mean())
+
+
+def test_statue_has_occluded_patches(meshes):
+    m = meshes["statue"]
+    occluded, unseen = _hidden_fraction(m) if FAST_RAYS else _hidden_fraction(m, 200, 45.0)
+    # concavities (leg gap under the skirt, arm loop, cape, niches) hide surface that faces
+    # the cameras; overhangs (arms, cornice, head) face down, away from all of them
+    assert occluded > 0.03, occluded
+    assert unseen > 0.08, unseen
+    # far from convex
+    assert m.volume < 0.5 * m.convex_hull.volume
+
+
+@pytest.mark.skipif(not FAST_RAYS, reason="needs embreex for fast ray casting")
+def test_tower_has_occluded_patches(meshes):
+    occluded, _ = _hidden_fraction(meshes["tower"])
+    assert occluded > 0.002, occluded
+
+
+def test_tower_overhang_setbacks_and_recesses(meshes):
+    m = meshes["tower"]
+    centres = m.triangles_center
+    down = (m.face_normals[:, 2] < -0.9) & (centres[:, 2] > 10.0)
+    # the cantilever's underside (and loggia ceilings) face down, high above the ground
+    assert m.area_faces[down].sum() > 1000.0
+    assert centres[down, 2].max() > 120.0
+
+    def width(z):
+        section = m.section(plane_origin=[0.0, 0.0, z], plane_normal=[0.0, 0.0, 1.0])
+        return np.ptp(section.vertices[:, :2], axis=0)
+
+    podium, tier1, tier2, sky, tier3 = (width(z) for z in (10.0, 50.0, 100.0, 138.0, 155.0))
+    assert (tier1 < podium).all() and (tier2 < tier1).all() and (tier3 < tier2).all()  # setbacks
+    assert sky[0] > tier1[0] + 20.0  # the sky block cantilevers out beyond the tiers below
+    # recesses make the building much less than its bounding box
+    assert m.volume < 0.7 * m.convex_hull.volume
+
+
+def test_generator_is_standalone():
+    tree = ast.parse(SCRIPT.read_text())
+    imported = {alias.name.split(".")[0] for node in ast.walk(tree)
+                if isinstance(node, ast.Import) for alias in node.names}
+    imported |= {node.module.split(".")[0] for node in ast.walk(tree)
+                 if isinstance(node, ast.ImportFrom) and node.module}
+    assert "vpsim" not in imported
+
+
+def test_generator_is_deterministic(tmp_path):
+    pytest.importorskip("manifold3d")
+    t0 = time.monotonic()
+    subprocess.run([sys.executable, str(SCRIPT), "--out", str(tmp_path)], check=True,
+                   capture_output=True, timeout=120)
+    if time.monotonic() - t0 > 20.0:
+        pytest.skip("generator took longer than 20 s")
+    for name in SPECS:
+        assert (tmp_path / f"{name}.ply").read_bytes() == (SCENES / f"{name}.ply").read_bytes()

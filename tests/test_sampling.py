@@ -1,0 +1,72 @@
+import numpy as np
+import trimesh
+
+from vpsim.sampling import sample_positions, sampling_space, winding_numbers
+
+
+def floating_sphere(radius=1.0, height=10.0):
+    mesh = trimesh.creation.icosphere(subdivisions=4, radius=radius)
+    mesh.apply_translation([0.0, 0.0, height])
+    return mesh
+
+
+def test_dilation_shell_has_the_fod_thickness_and_euclidean_shape():
+    mesh = trimesh.creation.box((2.0, 2.0, 2.0))
+    mesh.apply_translation([0, 0, 1.0])
+    space = sampling_space(mesh, fod_min_m=0.5, fod_max_m=2.0, min_altitude_m=0.0, pitch=0.1)
+
+    def in_space(point):
+        idx = np.floor((np.asarray(point) - space.origin) / space.pitch).astype(int)
+        if np.any(idx < 0) or np.any(idx >= space.mask.shape):
+            return False
+        return bool(space.mask[tuple(idx)])
+
+    # along the x axis from the face at x = 1: inside the shell between 0.5 and 2 m
+    for gap, expected in [(0.2, False), (0.8, True), (1.5, True), (2.4, False)]:
+        assert in_space([1.0 + gap, 0.0, 1.0]) is expected, gap
+    # a Euclidean ball, not a cube: 1.8 m off the corner along x and y is sqrt(2)*1.8 = 2.55
+    # m away from the box, outside the shell, though within 2 m along each axis
+    assert not in_space([1.0 + 1.8, 1.0 + 1.8, 1.0])
+    assert in_space([1.0 + 1.3, 1.0 + 1.3, 1.0])  # 1.84 m away
+    assert not in_space([0.0, 0.0, 1.0])  # the solid itself
+
+
+def test_samples_are_uniform_in_the_exact_shell():
+    mesh = floating_sphere()
+    rng = np.random.default_rng(0)
+    space = sampling_space(mesh, 0.5, 2.0, 0.0)
+    points = sample_positions(space, mesh, 4000, rng)
+    distance = np.linalg.norm(points - [0, 0, 10.0], axis=1) - 1.0  # exact for a sphere
+    assert len(points) == 4000
+    assert distance.min() >= 0.5 - 0.01 and distance.max() <= 2.0 + 0.01
+    # uniform in volume: the share within 1.25 m of the sphere is the volume ratio
+    inner = (2.25**3 - 1.5**3) / (3.0**3 - 1.5**3)
+    assert abs(np.mean(distance < 1.25) - inner) < 0.03
+
+
+def test_minimum_altitude_removes_the_space_below_it():
+    mesh = trimesh.creation.box((2.0, 2.0, 2.0))
+    mesh.apply_translation([0, 0, 1.0])
+    space = sampling_space(mesh, 0.5, 3.0, min_altitude_m=1.5)
+    points = sample_positions(space, mesh, 500, np.random.default_rng(1))
+    assert points[:, 2].min() >= 1.5
+
+
+def test_open_mesh_interior_is_not_sampled():
+    # an open-topped box (no lid): the inside is still solid for the planner's purposes? No:
+    # the winding number of an open box's interior is about 0.5+; samples must stay out of the
+    # box's enclosed volume and within the FOD of its walls.
+    box = trimesh.creation.box((4.0, 4.0, 4.0))
+    box.apply_translation([0, 0, 2.0])
+    lidless = box.submesh([np.flatnonzero(box.face_normals[:, 2] < 0.9)], append=True)
+    assert not lidless.is_watertight
+    space = sampling_space(lidless, 0.3, 1.5, 0.0)
+    points = sample_positions(space, lidless, 800, np.random.default_rng(2))
+    inside_box = np.all(np.abs(points[:, :2]) < 2.0, axis=1) & (points[:, 2] < 4.0)
+    assert not inside_box.any()
+
+
+def test_winding_number_inside_and_outside():
+    mesh = floating_sphere()
+    w = winding_numbers(mesh, np.array([[0, 0, 10.0], [0, 0, 12.0], [5, 5, 5.0]]))
+    np.testing.assert_allclose(w, [1.0, 0.0, 0.0], atol=1e-6)

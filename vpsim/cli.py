@@ -1,0 +1,183 @@
+"""The ``vpsim`` command line. Only this module prints; bad input exits 2 with one line."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import sys
+from pathlib import Path
+
+from vpsim import __version__
+from vpsim.errors import InputError
+from vpsim.settings import (
+    METHODS,
+    UP_AXES,
+    CameraSettings,
+    PlanSettings,
+    SceneFile,
+    SceneSettings,
+    apply_variant,
+    load_scene_file,
+)
+
+log = logging.getLogger("vpsim")
+
+SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
+DEFAULT_SCENE = "statue"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2
+        raise InputError(f"bad arguments: {message}")
+
+
+def _pair(text: str, sep: str, kind: type = float) -> tuple:
+    parts = text.lower().split(sep)
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"expected two values separated by {sep!r}: {text!r}")
+    try:
+        return kind(parts[0]), kind(parts[1])
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not numbers: {text!r}") from exc
+
+
+def _fod(text: str) -> tuple[float, float]:
+    return _pair(text, ",")
+
+
+def _pixels(text: str) -> tuple[int, int]:
+    return _pair(text, "x", int)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="vpsim", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"vpsim {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    plan = sub.add_parser("plan", help="plan viewpoints for a target (scene .toml or mesh)")
+    plan.add_argument("target", help="scene file (.toml), mesh file, or built-in scene name")
+    plan.add_argument("-o", "--output", required=True, type=Path, help="output folder")
+    plan.add_argument("--variant", help="named settings variant of the scene file")
+    plan.add_argument("--method", choices=METHODS)
+    plan.add_argument("--gamma", type=int, help="coverage frequency (views per patch)")
+    plan.add_argument("--seed", type=int)
+    plan.add_argument("--fod", type=_fod, metavar="MIN,MAX", help="field of depth (m)")
+    plan.add_argument("--max-incidence", type=float, metavar="DEG",
+                      help="viewing-angle limit beta (degrees, in (0, 90])")
+    plan.add_argument("--min-altitude", type=float, metavar="M", help="minimum flying height")
+    plan.add_argument("--focal-35mm", type=float, metavar="MM")
+    plan.add_argument("--pixels", type=_pixels, metavar="WxH")
+    plan.add_argument("--up", choices=UP_AXES, help="up axis of the mesh file")
+    units = plan.add_mutually_exclusive_group()
+    units.add_argument("--scale", type=float, metavar="S", help="mesh units -> metres")
+    units.add_argument("--height", type=float, metavar="M", help="rescale to this height")
+    plan.add_argument("--patches", type=int, metavar="N", help="number of surface patches")
+    plan.add_argument("--iterations", type=int, metavar="N")
+    plan.add_argument("--candidates", type=int, metavar="N", help="candidates per iteration")
+    return parser
+
+
+def resolve_target(target: str) -> SceneFile:
+    """A scene file, a built-in scene name, or a bare mesh with default settings."""
+    path = Path(target)
+    if not path.exists() and (SCENES_DIR / f"{target}.toml").is_file():
+        path = SCENES_DIR / f"{target}.toml"
+    if path.suffix.lower() == ".toml":
+        return load_scene_file(path)
+    if not path.exists():
+        raise InputError("no such file", path)
+    return SceneFile(path=path, mesh=path.resolve(), name=path.stem, scene=SceneSettings(),
+                     camera=CameraSettings(), plan=PlanSettings())
+
+
+def settings_from_args(args: argparse.Namespace, scene_file: SceneFile
+                       ) -> tuple[SceneSettings, CameraSettings, PlanSettings]:
+    """The scene file's settings (and variant) with the command line's overrides applied."""
+    camera, plan = scene_file.camera, scene_file.plan
+    if args.variant:
+        camera, plan = apply_variant(scene_file, args.variant)
+    scene = _override(scene_file.scene, {"up": args.up, "patches": args.patches})
+    scene = _override(scene, {"scale": args.scale}, reset=("height",))
+    scene = _override(scene, {"height": args.height}, reset=("scale",))
+    camera = _override(camera, {"focal_35mm": args.focal_35mm}, reset=("fx", "fy", "cx", "cy"))
+    if args.pixels is not None:
+        camera = _override(camera, {"width": args.pixels[0], "height": args.pixels[1]})
+    plan = _override(plan, {"method": args.method, "gamma": args.gamma, "seed": args.seed,
+                            "max_incidence_deg": args.max_incidence,
+                            "min_altitude_m": args.min_altitude, "iterations": args.iterations,
+                            "candidates_per_iteration": args.candidates})
+    if args.fod is not None:
+        plan = _override(plan, {"fod_min_m": args.fod[0], "fod_max_m": args.fod[1]})
+    for obj in (scene, camera, plan):
+        obj.validate()
+    return scene, camera, plan
+
+
+def _override(obj, given: dict, reset: tuple[str, ...] = ()):
+    """``obj`` with the given (non-None) values replaced; when any is given, ``reset`` -> None."""
+    changes = {k: v for k, v in given.items() if v is not None}
+    if changes:
+        changes.update({k: None for k in reset if k not in changes})
+    return dataclasses.replace(obj, **changes)
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from vpsim.plan import run_plan
+    from vpsim.scene import build_scene
+
+    scene_file = resolve_target(args.target)
+    scene_settings, camera, plan_settings = settings_from_args(args, scene_file)
+    out = args.output
+    scene_json = build_scene(scene_file.mesh, out / "scene", scene_settings, scene_file.name)
+    plan_json = run_plan(scene_json.parent, out, camera, plan_settings)
+    _summarise_plan(plan_json)
+    return 0
+
+
+def _summarise_plan(plan_json: Path) -> None:
+    import json
+
+    plan = json.loads(plan_json.read_text())
+    t = plan["timings_s"]
+    print(f"{plan['method']} plan: {plan['n_viewpoints']} viewpoints from "
+          f"{plan['n_candidates']} candidates; coverage {100 * plan['coverage']:.1f} % of "
+          f"{plan['scene']['n_patches']} patches seen >= {plan['gamma']} times "
+          f"(coverable {100 * plan['coverable']:.1f} %); {t['total']:.1f} s")
+    for warning in plan.get("warnings", []):
+        print(f"warning: {warning}", file=sys.stderr)
+    print(f"wrote {plan_json}")
+
+
+COMMANDS = {"plan": cmd_plan}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except InputError as exc:
+        print(f"vpsim: error: {exc}", file=sys.stderr)
+        return 2
+    level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose > 1
+                                                else logging.INFO)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return COMMANDS[args.command](args)
+    except InputError as exc:
+        print(f"vpsim: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vpsim: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # an internal failure: one line, the traceback with -v
+        log.debug("internal error", exc_info=True)
+        print(f"vpsim: internal error: {type(exc).__name__}: {exc} (run with -vv for the "
+              f"traceback)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,42 @@
+"""Viewing directions by the probabilistic potential field (Section III-B.2, Eqs. 3-4)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def potential_directions(positions: np.ndarray, attractors: np.ndarray, radius_m: float,
+                         noise_std: float, rng: np.random.Generator,
+                         weights: np.ndarray | None = None) -> np.ndarray:
+    """Unit viewing directions (M, 3) for viewpoints at ``positions`` (M, 3).
+
+    Eq. 3: each attracting patch centroid (K, 3) within ``radius_m`` pulls with a force of
+    magnitude 1/d^2 towards itself; the sum is normalised. (The paper writes d_i = p_vp - p_patch,
+    which points away from the patches, and compares d^T d with d_max; we use the attraction the
+    text describes, towards the patches, and the distance d < d_max.) ``weights`` (K,) scale the
+    forces (the constant K of Eq. 3; default 1).
+
+    Eq. 4: isotropic Gaussian noise N(0, noise_std^2 I) is added and the result renormalised.
+    A viewpoint with no attractor in range looks at its nearest attractor.
+    """
+    positions = np.asarray(positions, dtype=np.float64)
+    attractors = np.asarray(attractors, dtype=np.float64)
+    weights = np.ones(len(attractors)) if weights is None else np.asarray(weights, float)
+    force = np.zeros_like(positions)
+    nearest = np.zeros(len(positions), dtype=np.int64)
+    step = max(1, 4_000_000 // max(1, len(attractors)))
+    for lo in range(0, len(positions), step):
+        d = attractors[None, :, :] - positions[lo:lo + step, None, :]  # (C, K, 3)
+        dist = np.linalg.norm(d, axis=-1)
+        pull = np.where((dist < radius_m) & (dist > 0), weights / np.maximum(dist, 1e-12) ** 3,
+                        0.0)
+        force[lo:lo + step] = np.einsum("ck,cki->ci", pull, d)
+        nearest[lo:lo + step] = np.argmin(dist, axis=1)
+    length = np.linalg.norm(force, axis=1)
+    empty = length <= 1e-300
+    if empty.any():
+        force[empty] = attractors[nearest[empty]] - positions[empty]
+        length[empty] = np.linalg.norm(force[empty], axis=1)
+    direction = force / np.maximum(length, 1e-300)[:, None]
+    noisy = direction + rng.normal(0.0, noise_std, size=direction.shape)
+    return noisy / np.linalg.norm(noisy, axis=1, keepdims=True)

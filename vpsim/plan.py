@@ -1,0 +1,348 @@
+"""The plan stage: candidate viewpoints -> visibility matrix -> set multi-cover -> iterate.
+
+Three ways to generate candidates share one visibility model and one cover (Section IV-A):
+``sampling`` (the paper's method: Algorithm 1 positions, Eq. 3-4 directions, iterated as in
+Section III-D), ``offset`` (one viewpoint along each patch normal, looking back at it) and
+``sphere`` (viewpoints on a sphere enclosing the target, looking at its centre).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+import trimesh
+from tqdm import tqdm
+
+from vpsim import artifacts
+from vpsim.camera import Intrinsics, poses
+from vpsim.cover import CoverResult, greedy_multicover, patch_counts
+from vpsim.directions import potential_directions
+from vpsim.sampling import feasible, sample_positions, sampling_space
+from vpsim.settings import CameraSettings, PlanSettings
+from vpsim.visibility import Constraints, PatchArrays, RayCaster, visibility_matrix
+
+log = logging.getLogger(__name__)
+
+PLAN_SCHEMA = "vpsim.plan/1"
+PLAN_ALGORITHM_VERSION = 1  # bump when the planner's output for the same inputs changes
+
+
+@dataclass
+class Candidates:
+    """Candidate viewpoints: positions (M, 3) m, unit directions (M, 3), iteration (M,)."""
+
+    positions: np.ndarray
+    directions: np.ndarray
+    iteration: np.ndarray
+
+    @classmethod
+    def empty(cls) -> Candidates:
+        return cls(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, dtype=np.int64))
+
+    def extend(self, positions: np.ndarray, directions: np.ndarray, iteration: int) -> None:
+        self.positions = np.vstack([self.positions, positions])
+        self.directions = np.vstack([self.directions, directions])
+        self.iteration = np.concatenate(
+            [self.iteration, np.full(len(positions), iteration, dtype=np.int64)])
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+
+@dataclass
+class PlanResult:
+    """Everything the planner decided, before it is written to disk."""
+
+    candidates: Candidates
+    visibility: sp.csr_matrix
+    cover: CoverResult
+    timings_s: dict[str, float]
+    history: list[dict] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    details: dict = field(default_factory=dict)
+
+
+class Planner:
+    """Plans viewpoints for one target; holds what all methods share (ray caster, patches)."""
+
+    def __init__(self, target: trimesh.Trimesh, patches: PatchArrays, intrinsics: Intrinsics,
+                 settings: PlanSettings, occluder: np.ndarray | None = None) -> None:
+        """``target`` is the solid's surface (m, Z up); ``patches`` the surface to cover;
+        ``occluder`` triangles (F, 3, 3) for ray casting (default: the patches themselves)."""
+        self.target = target
+        self.patches = patches
+        self.intrinsics = intrinsics
+        self.settings = settings
+        self.constraints = Constraints(settings.fod_min_m, settings.fod_max_m,
+                                       float(np.radians(settings.max_incidence_deg)))
+        self.caster = RayCaster(patches.corners if occluder is None else occluder)
+        self.diagonal = float(np.linalg.norm(np.ptp(target.vertices, axis=0)))
+        self.timings = {"candidates": 0.0, "visibility": 0.0, "cover": 0.0}
+
+    # -- shared steps -------------------------------------------------------------------
+    def visibility(self, positions: np.ndarray, directions: np.ndarray) -> sp.csr_matrix:
+        start = time.perf_counter()
+        with tqdm(total=len(positions), desc="visibility", unit="view", disable=None,
+                  leave=False) as bar:
+            matrix = visibility_matrix(positions, directions, self.patches, self.intrinsics,
+                                       self.constraints, self.caster,
+                                       occlusion_tolerance_m=1e-4 * self.diagonal,
+                                       progress=bar.update)
+        self.timings["visibility"] += time.perf_counter() - start
+        return matrix
+
+    def cover(self, matrix: sp.csr_matrix) -> CoverResult:
+        start = time.perf_counter()
+        result = greedy_multicover(matrix, self.settings.gamma)
+        self.timings["cover"] += time.perf_counter() - start
+        return result
+
+    def _timed(self, key: str, start: float) -> None:
+        self.timings[key] += time.perf_counter() - start
+
+    # -- methods --------------------------------------------------------------------------
+    def run(self) -> PlanResult:
+        method = {"sampling": self.sampling, "offset": self.offset, "sphere": self.sphere}
+        return method[self.settings.method]()
+
+    def sampling(self) -> PlanResult:
+        """The paper's iterative two-step method (Fig. 2, Algorithms 1-3, Section III-D)."""
+        s = self.settings
+        rng = np.random.default_rng(s.seed)
+        start = time.perf_counter()
+        space = sampling_space(self.target, s.fod_min_m, s.fod_max_m, s.min_altitude_m,
+                               s.voxel_m)
+        self._timed("candidates", start)
+        radius = s.attraction_radius_m or s.fod_max_m
+        threshold = s.undercovered_below or s.gamma
+        candidates = Candidates.empty()
+        matrix = sp.csr_matrix((0, len(self.patches)), dtype=bool)
+        history: list[dict] = []
+        result = self.cover(matrix)
+        for iteration in range(s.iterations):
+            if iteration == 0:
+                attract = np.arange(len(self.patches))
+            else:
+                attract = np.flatnonzero(patch_counts(matrix) < threshold)
+                if len(attract) == 0:
+                    log.info("iteration %d: every patch is seen by >= %d candidates; stopping",
+                             iteration + 1, threshold)
+                    break
+            start = time.perf_counter()
+            positions = sample_positions(space, self.target, s.candidates_per_iteration, rng)
+            directions = potential_directions(positions, self.patches.centroids[attract],
+                                              radius, s.direction_noise, rng)
+            self._timed("candidates", start)
+            candidates.extend(positions, directions, iteration)
+            matrix = sp.vstack([matrix, self.visibility(positions, directions)], format="csr")
+            result = self.cover(matrix)
+            history.append({"iteration": iteration + 1, "attracting_patches": len(attract),
+                            "n_candidates": len(candidates),
+                            "n_selected": len(result.selected),
+                            "coverable": float(result.coverable.mean()),
+                            "coverage": result.coverage})
+            log.info("iteration %d: %d candidates, %d viewpoints, coverage %.4f",
+                     iteration + 1, len(candidates), len(result.selected), result.coverage)
+        extra = {"sampling_space_m3": space.volume_m3, "voxel_m": space.pitch}
+        return self._result(candidates, matrix, result, history, extra)
+
+    def offset(self) -> PlanResult:
+        """Offset baseline: a viewpoint along each patch normal at the offset distance."""
+        s = self.settings
+        start = time.perf_counter()
+        distance = s.offset_distance_m or 0.5 * (s.fod_min_m + s.fod_max_m)
+        positions = self.patches.centroids + distance * self.patches.normals
+        directions = -self.patches.normals
+        keep = feasible(self.target, positions, s.fod_min_m, s.fod_max_m, s.min_altitude_m)
+        self._timed("candidates", start)
+        return self._single_round(positions[keep], directions[keep],
+                                  {"offset_distance_m": distance,
+                                   "infeasible_dropped": int((~keep).sum())})
+
+    def sphere(self) -> PlanResult:
+        """View-sphere baseline: Fibonacci-sphere viewpoints looking at the target's centre.
+
+        The radius frames the whole target in the narrower field of view
+        (R / sin(half FOV)), but stays within the FOD: between R + FOD min and R + FOD max / 2,
+        where R is the radius of the target's bounding sphere.
+        """
+        s = self.settings
+        start = time.perf_counter()
+        bounds = self.target.bounds
+        centre = bounds.mean(axis=0)
+        enclosing = 0.5 * float(np.linalg.norm(bounds[1] - bounds[0]))
+        half_fov = min(self.intrinsics.half_fov_rad)
+        radius = s.sphere_radius_m or float(np.clip(enclosing / np.sin(half_fov),
+                                                    enclosing + s.fod_min_m,
+                                                    enclosing + 0.5 * s.fod_max_m))
+        count = s.sphere_count or len(self.patches)
+        positions = centre + radius * fibonacci_sphere(count)
+        keep = (positions[:, 2] >= s.min_altitude_m) & (positions[:, 2] > 0)
+        positions = positions[keep]
+        directions = centre - positions
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        self._timed("candidates", start)
+        return self._single_round(positions, directions,
+                                  {"sphere_radius_m": radius, "sphere_centre": centre,
+                                   "below_min_altitude_dropped": int((~keep).sum())})
+
+    def _single_round(self, positions: np.ndarray, directions: np.ndarray,
+                      extra: dict) -> PlanResult:
+        candidates = Candidates.empty()
+        candidates.extend(positions, directions, 0)
+        matrix = self.visibility(positions, directions)
+        result = self.cover(matrix)
+        history = [{"iteration": 1, "n_candidates": len(candidates),
+                    "n_selected": len(result.selected),
+                    "coverable": float(result.coverable.mean()), "coverage": result.coverage}]
+        return self._result(candidates, matrix, result, history, extra)
+
+    def _result(self, candidates: Candidates, matrix: sp.csr_matrix, result: CoverResult,
+                history: list[dict], extra: dict) -> PlanResult:
+        warnings = []
+        if matrix.nnz == 0:
+            warnings.append("no candidate viewpoint sees any patch: the target cannot be "
+                            "covered under these constraints (coverage 0)")
+        elif result.coverage < 1.0:
+            missing = int((result.counts < self.settings.gamma).sum())
+            warnings.append(f"{missing} of {len(self.patches)} patches are seen by fewer than "
+                            f"gamma = {self.settings.gamma} candidate viewpoints")
+        for text in warnings:
+            log.warning(text)
+        return PlanResult(candidates, matrix, result, dict(self.timings), history, warnings,
+                          extra)
+
+
+def fibonacci_sphere(count: int) -> np.ndarray:
+    """``count`` nearly uniform unit vectors (count, 3) on the sphere (golden-angle spiral)."""
+    i = np.arange(count) + 0.5
+    z = 1.0 - 2.0 * i / count
+    r = np.sqrt(np.clip(1.0 - z * z, 0.0, 1.0))
+    phi = np.pi * (3.0 - np.sqrt(5.0)) * i
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+# -- the stage: files in, files out ---------------------------------------------------------
+
+def run_plan(scene_dir: Path, out_dir: Path, camera: CameraSettings,
+             settings: PlanSettings) -> Path:
+    """Plan viewpoints for the scene in ``scene_dir``; write plan.json, candidates.npz and
+    visibility.npz into ``out_dir`` and return the path of plan.json.
+
+    Skipped when plan.json already exists for the same scene, camera and settings.
+    """
+    from vpsim.scene import load_scene
+
+    camera.validate()
+    settings.validate()
+    scene = load_scene(Path(scene_dir))
+    out_dir = Path(out_dir)
+    plan_path = out_dir / "plan.json"
+    input_hash = artifacts.settings_hash(scene.info.get("input_hash"), dataclasses.asdict(camera),
+                                         dataclasses.asdict(settings), PLAN_ALGORITHM_VERSION)
+    if _up_to_date(plan_path, input_hash):
+        log.info("plan is up to date: %s", plan_path)
+        return plan_path
+    intrinsics = Intrinsics.from_settings(camera)
+    patches = PatchArrays(scene.patch_corners, scene.patch_centroids, scene.patch_normals)
+    start = time.perf_counter()
+    planner = Planner(scene.target, patches, intrinsics, settings)
+    result = planner.run()
+    result.timings_s["total"] = time.perf_counter() - start
+    write_plan(out_dir, scene, intrinsics, settings, result, input_hash)
+    return plan_path
+
+
+def _up_to_date(plan_path: Path, input_hash: str) -> bool:
+    if not plan_path.is_file():
+        return False
+    try:
+        return json.loads(plan_path.read_text()).get("input_hash") == input_hash
+    except (OSError, ValueError):
+        return False
+
+
+def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSettings,
+               result: PlanResult, input_hash: str) -> Path:
+    """Write the plan's three artifacts (npz files first, plan.json last)."""
+    out_dir = Path(out_dir)
+    cands = result.candidates
+    selected = result.cover.selected
+    artifacts.write_npz(out_dir / "candidates.npz", positions=cands.positions,
+                        directions=cands.directions, iteration=cands.iteration,
+                        selected=np.isin(np.arange(len(cands)), selected))
+    csr = result.visibility.tocsr()
+    artifacts.write_npz(out_dir / "visibility.npz", format=np.array("csr"),
+                        shape=np.array(csr.shape), indptr=csr.indptr, indices=csr.indices)
+    rotations, translations = poses(cands.positions[selected], cands.directions[selected])
+    per_view = np.diff(csr.indptr)
+    viewpoints = [
+        {"id": k, "candidate": int(row), "iteration": int(cands.iteration[row]) + 1,
+         "position": cands.positions[row], "direction": cands.directions[row],
+         "cam_from_world": {"R": rotations[k], "t": translations[k]},
+         "patches_seen": int(per_view[row])}
+        for k, row in enumerate(selected)
+    ]
+    pairs = len(cands) * csr.shape[1]
+    timings = {k: round(v, 4) for k, v in result.timings_s.items()}
+    plan = {
+        "schema": PLAN_SCHEMA,
+        "method": settings.method,
+        "gamma": settings.gamma,
+        "seed": settings.seed,
+        "input_hash": input_hash,
+        "scene": {
+            "name": scene.info.get("name"),
+            "scene_json": _relative(scene.directory / "scene.json", out_dir),
+            "mesh": _relative(scene.directory / scene.info["target"]["mesh"], out_dir),
+            "patches": _relative(scene.directory / scene.info["patches"]["mesh"], out_dir),
+            "n_patches": int(csr.shape[1]),
+            "diagonal_m": scene.info.get("diagonal_m"),
+        },
+        "camera": intrinsics.to_json(),
+        "constraints": {"fod_min_m": settings.fod_min_m, "fod_max_m": settings.fod_max_m,
+                        "max_incidence_deg": settings.max_incidence_deg,
+                        "min_altitude_m": settings.min_altitude_m},
+        "visibility_model": {
+            "fov": "all three patch corners project inside the image",
+            "fod": "Euclidean camera-to-centroid distance within [fod_min, fod_max]",
+            "angle": "angle between patch normal and centroid-to-camera ray <= max_incidence",
+            "occlusion": "camera-to-centroid segment unobstructed (Embree ray cast)",
+        },
+        "n_candidates": len(cands),
+        "n_viewpoints": len(selected),
+        "coverage": result.cover.coverage,
+        "coverable": float(result.cover.coverable.mean()) if csr.shape[1] else 0.0,
+        "coverable_definition": "patches seen by >= gamma of this plan's candidates",
+        "patch_counts": result.cover.counts,
+        "iterations": result.history,
+        "details": result.details,
+        "timings_s": timings,
+        "visibility_pairs": pairs,
+        "visibility_pairs_per_s": pairs / result.timings_s["visibility"]
+        if result.timings_s["visibility"] > 0 else None,
+        "warnings": result.warnings,
+        "settings": dataclasses.asdict(settings),
+        "viewpoints": viewpoints,
+    }
+    return artifacts.write_json(out_dir / "plan.json", plan)
+
+
+def _relative(path: Path, start: Path) -> str:
+    return Path(os.path.relpath(Path(path).resolve(), Path(start).resolve())).as_posix()
+
+
+def load_visibility(path: Path) -> sp.csr_matrix:
+    """Read visibility.npz back into a boolean CSR matrix (M, N)."""
+    with np.load(path) as data:
+        shape = tuple(int(v) for v in data["shape"])
+        indices, indptr = data["indices"], data["indptr"]
+    return sp.csr_matrix((np.ones(len(indices), dtype=bool), indices, indptr), shape=shape)

@@ -1,0 +1,186 @@
+"""The sampling space of Algorithm 1 and uniform sampling of viewpoint positions inside it.
+
+The solid target T is voxelised; D1 = T dilated by a Euclidean ball of radius FOD max, D2 = T
+dilated by a ball of radius FOD min (both from one exact Euclidean distance transform), and the
+sampling space is D1 - D2 above the minimum flying height. Positions are drawn uniformly in that
+voxel set and then checked exactly against the mesh (outside the solid by generalised winding
+number, distance to the surface within the FOD, altitude), so voxel size only affects speed (points clearly inside the shell skip the exact checks).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy import ndimage
+
+from vpsim.errors import InputError
+
+log = logging.getLogger(__name__)
+
+MAX_VOXELS = 1_500_000
+
+
+@dataclass(frozen=True)
+class SamplingSpace:
+    """Voxel sampling space: ``mask`` (X, Y, Z) bool over a grid of cubes of side ``pitch`` (m)
+    whose voxel (0, 0, 0) has its lower corner at ``origin`` (3,); ``solid`` is the voxelised
+    target and ``distance`` (X, Y, Z) float32 the Euclidean distance (m) from each voxel centre
+    to the nearest solid voxel centre."""
+
+    origin: np.ndarray
+    pitch: float
+    mask: np.ndarray
+    solid: np.ndarray
+    distance: np.ndarray
+    fod_min_m: float
+    fod_max_m: float
+    min_altitude_m: float
+
+    @property
+    def volume_m3(self) -> float:
+        return float(self.mask.sum()) * self.pitch**3
+
+    def voxel_centres(self, index: np.ndarray) -> np.ndarray:
+        """Centres (K, 3) of voxels with integer indices (K, 3)."""
+        return self.origin + (np.asarray(index) + 0.5) * self.pitch
+
+
+def auto_pitch(bounds: np.ndarray, fod_min_m: float, fod_max_m: float) -> float:
+    """A voxel size resolving the target and FOD min, capped so the grid stays <= MAX_VOXELS."""
+    extent = bounds[1] - bounds[0]
+    diagonal = float(np.linalg.norm(extent))
+    grid = extent + 2.0 * fod_max_m
+    grid[2] = extent[2] + fod_max_m
+    fine = min(fod_min_m / 4.0 if fod_min_m > 0 else diagonal, diagonal / 40.0)
+    return max(fine, float(np.prod(grid) / MAX_VOXELS) ** (1.0 / 3.0))
+
+
+def solid_voxels(mesh: trimesh.Trimesh, origin: np.ndarray, pitch: float,
+                 shape: tuple[int, int, int]) -> np.ndarray:
+    """Voxelise the solid bounded by ``mesh``: surface voxels, then every voxel the outside
+    cannot reach (flood fill), with the ground below z = 0 closing an open bottom.
+
+    Returns a bool grid of ``shape``. Holes in an open mesh wider than a voxel let the outside in;
+    positions are checked exactly afterwards, so such leaks cost samples, never correctness.
+    """
+    count = int(np.clip(mesh.area / (pitch / 3.0) ** 2, 10_000, 4_000_000))
+    points, _ = trimesh.sample.sample_surface(mesh, count, seed=0)
+    points = np.vstack([points, mesh.vertices])
+    index = np.floor((points - origin) / pitch).astype(np.int64)
+    index = index[np.all((index >= 0) & (index < shape), axis=1)]
+    surface = np.zeros(shape, dtype=bool)
+    surface[tuple(index.T)] = True
+    ground_layers = int(np.ceil(-origin[2] / pitch)) if origin[2] < 0 else 0
+    closed = surface.copy()
+    closed[:, :, :ground_layers] = True
+    filled = ndimage.binary_fill_holes(closed)
+    filled[:, :, :ground_layers] = surface[:, :, :ground_layers]
+    return filled
+
+
+def sampling_space(mesh: trimesh.Trimesh, fod_min_m: float, fod_max_m: float,
+                   min_altitude_m: float, pitch: float | None = None) -> SamplingSpace:
+    """Algorithm 1, lines 1-3: D = dilate(T, S_max) - dilate(T, S_min), above min altitude."""
+    bounds = np.asarray(mesh.bounds, dtype=np.float64)
+    pitch = float(pitch) if pitch else auto_pitch(bounds, fod_min_m, fod_max_m)
+    margin = fod_max_m + 2.0 * pitch
+    lower = bounds[0] - margin
+    lower[2] = min(bounds[0][2], 0.0) - 2.0 * pitch
+    upper = bounds[1] + margin
+    shape = tuple(int(v) for v in np.ceil((upper - lower) / pitch).astype(int))
+    solid = solid_voxels(mesh, lower, pitch, shape)
+    if not solid.any():
+        raise InputError("the target has no solid voxels: is it empty?")
+    distance = ndimage.distance_transform_edt(~solid, sampling=pitch)
+    half_diagonal = pitch * np.sqrt(3.0) / 2.0
+    mask = (distance <= fod_max_m + half_diagonal) & (distance >= fod_min_m - half_diagonal)
+    mask &= ~solid
+    z_top = lower[2] + (np.arange(shape[2]) + 1.0) * pitch
+    mask &= (z_top >= min_altitude_m)[None, None, :]
+    space = SamplingSpace(lower, pitch, mask, solid, distance.astype(np.float32), fod_min_m,
+                          fod_max_m, min_altitude_m)
+    log.info("sampling space: %d voxels of %.3g m, %.4g m^3", int(mask.sum()), pitch,
+             space.volume_m3)
+    return space
+
+
+def winding_numbers(mesh: trimesh.Trimesh, points: np.ndarray, chunk: int = 200_000
+                    ) -> np.ndarray:
+    """Generalised winding number (K,) of ``mesh`` at ``points`` (K, 3): about 1 inside a closed
+    outward surface, 0 outside, and a robust in-between for open meshes (Jacobson et al. 2013)."""
+    triangles = mesh.triangles.astype(np.float64)
+    result = np.zeros(len(points))
+    step = max(1, chunk // max(1, len(triangles)))
+    for lo in range(0, len(points), step):
+        rel = triangles[None, :, :, :] - points[lo:lo + step, None, None, :]  # (K, F, 3, 3)
+        a, b, c = rel[:, :, 0], rel[:, :, 1], rel[:, :, 2]
+        la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
+        det = np.einsum("kfi,kfi->kf", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("kfi,kfi->kf", a, b) * lc
+               + np.einsum("kfi,kfi->kf", b, c) * la + np.einsum("kfi,kfi->kf", c, a) * lb)
+        result[lo:lo + step] = np.arctan2(det, den).sum(axis=1) / (2.0 * np.pi)
+    return result
+
+
+def feasible(mesh: trimesh.Trimesh, points: np.ndarray, fod_min_m: float, fod_max_m: float,
+             min_altitude_m: float, space: SamplingSpace | None = None) -> np.ndarray:
+    """Exact feasibility of positions (K, 3): outside the solid, distance to the surface within
+    [fod_min, fod_max], altitude at least ``min_altitude_m`` (and above the ground).
+
+    With a ``space``, points whose voxel distance is clearly inside the FOD range (by more than
+    the voxel error) skip the exact distance query, and points of a watertight target farther
+    than two voxels from it skip the inside test, which the voxel fill already answered.
+    """
+    ok = (points[:, 2] >= min_altitude_m) & (points[:, 2] > 0.0)
+    sure = np.zeros(len(points), dtype=bool)
+    if space is not None:
+        error = 1.5 * np.sqrt(3.0) * space.pitch
+        index = np.floor((points - space.origin) / space.pitch).astype(np.int64)
+        inside_grid = np.all((index >= 0) & (index < space.mask.shape), axis=1)
+        ok &= inside_grid
+        voxel_distance = np.full(len(points), np.inf)
+        voxel_distance[inside_grid] = space.distance[tuple(index[inside_grid].T)]
+        sure = (ok & (voxel_distance >= fod_min_m + error)
+                & (voxel_distance <= fod_max_m - error) & mesh.is_watertight
+                & (voxel_distance > 2.0 * space.pitch + error))
+    check = np.flatnonzero(ok & ~sure)
+    if len(check):
+        _, distance, _ = trimesh.proximity.closest_point(mesh, points[check])
+        near = (distance >= fod_min_m) & (distance <= fod_max_m)
+        ok[check[~near]] = False
+        check = check[near]
+    if len(check):
+        ok[check[winding_numbers(mesh, points[check]) > 0.5]] = False
+    return ok
+
+
+def sample_positions(space: SamplingSpace, mesh: trimesh.Trimesh, count: int,
+                     rng: np.random.Generator, max_rounds: int = 50) -> np.ndarray:
+    """Algorithm 1, lines 4-7: ``count`` positions (count, 3) uniform in the sampling space.
+
+    Raises InputError when the space is empty (no viewpoint can satisfy the constraints).
+    """
+    voxels = np.argwhere(space.mask)
+    if len(voxels) == 0:
+        raise InputError("the sampling space is empty: no position satisfies the FOD and the "
+                         "minimum altitude")
+    accepted: list[np.ndarray] = []
+    have = 0
+    for _ in range(max_rounds):
+        draw = max(64, int(1.5 * (count - have)))
+        pick = voxels[rng.integers(0, len(voxels), draw)]
+        points = space.origin + (pick + rng.random((draw, 3))) * space.pitch
+        good = points[feasible(mesh, points, space.fod_min_m, space.fod_max_m,
+                               space.min_altitude_m, space)]
+        accepted.append(good)
+        have += len(good)
+        if have >= count:
+            break
+    positions = np.concatenate(accepted)[:count]
+    if len(positions) < count:
+        log.warning("only %d of %d positions found feasible in the sampling space",
+                    len(positions), count)
+    return positions
