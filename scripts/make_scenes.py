@@ -6,9 +6,9 @@ consistently wound solid with outward normals. They are written in the world fra
 (metres, Z up, resting on z = 0, bounding box centred in x and y) as binary little-endian PLY.
 
 * statue -- a cloaked figure on a pedestal, 1.12 x 1.37 x 1.68 m (like the paper's Target 2):
-  legs with a gap between them, a hollow folded skirt, one arm outstretched, one arm akimbo (a loop
-  between arm and torso), a folded cape hanging behind, a head wider than the neck, and a pedestal
-  with an arched niche and an overhanging cornice.
+  legs with a gap between them, a solid folded skirt whose hem overhangs them, one arm
+  outstretched, one arm akimbo (a loop between arm and torso), a folded cape hanging behind, a
+  head wider than the neck, and a pedestal with an arched niche and an overhanging cornice.
 * tower -- a high-rise, 85 x 100 x 180 m (like the paper's Target 1): a podium with a street
   colonnade and a sunken courtyard, an L-shaped lower tier (deep re-entrant corner) with loggia
   bands, set-back upper tiers, a cantilevered sky block overhanging the lower tiers, and a roof
@@ -84,6 +84,26 @@ def revolved_shell(z_top: float, z_bot: float, r_top: float, r_bot: float, thick
         poly = poly[::-1]
     cs = mf.CrossSection([poly])
     return Manifold.revolve(cs, seg, degrees)
+
+
+def revolved_solid(z_top: float, z_bot: float, r_top: float, r_bot: float, n_prof: int, seg: int,
+                   flare: float = 1.0) -> Manifold:
+    """Closed, filled surface of revolution about the z axis (a bell), r growing downwards.
+
+    Flat top and bottom; the bottom (hem underside) faces straight down.
+    """
+    t = np.linspace(0.0, 1.0, n_prof)
+    r_out = r_top + (r_bot - r_top) * t**flare
+    z = z_top + (z_bot - z_top) * t
+    # side profile from the top rim down to the hem, then in along the underside to the axis
+    # (intermediate points keep the underside's triangles small under the fold warp)
+    under = np.linspace(r_bot, 0.0, 5)[1:]
+    poly = np.vstack([[[0.0, z_top]], np.column_stack([r_out, z]),
+                      np.column_stack([under, np.full_like(under, z_bot)])])
+    area = 0.5 * np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])
+    if area < 0:
+        poly = poly[::-1]
+    return Manifold.revolve(mf.CrossSection([poly]), seg)
 
 
 def fold_warp(z_top: float, z_bot: float, amp: float, k: int, sx: float = 1.0):
@@ -162,15 +182,17 @@ def build_statue() -> Manifold:
         [(0.0, -0.20, z1 + 0.91), (0.03, -0.37, z1 + 0.72), (0.0, -0.17, z1 + 0.60)],
         [0.055, 0.043, 0.038], 24))
 
-    # ---- hollow skirt with folds (open at the bottom: the legs stand inside it)
-    skirt = revolved_shell(z1 + 0.64, z1 + 0.34, 0.150, 0.235, 0.018, 16, 72, flare=1.2)
+    # ---- solid skirt (a filled bell, radial folds on the outside); its flat hem overhangs the
+    # legs, which emerge below it with the gap between them
+    skirt = revolved_solid(z1 + 0.64, z1 + 0.34, 0.150, 0.235, 16, 72, flare=1.2)
     skirt = skirt.warp_batch(fold_warp(z1 + 0.64, z1 + 0.34, 0.07, 11, sx=0.78))
     parts.append(skirt)
-    # belt: closes the top of the skirt against the waist
+    # belt at the waist, over the top of the skirt
     parts.append(zcyl((0.0, 0.0), z1 + 0.60, z1 + 0.67, 0.155, 0.15, 72).scale((0.78, 1.0, 1.0)))
 
-    # ---- cape hanging behind (+x), folded, flaring out above the back of the legs
-    cape = revolved_shell(z1 + 0.97, z1 + 0.26, 0.17, 0.34, 0.02, 24, 72, degrees=200.0,
+    # ---- cape hanging behind (+x), folded, flaring out above the back of the legs; thick
+    # enough to fill the space behind the torso (no pocket open only from below)
+    cape = revolved_shell(z1 + 0.97, z1 + 0.26, 0.17, 0.34, 0.06, 24, 72, degrees=200.0,
                           flare=1.15)
     cape = cape.rotate((0.0, 0.0, -100.0))
     cape = cape.warp_batch(fold_warp(z1 + 0.97, z1 + 0.26, 0.08, 9, sx=0.72))

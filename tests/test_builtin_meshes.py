@@ -92,12 +92,69 @@ def _hidden_fraction(m: trimesh.Trimesh, n_samples: int = 1500,
 def test_statue_has_occluded_patches(meshes):
     m = meshes["statue"]
     occluded, unseen = _hidden_fraction(m) if FAST_RAYS else _hidden_fraction(m, 200, 45.0)
-    # concavities (leg gap under the skirt, arm loop, cape, niches) hide surface that faces
-    # the cameras; overhangs (arms, cornice, head) face down, away from all of them
+    # concavities (leg gap below the hem, arm loop, cape, niches) hide surface that faces
+    # the cameras; overhangs (hem, arms, cornice, head) face down, away from all of them
     assert occluded > 0.03, occluded
     assert unseen > 0.08, unseen
     # far from convex
     assert m.volume < 0.5 * m.convex_hull.volume
+
+
+def test_statue_skirt_is_solid_with_an_overhanging_hem(meshes):
+    m = meshes["statue"]
+    base = m.vertices[m.vertices[:, 2] < 1e-9]
+    axis = (base.min(axis=0) + base.max(axis=0)) / 2.0  # the figure stands on the plinth's centre
+    hem = 0.825  # height of the hem's flat underside (z = 0.84 before scaling to 1.68 m)
+    # filled, not a shell around the legs: a disc of points around the axis is inside the solid
+    r, th = np.meshgrid(np.linspace(0.0, 0.1, 5), np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False))
+    for z in (hem + 0.025, 0.9, 0.95, 1.0):
+        disc = np.column_stack([axis[0] + (r * np.cos(th)).ravel(),
+                                axis[1] + (r * np.sin(th)).ravel(), np.full(r.size, z)])
+        assert m.contains(disc).all(), z
+    # below the hem the legs stand apart, with the gap between them
+    for z in (0.6, 0.7, 0.8):
+        assert not m.contains([[axis[0], axis[1], z]])[0], z
+        legs = [[axis[0] - 0.017, axis[1] + s * 0.13, z] for s in (-1.0, 1.0)]
+        assert m.contains(legs).all(), z
+    # and the hem's underside overhangs them, facing straight down
+    centres = m.triangles_center
+    under = (m.face_normals[:, 2] < -0.99) & (np.abs(centres[:, 2] - hem) < 0.01)
+    assert m.area_faces[under].sum() > 0.1
+
+
+def _cone_directions(normals: np.ndarray, rings_deg=(20.0, 40.0, 60.0),
+                     per_ring=(6, 10, 14)) -> np.ndarray:
+    """(P, K, 3) unit directions: each normal itself plus rings around it out to 60 degrees."""
+    a = np.where(np.abs(normals[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    u = np.cross(normals, a)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    w = np.cross(normals, u)
+    dirs = [normals]
+    for ang, k in zip(np.radians(rings_deg), per_ring, strict=True):
+        for phi in np.linspace(0.0, 2.0 * np.pi, k, endpoint=False):
+            dirs.append(np.cos(ang) * normals + np.sin(ang) * (np.cos(phi) * u + np.sin(phi) * w))
+    return np.stack(dirs, axis=1)
+
+
+@pytest.mark.skipif(not FAST_RAYS, reason="needs embreex for fast ray casting")
+def test_statue_has_no_closed_pockets(meshes):
+    """Almost every surface point has a clear ray within 60 degrees of its outward normal.
+
+    Points inside a pocket that opens only downwards (like a hollow skirt's inner surface) fail.
+    Measured: 0.936 with the solid skirt (0.917 with the old hollow one); the misses are the
+    back of the torso and the inside of the cape, which hangs behind it open at the bottom.
+    """
+    m = meshes["statue"]
+    pts, fi = trimesh.sample.sample_surface(m, 3000, seed=0)
+    normals = m.face_normals[fi]
+    on_ground = (normals[:, 2] < -0.99) & (pts[:, 2] < 1e-6 * m.scale)
+    pts, normals = pts[~on_ground], normals[~on_ground]
+    origins = pts + 1e-4 * m.scale * normals
+    dirs = _cone_directions(normals)
+    n_pts, n_dirs = dirs.shape[:2]
+    blocked = m.ray.intersects_any(np.repeat(origins, n_dirs, axis=0), dirs.reshape(-1, 3))
+    clear = (~blocked.reshape(n_pts, n_dirs)).any(axis=1)
+    assert clear.mean() > 0.92, clear.mean()
 
 
 @pytest.mark.skipif(not FAST_RAYS, reason="needs embreex for fast ray casting")

@@ -38,7 +38,9 @@ def test_samples_are_uniform_in_the_exact_shell():
     points = sample_positions(space, mesh, 4000, rng)
     distance = np.linalg.norm(points - [0, 0, 10.0], axis=1) - 1.0  # exact for a sphere
     assert len(points) == 4000
-    assert distance.min() >= 0.5 - 0.01 and distance.max() <= 2.0 + 0.01
+    assert distance.min() >= 0.5 - 1e-3  # FOD min is checked exactly
+    voxel_diagonal = np.sqrt(3) * space.pitch  # FOD max is the voxel dilation's boundary
+    assert 2.0 - voxel_diagonal < distance.max() <= 2.0 + voxel_diagonal
     # uniform in volume: the share within 1.25 m of the sphere is the volume ratio
     inner = (2.25**3 - 1.5**3) / (3.0**3 - 1.5**3)
     assert abs(np.mean(distance < 1.25) - inner) < 0.03

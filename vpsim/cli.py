@@ -74,6 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     units = plan.add_mutually_exclusive_group()
     units.add_argument("--scale", type=float, metavar="S", help="mesh units -> metres")
     units.add_argument("--height", type=float, metavar="M", help="rescale to this height")
+    plan.add_argument("--keep-position", action="store_true", default=None,
+                      help="keep the mesh's coordinates (no centring, no placing on z = 0)")
     plan.add_argument("--patches", type=int, metavar="N", help="number of surface patches")
     plan.add_argument("--iterations", type=int, metavar="N")
     plan.add_argument("--candidates", type=int, metavar="N", help="candidates per iteration")
@@ -99,7 +101,8 @@ def settings_from_args(args: argparse.Namespace, scene_file: SceneFile
     camera, plan = scene_file.camera, scene_file.plan
     if args.variant:
         camera, plan = apply_variant(scene_file, args.variant)
-    scene = _override(scene_file.scene, {"up": args.up, "patches": args.patches})
+    scene = _override(scene_file.scene, {"up": args.up, "patches": args.patches,
+                                         "keep_position": args.keep_position})
     scene = _override(scene, {"scale": args.scale}, reset=("height",))
     scene = _override(scene, {"height": args.height}, reset=("scale",))
     camera = _override(camera, {"focal_35mm": args.focal_35mm}, reset=("fx", "fy", "cx", "cy"))

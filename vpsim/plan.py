@@ -25,7 +25,7 @@ from vpsim import artifacts
 from vpsim.camera import Intrinsics, poses
 from vpsim.cover import CoverResult, greedy_multicover, patch_counts
 from vpsim.directions import potential_directions
-from vpsim.sampling import feasible, sample_positions, sampling_space
+from vpsim.sampling import SamplingSpace, feasible, sample_positions, sampling_space
 from vpsim.settings import CameraSettings, PlanSettings
 from vpsim.visibility import Constraints, PatchArrays, RayCaster, visibility_matrix
 
@@ -86,6 +86,16 @@ class Planner:
         self.caster = RayCaster(patches.corners if occluder is None else occluder)
         self.diagonal = float(np.linalg.norm(np.ptp(target.vertices, axis=0)))
         self.timings = {"candidates": 0.0, "visibility": 0.0, "cover": 0.0}
+        self._space: SamplingSpace | None = None
+
+    @property
+    def space(self) -> SamplingSpace:
+        """The feasible space (Algorithm 1, lines 1-3), shared by all methods' feasibility."""
+        if self._space is None:
+            s = self.settings
+            self._space = sampling_space(self.target, s.fod_min_m, s.fod_max_m,
+                                         s.min_altitude_m, s.voxel_m)
+        return self._space
 
     # -- shared steps -------------------------------------------------------------------
     def visibility(self, positions: np.ndarray, directions: np.ndarray) -> sp.csr_matrix:
@@ -118,11 +128,10 @@ class Planner:
         s = self.settings
         rng = np.random.default_rng(s.seed)
         start = time.perf_counter()
-        space = sampling_space(self.target, s.fod_min_m, s.fod_max_m, s.min_altitude_m,
-                               s.voxel_m)
+        space = self.space
         self._timed("candidates", start)
         radius = s.attraction_radius_m or s.fod_max_m
-        threshold = s.undercovered_below or s.gamma
+        threshold = s.undercovered_below or 2 * s.gamma
         candidates = Candidates.empty()
         matrix = sp.csr_matrix((0, len(self.patches)), dtype=bool)
         history: list[dict] = []
@@ -137,7 +146,10 @@ class Planner:
                              iteration + 1, threshold)
                     break
             start = time.perf_counter()
-            positions = sample_positions(space, self.target, s.candidates_per_iteration, rng)
+            # later iterations sample where the attracting patches' field acts (within d_max)
+            near = None if iteration == 0 else self.patches.centroids[attract]
+            positions = sample_positions(space, self.target, s.candidates_per_iteration, rng,
+                                         near=near, near_radius_m=radius)
             directions = potential_directions(positions, self.patches.centroids[attract],
                                               radius, s.direction_noise, rng)
             self._timed("candidates", start)
@@ -161,7 +173,8 @@ class Planner:
         distance = s.offset_distance_m or 0.5 * (s.fod_min_m + s.fod_max_m)
         positions = self.patches.centroids + distance * self.patches.normals
         directions = -self.patches.normals
-        keep = feasible(self.target, positions, s.fod_min_m, s.fod_max_m, s.min_altitude_m)
+        keep = feasible(self.target, positions, s.fod_min_m, s.fod_max_m, s.min_altitude_m,
+                        self.space)
         self._timed("candidates", start)
         return self._single_round(positions[keep], directions[keep],
                                   {"offset_distance_m": distance,
@@ -170,19 +183,15 @@ class Planner:
     def sphere(self) -> PlanResult:
         """View-sphere baseline: Fibonacci-sphere viewpoints looking at the target's centre.
 
-        The radius frames the whole target in the narrower field of view
-        (R / sin(half FOV)), but stays within the FOD: between R + FOD min and R + FOD max / 2,
-        where R is the radius of the target's bounding sphere.
+        The sphere is centred on the bounding box and encloses every vertex with a standoff of
+        FOD min (radius R + FOD min, R the largest vertex distance from the centre), the
+        tightest sphere from which no part of the target is too close to see.
         """
         s = self.settings
         start = time.perf_counter()
-        bounds = self.target.bounds
-        centre = bounds.mean(axis=0)
-        enclosing = 0.5 * float(np.linalg.norm(bounds[1] - bounds[0]))
-        half_fov = min(self.intrinsics.half_fov_rad)
-        radius = s.sphere_radius_m or float(np.clip(enclosing / np.sin(half_fov),
-                                                    enclosing + s.fod_min_m,
-                                                    enclosing + 0.5 * s.fod_max_m))
+        centre = self.target.bounds.mean(axis=0)
+        enclosing = float(np.linalg.norm(self.target.vertices - centre, axis=1).max())
+        radius = s.sphere_radius_m or enclosing + s.fod_min_m
         count = s.sphere_count or len(self.patches)
         positions = centre + radius * fibonacci_sphere(count)
         keep = (positions[:, 2] >= s.min_altitude_m) & (positions[:, 2] > 0)

@@ -22,6 +22,8 @@ log = logging.getLogger(__name__)
 DECIMATE_ABOVE = 20
 #: ... down to this many times the target face count.
 DECIMATE_TO = 10
+#: Inputs with longer edges than this fraction of the target edge length are split first.
+REFINE_TO = 0.5
 
 
 @dataclass(frozen=True)
@@ -60,8 +62,9 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float
     return {
         "area_cv": float(areas.std() / mean_area) if mean_area > 0 else float("nan"),
         "min_angle_deg": float(min_angles.min()) if len(min_angles) else float("nan"),
-        "min_angle_p01_deg": float(np.percentile(min_angles, 1)) if len(min_angles) else
-        float("nan"),
+        "min_angle_p01_deg": float(np.percentile(min_angles, 1))
+        if len(min_angles)
+        else float("nan"),
         "mean_min_angle_deg": float(min_angles.mean()) if len(min_angles) else float("nan"),
     }
 
@@ -89,15 +92,16 @@ def remesh_patches(
     mesh: trimesh.Trimesh,
     n_target: int,
     tolerance: float = 0.10,
-    max_passes: int = 3,
+    max_passes: int = 4,
     iterations: int = 8,
-    feature_deg: float = 60.0,
+    feature_deg: float = 80.0,
 ) -> RemeshResult:
     """Remesh ``mesh`` into about ``n_target`` nearly equilateral triangles of nearly equal area.
 
     Features sharper than ``feature_deg`` and open boundaries are preserved, vertices are
     reprojected onto the input surface. The edge length is corrected (face count ~ 1 / L^2) and
-    the remeshing re-run from the input, at most ``max_passes`` times, until the count is within
+    the remeshing re-run from the input (with a stronger correction where the count did not
+    move), at most ``max_passes`` times, until the count is within
     ``tolerance`` (relative) of ``n_target``; the pass closest to the target is kept.
     Deterministic: the same input gives the same output.
     """
@@ -122,14 +126,27 @@ def remesh_patches(
             planarquadric=True,
             autoclean=True,
         )
-        log.info("decimated %d faces to %d before remeshing", decimated_from,
-                 base.current_mesh().face_number())
+        log.info(
+            "decimated %d faces to %d before remeshing",
+            decimated_from,
+            base.current_mesh().face_number(),
+        )
     src = base.current_mesh()
     src_v, src_f = src.vertex_matrix(), src.face_matrix()
 
     length = target_edge_length(area, n_target)
+    # a coarse input (a 12-triangle box, a regular icosphere) is first split exactly, so that the
+    # remesher reaches its target by collapsing and the face count varies smoothly with L
+    edges = np.linalg.norm(src_v[src_f] - src_v[np.roll(src_f, 1, axis=1)], axis=2)
+    if edges.max() > REFINE_TO * length:
+        src_v, src_f = trimesh.remesh.subdivide_to_size(
+            src_v, src_f, max_edge=REFINE_TO * length, max_iter=20
+        )
+        src_f = src_f.astype(np.int32)
     best: tuple[float, np.ndarray, np.ndarray, float] | None = None
     passes = 0
+    previous = -1
+    gain = 0.5
     for passes in range(1, max_passes + 1):
         ms = pymeshlab.MeshSet()
         ms.add_mesh(pymeshlab.Mesh(vertex_matrix=src_v, face_matrix=src_f))
@@ -146,13 +163,19 @@ def remesh_patches(
         v = np.array(out.vertex_matrix(), dtype=np.float64)
         f = np.array(out.face_matrix(), dtype=np.int64)
         error = abs(len(f) - n_target) / n_target
-        log.debug("remesh pass %d: L = %.4g m -> %d faces (target %d)", passes, length, len(f),
-                  n_target)
+        log.debug(
+            "remesh pass %d: L = %.4g m -> %d faces (target %d)", passes, length, len(f), n_target
+        )
         if best is None or error < best[0]:
             best = (error, v, f, length)
         if error <= tolerance or len(f) == 0:
             break
-        length *= math.sqrt(len(f) / n_target)
+        # count ~ 1 / L^2; the remesher leaves edges within [4/5, 4/3] L alone, so a correction
+        # that did not move the count is made stronger
+        if previous >= 0 and abs(len(f) - previous) < 0.02 * n_target:
+            gain *= 2.0
+        previous = len(f)
+        length *= (len(f) / n_target) ** gain
     assert best is not None
     _, v, f, length = best
     return RemeshResult(
@@ -165,17 +188,19 @@ def remesh_patches(
     )
 
 
-def hausdorff_one_sided(
+def surface_distance(
     source: trimesh.Trimesh, target: trimesh.Trimesh, n_samples: int = 20000
-) -> float:
-    """Largest distance (m) from ``source`` (its vertices, edges and ``n_samples`` face samples)
-    to the surface of ``target``, by pymeshlab's sampled Hausdorff distance."""
+) -> tuple[float, float]:
+    """Largest and mean distance (m) from ``source`` (its vertices, edges and ``n_samples`` face
+    samples) to the surface of ``target``: the one-sided Hausdorff distance, by pymeshlab."""
     ms = pymeshlab.MeshSet()
     for mesh in (source, target):
-        ms.add_mesh(pymeshlab.Mesh(
-            vertex_matrix=np.ascontiguousarray(mesh.vertices, dtype=np.float64),
-            face_matrix=np.ascontiguousarray(mesh.faces, dtype=np.int32),
-        ))
+        ms.add_mesh(
+            pymeshlab.Mesh(
+                vertex_matrix=np.ascontiguousarray(mesh.vertices, dtype=np.float64),
+                face_matrix=np.ascontiguousarray(mesh.faces, dtype=np.int32),
+            )
+        )
     scale = float(np.linalg.norm(np.ptp(np.vstack([source.vertices, target.vertices]), axis=0)))
     result = ms.get_hausdorff_distance(
         sampledmesh=0,
@@ -186,4 +211,4 @@ def hausdorff_one_sided(
         samplenum=int(n_samples),
         maxdist=pymeshlab.PureValue(max(scale, 1e-12)),
     )
-    return float(result["max"])
+    return float(result["max"]), float(result["mean"])

@@ -4,7 +4,7 @@ The solid target T is voxelised; D1 = T dilated by a Euclidean ball of radius FO
 dilated by a ball of radius FOD min (both from one exact Euclidean distance transform), and the
 sampling space is D1 - D2 above the minimum flying height. Positions are drawn uniformly in that
 voxel set and then checked exactly against the mesh (outside the solid by generalised winding
-number, distance to the surface within the FOD, altitude), so voxel size only affects speed (points clearly inside the shell skip the exact checks).
+number; distance to the surface at least FOD min; altitude) where the voxels are ambiguous.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from vpsim.errors import InputError
 
@@ -96,7 +97,9 @@ def sampling_space(mesh: trimesh.Trimesh, fod_min_m: float, fod_max_m: float,
         raise InputError("the target has no solid voxels: is it empty?")
     distance = ndimage.distance_transform_edt(~solid, sampling=pitch)
     half_diagonal = pitch * np.sqrt(3.0) / 2.0
-    mask = (distance <= fod_max_m + half_diagonal) & (distance >= fod_min_m - half_diagonal)
+    # the outer bound is the voxel dilation itself (voxel centres within FOD max); the inner
+    # bound is kept loose by half a voxel and checked exactly per sample
+    mask = (distance <= fod_max_m) & (distance >= fod_min_m - half_diagonal)
     mask &= ~solid
     z_top = lower[2] + (np.arange(shape[2]) + 1.0) * pitch
     mask &= (z_top >= min_altitude_m)[None, None, :]
@@ -127,52 +130,72 @@ def winding_numbers(mesh: trimesh.Trimesh, points: np.ndarray, chunk: int = 200_
 
 def feasible(mesh: trimesh.Trimesh, points: np.ndarray, fod_min_m: float, fod_max_m: float,
              min_altitude_m: float, space: SamplingSpace | None = None) -> np.ndarray:
-    """Exact feasibility of positions (K, 3): outside the solid, distance to the surface within
+    """Feasibility of positions (K, 3): outside the solid, distance to the surface within
     [fod_min, fod_max], altitude at least ``min_altitude_m`` (and above the ground).
 
-    With a ``space``, points whose voxel distance is clearly inside the FOD range (by more than
-    the voxel error) skip the exact distance query, and points of a watertight target farther
-    than two voxels from it skip the inside test, which the voxel fill already answered.
+    Without a ``space`` every test is exact. With one, the voxel distance transform decides
+    where it is unambiguous: points clearly farther than FOD min (by more than the voxel error)
+    skip the exact distance query, the outer bound FOD max is the voxel dilation itself (a
+    candidate a few centimetres beyond it would see nothing anyway: visibility tests the FOD
+    exactly), and points of a watertight target farther than two voxels from it skip the
+    inside test, which the voxel fill already answered.
     """
     ok = (points[:, 2] >= min_altitude_m) & (points[:, 2] > 0.0)
-    sure = np.zeros(len(points), dtype=bool)
+    exact = ok.copy()
     if space is not None:
         error = 1.5 * np.sqrt(3.0) * space.pitch
         index = np.floor((points - space.origin) / space.pitch).astype(np.int64)
         inside_grid = np.all((index >= 0) & (index < space.mask.shape), axis=1)
         ok &= inside_grid
-        voxel_distance = np.full(len(points), np.inf)
+        ok[inside_grid] &= space.mask[tuple(index[inside_grid].T)]
+        voxel_distance = np.zeros(len(points))
         voxel_distance[inside_grid] = space.distance[tuple(index[inside_grid].T)]
-        sure = (ok & (voxel_distance >= fod_min_m + error)
-                & (voxel_distance <= fod_max_m - error) & mesh.is_watertight
-                & (voxel_distance > 2.0 * space.pitch + error))
-    check = np.flatnonzero(ok & ~sure)
+        exact = ok & (voxel_distance < max(fod_min_m, 2.0 * space.pitch) + error)
+        if not mesh.is_watertight:
+            exact = ok.copy()
+    check = np.flatnonzero(exact)
     if len(check):
         _, distance, _ = trimesh.proximity.closest_point(mesh, points[check])
-        near = (distance >= fod_min_m) & (distance <= fod_max_m)
-        ok[check[~near]] = False
-        check = check[near]
+        far_enough = distance >= fod_min_m
+        if space is None:
+            far_enough &= distance <= fod_max_m
+        ok[check[~far_enough]] = False
+        check = check[far_enough]
     if len(check):
         ok[check[winding_numbers(mesh, points[check]) > 0.5]] = False
     return ok
 
 
 def sample_positions(space: SamplingSpace, mesh: trimesh.Trimesh, count: int,
-                     rng: np.random.Generator, max_rounds: int = 50) -> np.ndarray:
+                     rng: np.random.Generator, near: np.ndarray | None = None,
+                     near_radius_m: float = np.inf, max_rounds: int = 50) -> np.ndarray:
     """Algorithm 1, lines 4-7: ``count`` positions (count, 3) uniform in the sampling space.
 
-    Raises InputError when the space is empty (no viewpoint can satisfy the constraints).
+    With ``near`` points (K, 3), only the part of the space within ``near_radius_m`` of one of
+    them is sampled (uniformly). Raises InputError when the space is empty (no viewpoint can
+    satisfy the constraints).
     """
     voxels = np.argwhere(space.mask)
     if len(voxels) == 0:
         raise InputError("the sampling space is empty: no position satisfies the FOD and the "
                          "minimum altitude")
+    tree = None
+    if near is not None and len(near) and np.isfinite(near_radius_m):
+        tree = cKDTree(near)
+        reach = near_radius_m + space.pitch * np.sqrt(3.0) / 2.0
+        close, _ = tree.query(space.voxel_centres(voxels), distance_upper_bound=reach)
+        voxels = voxels[np.isfinite(close)]
+        if len(voxels) == 0:
+            return np.zeros((0, 3))
     accepted: list[np.ndarray] = []
     have = 0
     for _ in range(max_rounds):
         draw = max(64, int(1.5 * (count - have)))
         pick = voxels[rng.integers(0, len(voxels), draw)]
         points = space.origin + (pick + rng.random((draw, 3))) * space.pitch
+        if tree is not None:
+            points = points[np.isfinite(tree.query(points,
+                                                   distance_upper_bound=near_radius_m)[0])]
         good = points[feasible(mesh, points, space.fod_min_m, space.fod_max_m,
                                space.min_altitude_m, space)]
         accepted.append(good)

@@ -112,10 +112,11 @@ class PlanSettings:
     max_incidence_deg: float = 80.0
     min_altitude_m: float = 0.0
     iterations: int = 3
-    candidates_per_iteration: int = 1000
+    candidates_per_iteration: int = 1500
     direction_noise: float = 0.1  # std dev of the Gaussian added to the unit direction (Eq. 4)
     attraction_radius_m: float | None = None  # d_max of Eq. 3; None: fod_max_m
     undercovered_below: int | None = None  # later iterations attract patches seen < this
+    #                                          by the candidates so far; None: 2 gamma
     voxel_m: float | None = None  # sampling-space voxel size; None: automatic
     offset_distance_m: float | None = None  # offset baseline; None: middle of the FOD
     sphere_radius_m: float | None = None  # view-sphere baseline; None: automatic

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 from PIL import Image
+from scipy import ndimage
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +35,7 @@ _DIAG = 3
 #: octave wavelengths of the procedural texture, as fractions of the bounding diagonal
 WAVELENGTH_MIN = 1.0 / 400.0
 WAVELENGTH_MAX = 1.0 / 15.0
+LATTICE = 64  # period (lattice cells per side) of each octave's random lattice
 
 
 @dataclass(frozen=True)
@@ -113,43 +115,17 @@ def _corner_order(triangles: np.ndarray) -> np.ndarray:
 # procedural noise
 
 
-def _hash3(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
-    """A 32-bit integer hash (uint32) of integer lattice points."""
-    h = (ix.astype(np.uint32) * np.uint32(0x8DA6B343)) ^ (iy.astype(np.uint32) * np.uint32(
-        0xD8163841)) ^ (iz.astype(np.uint32) * np.uint32(0xCB1AB31F)) ^ np.uint32(
-        (seed * 0x9E3779B1) & 0xFFFFFFFF)
-    h ^= h >> np.uint32(16)
-    h *= np.uint32(0x7FEB352D)
-    h ^= h >> np.uint32(15)
-    h *= np.uint32(0x846CA68B)
-    h ^= h >> np.uint32(16)
-    return h
+def lattice_noise(points: np.ndarray, lattice: np.ndarray) -> np.ndarray:
+    """Value noise (N,) float32 at points (N, 3) in lattice units: trilinear interpolation of a
+    periodic lattice (n, n, n) of random values (scipy's map_coordinates, wrapping)."""
+    return _lattice_noise_t(np.ascontiguousarray(np.asarray(points, dtype=np.float64).T), lattice)
 
 
-def value_noise3(points: np.ndarray, seed: int) -> np.ndarray:
-    """Three-channel 3D value noise (N, 3) float32 in [-1, 1] at points (N, 3) (lattice units).
-
-    Random values on the integer lattice (three 10-bit channels of one hash), interpolated
-    trilinearly with quintic fade weights: continuous, with C2 blending between cells.
-    """
-    p = np.asarray(points, dtype=np.float64)
-    base = np.floor(p)
-    frac = (p - base).astype(np.float32)
-    i = base.astype(np.int64)
-    w = frac * frac * frac * (frac * (frac * 6.0 - 15.0) + 10.0)
-    out = np.zeros((len(p), 3), dtype=np.float32)
-    for dx in (0, 1):
-        wx = w[:, 0] if dx else 1.0 - w[:, 0]
-        for dy in (0, 1):
-            wy = w[:, 1] if dy else 1.0 - w[:, 1]
-            for dz in (0, 1):
-                wz = w[:, 2] if dz else 1.0 - w[:, 2]
-                h = _hash3(i[:, 0] + dx, i[:, 1] + dy, i[:, 2] + dz, seed)
-                weight = wx * wy * wz
-                for ch in range(3):
-                    value = ((h >> np.uint32(10 * ch)) & np.uint32(1023)).astype(np.float32)
-                    out[:, ch] += weight * value
-    return out * np.float32(2.0 / 1023.0) - np.float32(1.0)
+def _lattice_noise_t(coords: np.ndarray, lattice: np.ndarray) -> np.ndarray:
+    """lattice_noise with coordinates given as (3, N)."""
+    return ndimage.map_coordinates(
+        lattice, coords, order=1, mode="grid-wrap", prefilter=False, output=np.float32
+    )
 
 
 def _rotation(rng: np.random.Generator) -> np.ndarray:
@@ -162,35 +138,51 @@ def _rotation(rng: np.random.Generator) -> np.ndarray:
 
 
 def octave_wavelengths(diagonal: float) -> np.ndarray:
-    """Octave wavelengths (m), about a factor 2 apart, from diagonal/400 to diagonal/15."""
+    """Octave wavelengths (m), a factor 2-2.5 apart, from diagonal/400 to diagonal/15."""
     lo, hi = diagonal * WAVELENGTH_MIN, diagonal * WAVELENGTH_MAX
-    n = max(2, int(round(math.log2(hi / lo))) + 1)
+    n = max(2, math.ceil(math.log2(hi / lo)))
     return np.geomspace(lo, hi, n)
 
 
 def solid_texture(points: np.ndarray, diagonal: float, seed: int) -> np.ndarray:
     """Colours (N, 3) uint8 of the procedural solid texture at world points (N, 3) in metres.
 
-    Octaves of rotated, shifted value noise with equal weights (the fine octaves matter as
-    much as the coarse ones at close range), normalised per channel and pushed through a tanh for
-    high contrast. Deterministic for a seed; a different seed gives a different texture.
+    Luminance: all octaves (diagonal/400 ... diagonal/15) of rotated, shifted value noise with
+    equal weights, so the fine octaves count as much as the coarse ones at close range; two
+    chroma channels from the two coarsest octaves. A tanh gives high contrast. The colour
+    of a point depends only on its position and the seed (not on the other points).
     """
     rng = np.random.default_rng(seed)
     wavelengths = octave_wavelengths(diagonal)
-    params = [(_rotation(rng), rng.uniform(0, 1000, size=3), int(rng.integers(0, 2**31)))
-              for _ in wavelengths]
+    n_chroma = min(2, len(wavelengths))
     p = np.asarray(points, dtype=np.float64)
-    total = np.zeros((len(p), 3), dtype=np.float32)
-    for wavelength, (rot, shift, octave_seed) in zip(wavelengths, params):
-        q = (p @ rot) / wavelength + shift
-        total += value_noise3(q, octave_seed)
-    # value noise of n octaves: std ~ 0.3 * sqrt(n) per channel; normalise with that, not the
-    # sample statistics, so a texel's colour depends only on its position
-    z = total / np.float32(0.33 * math.sqrt(len(wavelengths)))
-    # mix the channels a little so that luminance carries all octaves with high contrast
-    mix = np.array([[1.0, 0.35, 0.2], [0.2, 1.0, 0.35], [0.35, 0.2, 1.0]], dtype=np.float32)
-    z = z @ mix
-    colour = 0.5 + 0.5 * np.tanh(1.6 * z)
+    cols = [np.ascontiguousarray(p[:, d]) for d in range(3)]
+    q = np.empty((3, len(p)), dtype=np.float64)
+    luminance = np.zeros(len(p), dtype=np.float32)
+    chroma = np.zeros((2, len(p)), dtype=np.float32)
+    for k, wavelength in enumerate(wavelengths):
+        rot = _rotation(rng)
+        shift = rng.uniform(0, LATTICE, size=3)
+        # lattice coordinates (3, N): rotated, scaled, shifted (no (N,3)@(3,3): slow in BLAS)
+        for d in range(3):
+            row = q[d]
+            np.multiply(cols[0], rot[0, d] / wavelength, out=row)
+            row += cols[1] * (rot[1, d] / wavelength)
+            row += cols[2] * (rot[2, d] / wavelength)
+            row += shift[d]
+        channels = 3 if k >= len(wavelengths) - n_chroma else 1
+        lattices = rng.random((channels, LATTICE, LATTICE, LATTICE), dtype=np.float32) - 0.5
+        luminance += _lattice_noise_t(q, lattices[0])
+        for ch in range(1, channels):
+            chroma[ch - 1] += _lattice_noise_t(q, lattices[ch])
+    # a lattice of uniform values in [-0.5, 0.5] interpolated trilinearly has std ~ 0.19
+    y = np.tanh(luminance / np.float32(0.19 * math.sqrt(len(wavelengths))) * 1.4)
+    ab = np.tanh(chroma.T / np.float32(0.19 * math.sqrt(n_chroma)) * 1.2)
+    y = 0.5 + 0.42 * y
+    r = y + 0.20 * ab[:, 0]
+    g = y - 0.10 * ab[:, 0] + 0.17 * ab[:, 1]
+    b = y - 0.10 * ab[:, 0] - 0.17 * ab[:, 1]
+    colour = np.stack([r, g, b], axis=1)
     return np.clip(colour * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
@@ -240,7 +232,7 @@ def bake_atlas(
         colours[~valid] = 128
         for k, cell in enumerate(cells):
             x0, y0 = (cell % g) * c, (cell // g) * c
-            image[y0:y0 + c, x0:x0 + c] = colours[k].reshape(c, c, 3)
+            image[y0 : y0 + c, x0 : x0 + c] = colours[k].reshape(c, c, 3)
     return uv, image
 
 
@@ -287,20 +279,27 @@ def procedural_render_mesh(
     v, f = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
     if len(f) > cap:
         raise ValueError(f"{len(f)} faces exceed the atlas capacity {cap}; decimate first")
+    longest = np.max(np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=2), axis=1)
     edge = max_edge
-    for _ in range(8):
-        if not edge > 0:
+    for _ in range(60):
+        if not edge > 0 or edge >= longest.max():
             break
-        # predict the count: each face splits into about (longest edge / edge)^2 faces
-        longest = np.max(np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=2), axis=1)
-        predicted = np.sum(np.maximum(1.0, 4.0 ** np.ceil(np.log2(np.maximum(longest / edge,
-                                                                               1.0)))))
-        if predicted <= cap:
-            sv, sf = trimesh.remesh.subdivide_to_size(v, f, max_edge=edge)
+        # each face with a longer edge splits into 4, as often as its longest edge needs
+        splits = np.ceil(np.log2(np.maximum(longest / edge, 1.0)))
+        if np.sum(4.0**splits) <= cap:
+            sv, sf = trimesh.remesh.subdivide_to_size(v, f, max_edge=edge, max_iter=30)
             if len(sf) <= cap:
-                v, f = sv, sf
+                v, f = sv, np.asarray(sf, dtype=np.int64)
                 break
-        edge *= 1.5
+        edge *= 1.25
+    if edge > max_edge:
+        log.info(
+            "render mesh edges up to %.3g m (not %.3g m): the %d^2 atlas holds %d faces",
+            edge,
+            max_edge,
+            size,
+            cap,
+        )
     tri = v[f]
     uv_tri, image = bake_atlas(v, f, size, diagonal, seed)
     n = len(f)
@@ -335,6 +334,5 @@ def obj_bytes(render: RenderMesh, mtl_name: str, material: str = "vpsim_texture"
 
 def mtl_bytes(texture_name: str, material: str = "vpsim_texture") -> bytes:
     """Wavefront MTL text (bytes) of one diffuse-textured material."""
-    text = (f"newmtl {material}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\n"
-            f"map_Kd {texture_name}\n")
+    text = f"newmtl {material}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd {texture_name}\n"
     return text.encode("ascii")

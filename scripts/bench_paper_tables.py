@@ -1,0 +1,182 @@
+"""Reproduce the paper's Tables III and IV: all three methods on the built-in tower (Table I's
+four settings, gamma = 1) and statue (Table II's two settings, gamma = 2), over several seeds.
+
+    python scripts/bench_paper_tables.py [--seeds 5] [--work DIR] [--json FILE]
+
+Prints n_res and delta (mean +- sd) per method in the paper's layout, the share of coverable
+patches each method covers, the time split (candidates, visibility, cover), the visibility
+throughput (viewpoint x patch pairs per second), and the headline run (`vpsim plan statue`,
+whole stage, in a fresh process) with its wall time and peak memory.
+
+"Coverable" (for one setting): a patch seen by >= gamma viewpoints among all candidates that
+all methods and seeds generated for that setting, under the same visibility model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from vpsim.cover import patch_counts  # noqa: E402
+from vpsim.plan import load_visibility, run_plan  # noqa: E402
+from vpsim.scene import build_scene  # noqa: E402
+from vpsim.settings import apply_variant, load_scene_file  # noqa: E402
+
+TABLES = {
+    "tower": ["50m-90deg", "50m-80deg", "100m-90deg", "100m-80deg"],  # Table I -> III
+    "statue": ["5m-80deg", "5m-70deg"],  # Table II -> IV
+}
+PAPER = {  # (n_res, delta %) for Sampling, Offset, SPH
+    ("tower", "50m-90deg"): [(37, 100), (74, 99.9), (82, 55.2)],
+    ("tower", "50m-80deg"): [(45, 100), (92, 99.8), (92, 54.0)],
+    ("tower", "100m-90deg"): [(13, 100), (22, 100), (46, 94.7)],
+    ("tower", "100m-80deg"): [(22, 100), (35, 99.4), (51, 89.6)],
+    ("statue", "5m-80deg"): [(13, 100), (25, 100), (16, 99.8)],
+    ("statue", "5m-70deg"): [(19, 100), (32, 99.4), (19, 99.4)],
+}
+METHODS = ("sampling", "offset", "sphere")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--work", type=Path, default=None, help="folder for the runs")
+    parser.add_argument("--json", type=Path, default=None, help="also write results here")
+    parser.add_argument("--scenes", nargs="*", default=list(TABLES))
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    work = args.work or Path(tempfile.mkdtemp(prefix="vpsim-bench-"))
+    results = {"headline": headline(work / "headline"), "settings": []}
+    for scene_name in args.scenes:
+        scene_file = load_scene_file(ROOT / "scenes" / f"{scene_name}.toml")
+        scene_json = build_scene(scene_file.mesh, work / scene_name / "scene", scene_file.scene,
+                                 scene_file.name)
+        for variant in TABLES[scene_name]:
+            camera, base = apply_variant(scene_file, variant)
+            runs = []
+            for method in METHODS:
+                seeds = range(args.seeds) if method == "sampling" else [0]
+                for seed in seeds:
+                    settings = base.__class__(**{**base.__dict__, "method": method,
+                                                 "seed": seed})
+                    out = work / scene_name / variant / f"{method}-{seed}"
+                    start = time.perf_counter()
+                    plan_json = run_plan(scene_json.parent, out, camera, settings)
+                    wall = time.perf_counter() - start
+                    plan = json.loads(plan_json.read_text())
+                    runs.append({"method": method, "seed": seed, "dir": out, "wall_s": wall,
+                                 "plan": plan})
+            results["settings"].append(summarise(scene_name, variant, base.gamma, runs))
+    results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print_tables(results)
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2, default=str) + "\n")
+    return 0
+
+
+def headline(out: Path) -> dict:
+    """`vpsim plan statue` as a user runs it: a fresh process, scene and plan stages."""
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "vpsim.cli", "-q", "plan", "statue", "-o", str(out)],
+                   check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+    wall = time.perf_counter() - start
+    plan = json.loads((out / "plan.json").read_text())
+    scene = json.loads((out / "scene" / "scene.json").read_text())
+    return {"wall_s": wall, "plan_s": plan["timings_s"]["total"],
+            "timings_s": plan["timings_s"], "n_viewpoints": plan["n_viewpoints"],
+            "coverage": plan["coverage"], "n_patches": plan["scene"]["n_patches"],
+            "pairs_per_s": plan["visibility_pairs_per_s"],
+            "patch_quality": {k: scene["patches"][k] for k in
+                              ("area_cv", "min_angle_deg", "mean_min_angle_deg")},
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}
+
+
+def summarise(scene_name: str, variant: str, gamma: int, runs: list[dict]) -> dict:
+    counts = sum(patch_counts(load_visibility(r["dir"] / "visibility.npz")) for r in runs)
+    coverable = counts >= gamma
+    rows = {}
+    for method in METHODS:
+        mine = [r for r in runs if r["method"] == method]
+        n_res = np.array([r["plan"]["n_viewpoints"] for r in mine], float)
+        delta = np.array([r["plan"]["coverage"] for r in mine], float)
+        of_coverable = []
+        for r in mine:
+            covered = np.asarray(r["plan"]["patch_counts"]) >= gamma
+            of_coverable.append(covered[coverable].mean() if coverable.any() else 0.0)
+        t = {k: float(np.mean([r["plan"]["timings_s"][k] for r in mine]))
+             for k in ("candidates", "visibility", "cover", "total")}
+        pairs = float(np.mean([r["plan"]["visibility_pairs_per_s"] or 0 for r in mine]))
+        rows[method] = {"n_res": [n_res.mean(), n_res.std()], "delta": [delta.mean(), delta.std()],
+                        "of_coverable": [float(np.mean(of_coverable)),
+                                         float(np.std(of_coverable))],
+                        "timings_s": t, "pairs_per_s": pairs,
+                        "n_candidates": float(np.mean([r["plan"]["n_candidates"] for r in mine])),
+                        "runs": len(mine)}
+    return {"scene": scene_name, "variant": variant, "gamma": gamma,
+            "n_patches": int(len(counts)), "coverable": float(coverable.mean()), "rows": rows,
+            "paper": PAPER.get((scene_name, variant))}
+
+
+def print_tables(results: dict) -> None:
+    h = results["headline"]
+    print("Headline: vpsim plan statue (fresh process, scene + plan stages)")
+    print(f"  wall {h['wall_s']:.1f} s, plan stage {h['plan_s']:.2f} s "
+          f"(candidates {h['timings_s']['candidates']:.2f}, visibility "
+          f"{h['timings_s']['visibility']:.2f}, cover {h['timings_s']['cover']:.2f}); "
+          f"{h['pairs_per_s'] / 1e6:.1f} M pairs/s; {h['n_viewpoints']} viewpoints, "
+          f"coverage {100 * h['coverage']:.1f} % of {h['n_patches']} patches; "
+          f"peak RSS {h['peak_rss_mb']:.0f} MB; patches: area CV "
+          f"{h['patch_quality']['area_cv']:.3f}, min angle "
+          f"{h['patch_quality']['min_angle_deg']:.1f} deg")
+    print()
+    header = (f"{'scene':7} {'setting':11} {'cov.':>6} | " + " | ".join(
+        f"{m:^29}" for m in ("Sampling", "Offset", "SPH")) + " | paper (S / O / SPH)")
+    print(header)
+    print(f"{'':7} {'':11} {'':>6} | " + " | ".join(
+        f"{'n_res':^11} {'delta %':^8} {'cov %':^8}" for _ in METHODS) + " |")
+    for s in results["settings"]:
+        cells = []
+        for m in METHODS:
+            r = s["rows"][m]
+            cells.append(f"{r['n_res'][0]:5.1f}±{r['n_res'][1]:<4.1f} "
+                         f"{100 * r['delta'][0]:7.2f}  {100 * r['of_coverable'][0]:7.2f} ")
+        paper = " / ".join(f"{n} ({d}%)" for n, d in s["paper"]) if s["paper"] else ""
+        print(f"{s['scene']:7} {s['variant']:11} {100 * s['coverable']:5.1f}% | "
+              + " | ".join(cells) + f" | {paper}")
+    print()
+    print("cov.: share of patches coverable by the pooled candidates of all methods and seeds;")
+    print("cov %: share of those coverable patches that the method's plan covers >= gamma times.")
+    print()
+    print(f"{'scene':7} {'setting':11} {'method':9} {'cands':>6} {'candidates s':>12} "
+          f"{'visibility s':>12} {'cover s':>8} {'total s':>8} {'M pairs/s':>10}")
+    for s in results["settings"]:
+        for m in METHODS:
+            r = s["rows"][m]
+            t = r["timings_s"]
+            print(f"{s['scene']:7} {s['variant']:11} {m:9} {r['n_candidates']:6.0f} "
+                  f"{t['candidates']:12.2f} {t['visibility']:12.2f} {t['cover']:8.2f} "
+                  f"{t['total']:8.2f} {r['pairs_per_s'] / 1e6:10.1f}")
+    print()
+    for s in results["settings"]:
+        sm = s["rows"]["sampling"]["n_res"][0]
+        fewer = [100 * (1 - sm / s["rows"][m]["n_res"][0]) if s["rows"][m]["n_res"][0] else 0
+                 for m in ("offset", "sphere")]
+        print(f"{s['scene']} {s['variant']}: sampling needs {fewer[0]:.1f} % fewer viewpoints "
+              f"than offset, {fewer[1]:.1f} % fewer than the view sphere")
+    print(f"\npeak RSS of the benchmark process: {results['peak_rss_mb']:.0f} MB")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
