@@ -90,3 +90,26 @@ def test_triangle_quality_of_equilateral() -> None:
     q = remesh.triangle_quality(v, np.array([[0, 1, 2]]))
     assert q["min_angle_deg"] == pytest.approx(60.0)
     assert q["area_cv"] == pytest.approx(0.0)
+
+
+def test_tower_patches_are_well_shaped() -> None:
+    """The shipped tower (fins, columns, loggias smaller than L): count within 10 %, shapes."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scenes" / "tower.ply"
+    mesh = trimesh.load(path, process=False)
+    mesh = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)
+    down = mesh.face_normals[:, 2] < -0.9
+    on_ground = np.all(np.abs(mesh.vertices[mesh.faces][:, :, 2]) < 1e-3 * mesh.scale, axis=1)
+    mesh.update_faces(~(down & on_ground))
+    mesh.remove_unreferenced_vertices()
+    result = remesh.remesh_patches(mesh, 2570)
+    assert abs(len(result.faces) - 2570) <= 257, len(result.faces)
+    q = result.quality
+    assert q["area_cv"] < 0.35
+    assert q["min_angle_deg"] > 1.0
+    assert q["min_angle_p01_deg"] > 15.0
+    assert q["mean_min_angle_deg"] > 42.0
+    hausdorff, mean = remesh.surface_distance(result.mesh(), mesh)
+    assert mean < 0.06 * result.edge_length
+    assert hausdorff < 0.7 * result.edge_length

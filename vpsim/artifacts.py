@@ -13,6 +13,9 @@ from typing import Any
 
 import numpy as np
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
 
 def atomic_write(path: Path, write: Callable[[io.BufferedWriter], None]) -> Path:
     """Write through ``write(fileobj)`` into a temporary file beside ``path``, then rename."""
@@ -24,6 +27,7 @@ def atomic_write(path: Path, write: Callable[[io.BufferedWriter], None]) -> Path
             write(handle)
             handle.flush()
             os.fsync(handle.fileno())
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp creates 0600; artifacts are ordinary files
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

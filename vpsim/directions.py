@@ -24,14 +24,18 @@ def potential_directions(positions: np.ndarray, attractors: np.ndarray, radius_m
     weights = np.ones(len(attractors)) if weights is None else np.asarray(weights, float)
     force = np.zeros_like(positions)
     nearest = np.zeros(len(positions), dtype=np.int64)
+    attractor_sq = np.einsum("ki,ki->k", attractors, attractors)
     step = max(1, 4_000_000 // max(1, len(attractors)))
     for lo in range(0, len(positions), step):
-        d = attractors[None, :, :] - positions[lo:lo + step, None, :]  # (C, K, 3)
-        dist = np.linalg.norm(d, axis=-1)
-        pull = np.where((dist < radius_m) & (dist > 0), weights / np.maximum(dist, 1e-12) ** 3,
-                        0.0)
-        force[lo:lo + step] = np.einsum("ck,cki->ci", pull, d)
-        nearest[lo:lo + step] = np.argmin(dist, axis=1)
+        p = positions[lo:lo + step]
+        # |a - p|^2 by expansion: (C, K) without forming (C, K, 3) differences
+        sq = np.maximum(attractor_sq[None, :] - 2.0 * p @ attractors.T
+                        + np.einsum("ci,ci->c", p, p)[:, None], 0.0)
+        dist = np.sqrt(sq)
+        pull = np.where((dist < radius_m) & (dist > 0),
+                        weights / np.maximum(dist, 1e-12) ** 3, 0.0)  # |F| / d, (C, K)
+        force[lo:lo + step] = pull @ attractors - pull.sum(axis=1, keepdims=True) * p
+        nearest[lo:lo + step] = np.argmin(sq, axis=1)
     length = np.linalg.norm(force, axis=1)
     empty = length <= 1e-300
     if empty.any():

@@ -14,6 +14,7 @@ import logging
 import os
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,7 @@ from vpsim.cover import CoverResult, greedy_multicover, patch_counts
 from vpsim.directions import potential_directions
 from vpsim.sampling import SamplingSpace, feasible, sample_positions, sampling_space
 from vpsim.settings import CameraSettings, PlanSettings
-from vpsim.visibility import Constraints, PatchArrays, RayCaster, visibility_matrix
+from vpsim.visibility import Constraints, PatchArrays, RayCaster, may_see, visibility_matrix
 
 log = logging.getLogger(__name__)
 
@@ -74,17 +75,20 @@ class Planner:
     """Plans viewpoints for one target; holds what all methods share (ray caster, patches)."""
 
     def __init__(self, target: trimesh.Trimesh, patches: PatchArrays, intrinsics: Intrinsics,
-                 settings: PlanSettings, occluder: np.ndarray | None = None) -> None:
-        """``target`` is the solid's surface (m, Z up); ``patches`` the surface to cover;
-        ``occluder`` triangles (F, 3, 3) for ray casting (default: the patches themselves)."""
+                 settings: PlanSettings) -> None:
+        """``target`` is the true surface (m, Z up): it bounds the solid and occludes;
+        ``patches`` approximate it and are the units to cover."""
         self.target = target
         self.patches = patches
         self.intrinsics = intrinsics
         self.settings = settings
         self.constraints = Constraints(settings.fod_min_m, settings.fod_max_m,
                                        float(np.radians(settings.max_incidence_deg)))
-        self.caster = RayCaster(patches.corners if occluder is None else occluder)
+        self.caster = RayCaster(target.triangles)
         self.diagonal = float(np.linalg.norm(np.ptp(target.vertices, axis=0)))
+        # how far each patch centroid lies off the true surface, plus float32 headroom
+        _, offset, _ = trimesh.proximity.closest_point(target, patches.centroids)
+        self.occlusion_tolerance = offset + 1e-4 * self.diagonal
         self.timings = {"candidates": 0.0, "visibility": 0.0, "cover": 0.0}
         self._space: SamplingSpace | None = None
 
@@ -104,7 +108,7 @@ class Planner:
                   leave=False) as bar:
             matrix = visibility_matrix(positions, directions, self.patches, self.intrinsics,
                                        self.constraints, self.caster,
-                                       occlusion_tolerance_m=1e-4 * self.diagonal,
+                                       occlusion_tolerance_m=self.occlusion_tolerance,
                                        progress=bar.update)
         self.timings["visibility"] += time.perf_counter() - start
         return matrix
@@ -146,10 +150,11 @@ class Planner:
                              iteration + 1, threshold)
                     break
             start = time.perf_counter()
-            # later iterations sample where the attracting patches' field acts (within d_max)
-            near = None if iteration == 0 else self.patches.centroids[attract]
+            # later iterations sample where some attracting patch could be seen from
+            accept = None if iteration == 0 else partial(
+                may_see, patches=self.patches.subset(attract), constraints=self.constraints)
             positions = sample_positions(space, self.target, s.candidates_per_iteration, rng,
-                                         near=near, near_radius_m=radius)
+                                         accept=accept)
             directions = potential_directions(positions, self.patches.centroids[attract],
                                               radius, s.direction_noise, rng)
             self._timed("candidates", start)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import defaultdict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,6 +25,20 @@ DECIMATE_ABOVE = 20
 DECIMATE_TO = 10
 #: Inputs with longer edges than this fraction of the target edge length are split first.
 REFINE_TO = 0.5
+#: After the feature-preserving pass, faces with a smaller angle (deg) than this, or an area
+#: outside [BAD_AREA_LO, BAD_AREA_HI] times the target area, are remeshed again (with their
+#: neighbours) without feature preservation: details smaller than L cannot be kept by
+#: well-shaped triangles of edge L, so they are smoothed there, and only there.
+BAD_ANGLE_DEG = 25.0
+BAD_AREA_LO = 0.3
+BAD_AREA_HI = 3.0
+#: ... this many times.
+REPAIR_ROUNDS = 1
+#: Edges shorter than this fraction of L are collapsed afterwards (needle slivers, mostly on
+#: open boundaries, which the remesher keeps as features).
+COLLAPSE_BELOW = 0.3
+#: Iterations of the final feature-preserving relaxation pass.
+RELAX_ITERATIONS = 3
 
 
 @dataclass(frozen=True)
@@ -99,7 +114,9 @@ def remesh_patches(
     """Remesh ``mesh`` into about ``n_target`` nearly equilateral triangles of nearly equal area.
 
     Features sharper than ``feature_deg`` and open boundaries are preserved, vertices are
-    reprojected onto the input surface. The edge length is corrected (face count ~ 1 / L^2) and
+    reprojected onto the input surface; where that leaves badly shaped faces (details smaller
+    than L) those are remeshed without features and short edges collapsed (see _remesh_once),
+    which smooths such details away. The edge length is corrected (face count ~ 1 / L^2) and
     the remeshing re-run from the input (with a stronger correction where the count did not
     move), at most ``max_passes`` times, until the count is within
     ``tolerance`` (relative) of ``n_target``; the pass closest to the target is kept.
@@ -148,20 +165,7 @@ def remesh_patches(
     previous = -1
     gain = 0.5
     for passes in range(1, max_passes + 1):
-        ms = pymeshlab.MeshSet()
-        ms.add_mesh(pymeshlab.Mesh(vertex_matrix=src_v, face_matrix=src_f))
-        ms.meshing_isotropic_explicit_remeshing(
-            iterations=iterations,
-            adaptive=False,
-            targetlen=pymeshlab.PureValue(length),
-            featuredeg=feature_deg,
-            checksurfdist=False,
-            reprojectflag=True,
-        )
-        ms.meshing_remove_unreferenced_vertices()
-        out = ms.current_mesh()
-        v = np.array(out.vertex_matrix(), dtype=np.float64)
-        f = np.array(out.face_matrix(), dtype=np.int64)
+        v, f = _remesh_once(src_v, src_f, length, iterations, feature_deg)
         error = abs(len(f) - n_target) / n_target
         log.debug(
             "remesh pass %d: L = %.4g m -> %d faces (target %d)", passes, length, len(f), n_target
@@ -186,6 +190,178 @@ def remesh_patches(
         decimated_from=decimated_from,
         quality=triangle_quality(v, f),
     )
+
+
+def _meshset(
+    v: np.ndarray, f: np.ndarray, face_scalar: np.ndarray | None = None
+) -> pymeshlab.MeshSet:
+    ms = pymeshlab.MeshSet()
+    extra = {} if face_scalar is None else {"f_scalar_array": np.asarray(face_scalar, np.float64)}
+    ms.add_mesh(
+        pymeshlab.Mesh(
+            vertex_matrix=np.ascontiguousarray(v, dtype=np.float64),
+            face_matrix=np.ascontiguousarray(f, dtype=np.int32),
+            **extra,
+        )
+    )
+    return ms
+
+
+def _arrays(ms: pymeshlab.MeshSet) -> tuple[np.ndarray, np.ndarray]:
+    ms.meshing_remove_unreferenced_vertices()
+    out = ms.current_mesh()
+    return (
+        np.array(out.vertex_matrix(), dtype=np.float64),
+        np.array(out.face_matrix(), dtype=np.int64),
+    )
+
+
+def _isotropic(
+    ms: pymeshlab.MeshSet, length: float, iterations: int, feature_deg: float, selected: bool
+) -> None:
+    ms.meshing_isotropic_explicit_remeshing(
+        iterations=iterations,
+        adaptive=False,
+        selectedonly=selected,
+        targetlen=pymeshlab.PureValue(length),
+        featuredeg=feature_deg,
+        checksurfdist=False,
+        reprojectflag=True,
+    )
+
+
+def _remesh_once(
+    v: np.ndarray, f: np.ndarray, length: float, iterations: int, feature_deg: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """One remeshing at edge length ``length``: a feature-preserving isotropic pass, local
+    repair of the badly shaped faces without features, short-edge collapse, a short
+    feature-preserving relaxation and a last collapse."""
+    ms = _meshset(v, f)
+    _isotropic(ms, length, iterations, feature_deg, selected=False)
+    v, f = _arrays(ms)
+    target_area = math.sqrt(3.0) / 4.0 * length**2
+    for _ in range(REPAIR_ROUNDS):
+        tri = v[f]
+        areas = _areas(tri)
+        bad = (
+            (np.degrees(_min_angles(tri)) < BAD_ANGLE_DEG)
+            | (areas < BAD_AREA_LO * target_area)
+            | (areas > BAD_AREA_HI * target_area)
+        )
+        if not bad.any():
+            break
+        ms = _meshset(v, f, bad.astype(np.float64))
+        ms.compute_selection_by_condition_per_face(condselect="fq > 0.5")
+        ms.apply_selection_dilatation()
+        _isotropic(ms, length, iterations, 180.0, selected=True)
+        v, f = _arrays(ms)
+    v, f = collapse_short_edges(v, f, COLLAPSE_BELOW * length)
+    ms = _meshset(v, f)
+    _isotropic(ms, length, RELAX_ITERATIONS, feature_deg, selected=False)
+    v, f = _arrays(ms)
+    v, f = collapse_short_edges(v, f, COLLAPSE_BELOW * length)
+    ms = _meshset(v, f)
+    return _arrays(ms)
+
+
+def _max_cos(p: np.ndarray) -> np.ndarray:
+    """Cosine (k,) of the smallest angle of triangles (k, 3, 3)."""
+    best = np.full(len(p), -1.0)
+    for i in range(3):
+        a = p[:, (i + 1) % 3] - p[:, i]
+        b = p[:, (i + 2) % 3] - p[:, i]
+        norms = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) + 1e-300
+        best = np.maximum(best, np.einsum("ij,ij->i", a, b) / norms)
+    return best
+
+
+def collapse_short_edges(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    min_length: float,
+    sweeps: int = 8,
+    min_dot: float = 0.3,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Collapse edges shorter than ``min_length`` (m) of a triangle mesh, vertices (V, 3) and
+    faces (F, 3), onto one of their endpoints: the one that gives the best smallest angle.
+
+    A collapse is skipped where it would break manifoldness (the link condition), pinch an open
+    boundary, or turn a face by more than ``arccos(min_dot)``; an edge with one endpoint on an
+    open boundary collapses onto that endpoint, so boundaries keep their vertex positions.
+    Unreferenced vertices are left in place. Deterministic.
+    """
+    v = np.array(vertices, dtype=np.float64)
+    f = np.array(faces, dtype=np.int64)
+    alive = np.ones(len(f), dtype=bool)
+    for _ in range(sweeps):
+        index = np.nonzero(alive)[0]
+        live = f[index]
+        edges = np.sort(np.concatenate([live[:, [0, 1]], live[:, [1, 2]], live[:, [2, 0]]]), axis=1)
+        unique, counts = np.unique(edges, axis=0, return_counts=True)
+        border = np.zeros(len(v), dtype=bool)
+        border[unique[counts == 1].ravel()] = True
+        lengths = np.linalg.norm(v[unique[:, 0]] - v[unique[:, 1]], axis=1)
+        candidates = np.nonzero((lengths < min_length) & (counts <= 2))[0]
+        if len(candidates) == 0:
+            break
+        candidates = candidates[np.argsort(lengths[candidates], kind="stable")]
+        vertex_faces: dict[int, set[int]] = defaultdict(set)
+        for fi, tri in zip(index.tolist(), live.tolist(), strict=True):
+            for x in tri:
+                vertex_faces[x].add(fi)
+        touched: set[int] = set()
+        done = 0
+        for ei in candidates.tolist():
+            a, b = (int(x) for x in unique[ei])
+            if a in touched or b in touched:
+                continue
+            fa, fb = vertex_faces[a], vertex_faces[b]
+            shared = fa & fb
+            if len(shared) != counts[ei]:
+                continue
+            ring_a = set(f[list(fa)].ravel().tolist()) - {a}
+            ring_b = set(f[list(fb)].ravel().tolist()) - {b}
+            opposite = set(f[list(shared)].ravel().tolist()) - {a, b}
+            if ring_a & ring_b != opposite:
+                continue
+            if border[a] and border[b] and counts[ei] != 1:
+                continue
+            if border[a] != border[b]:
+                options = [a] if border[a] else [b]
+            else:
+                options = [a, b]
+            ring = sorted((fa | fb) - shared)
+            if not ring:
+                continue
+            old = f[ring]
+            old_n = np.cross(v[old[:, 1]] - v[old[:, 0]], v[old[:, 2]] - v[old[:, 0]])
+            old_n /= np.linalg.norm(old_n, axis=1, keepdims=True) + 1e-300
+            best: tuple[float, int] | None = None
+            for keep in options:
+                new = np.where((old == a) | (old == b), keep, old)
+                p = v[new]
+                normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+                norm = np.linalg.norm(normal, axis=1)
+                if np.any(norm <= 0):
+                    continue
+                if np.einsum("ij,ij->i", normal / norm[:, None], old_n).min() < min_dot:
+                    continue
+                score = float(_max_cos(p).max())
+                if best is None or score < best[0]:
+                    best = (score, keep)
+            if best is None:
+                continue
+            keep = best[1]
+            drop = b if keep == a else a
+            for fi in ring:
+                f[fi][f[fi] == drop] = keep
+            alive[list(shared)] = False
+            vertex_faces[keep] = set(ring)
+            touched.update(ring_a | ring_b | {a, b})
+            done += 1
+        if done == 0:
+            break
+    return v, f[alive]
 
 
 def surface_distance(

@@ -9,13 +9,14 @@ number; distance to the surface at least FOD min; altitude) where the voxels are
 
 from __future__ import annotations
 
+import functools
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import trimesh
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from vpsim.errors import InputError
 
@@ -39,6 +40,11 @@ class SamplingSpace:
     fod_min_m: float
     fod_max_m: float
     min_altitude_m: float
+
+    @functools.cached_property
+    def voxels(self) -> np.ndarray:
+        """Integer indices (V, 3) of the voxels in the sampling space."""
+        return np.argwhere(self.mask)
 
     @property
     def volume_m3(self) -> float:
@@ -167,39 +173,34 @@ def feasible(mesh: trimesh.Trimesh, points: np.ndarray, fod_min_m: float, fod_ma
 
 
 def sample_positions(space: SamplingSpace, mesh: trimesh.Trimesh, count: int,
-                     rng: np.random.Generator, near: np.ndarray | None = None,
-                     near_radius_m: float = np.inf, max_rounds: int = 50) -> np.ndarray:
+                     rng: np.random.Generator,
+                     accept: Callable[[np.ndarray], np.ndarray] | None = None,
+                     max_rounds: int = 40) -> np.ndarray:
     """Algorithm 1, lines 4-7: ``count`` positions (count, 3) uniform in the sampling space.
 
-    With ``near`` points (K, 3), only the part of the space within ``near_radius_m`` of one of
-    them is sampled (uniformly). Raises InputError when the space is empty (no viewpoint can
-    satisfy the constraints).
+    With ``accept`` (points (K, 3) -> bool (K,)), only the part of the space it accepts is
+    sampled (uniformly, by rejection). Fewer than ``count`` positions come back (with a
+    warning) when that part is nearly empty. Raises InputError when the space is empty (no
+    viewpoint can satisfy the constraints).
     """
-    voxels = np.argwhere(space.mask)
+    voxels = space.voxels
     if len(voxels) == 0:
         raise InputError("the sampling space is empty: no position satisfies the FOD and the "
                          "minimum altitude")
-    tree = None
-    if near is not None and len(near) and np.isfinite(near_radius_m):
-        tree = cKDTree(near)
-        reach = near_radius_m + space.pitch * np.sqrt(3.0) / 2.0
-        close, _ = tree.query(space.voxel_centres(voxels), distance_upper_bound=reach)
-        voxels = voxels[np.isfinite(close)]
-        if len(voxels) == 0:
-            return np.zeros((0, 3))
     accepted: list[np.ndarray] = []
-    have = 0
+    have, drawn = 0, 0
     for _ in range(max_rounds):
-        draw = max(64, int(1.5 * (count - have)))
+        rate = (have + 1) / (drawn + 1) if drawn else 1.0
+        draw = int(np.clip(1.3 * (count - have) / rate, 64, 500_000))
         pick = voxels[rng.integers(0, len(voxels), draw)]
         points = space.origin + (pick + rng.random((draw, 3))) * space.pitch
-        if tree is not None:
-            points = points[np.isfinite(tree.query(points,
-                                                   distance_upper_bound=near_radius_m)[0])]
+        if accept is not None:
+            points = points[accept(points)]
         good = points[feasible(mesh, points, space.fod_min_m, space.fod_max_m,
                                space.min_altitude_m, space)]
         accepted.append(good)
         have += len(good)
+        drawn += draw
         if have >= count:
             break
     positions = np.concatenate(accepted)[:count]

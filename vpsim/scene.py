@@ -40,6 +40,7 @@ from vpsim.settings import SceneSettings
 log = logging.getLogger(__name__)
 
 SCENE_SCHEMA = "vpsim.scene/1"
+SCENE_ALGORITHM_VERSION = 2  # bump when the scene stage's output for the same inputs changes
 GROUND_NORMAL_Z = -0.9  # faces with n_z below this ...
 GROUND_TOLERANCE = 1e-3  # ... and all vertices within this fraction of the diagonal of z = 0
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".gltf", ".glb")
@@ -440,7 +441,7 @@ def build_scene(
     json_path = out_dir / "scene.json"
     if not mesh_path.is_file():
         load_mesh(mesh_path)  # raises the specific InputError
-    input_hash = settings_hash(mesh_path, dataclasses.asdict(settings))
+    input_hash = settings_hash(mesh_path, dataclasses.asdict(settings), SCENE_ALGORITHM_VERSION)
     if _up_to_date(json_path, input_hash):
         log.info("scene %s is up to date (input hash %s); skipped", out_dir, input_hash)
         return json_path

@@ -9,7 +9,8 @@ A patch j is visible from viewpoint i when all four of the paper's conditions ho
 * viewing angle: the angle beta between the patch's outward normal and the ray from the centroid
   to the camera is strictly below 90 degrees and at most ``max_incidence``;
 * occlusion: the segment from the camera centre to the centroid meets no other part of the
-  surface (Embree ray cast: the first hit is the patch itself, or no nearer than the centroid).
+  surface (Embree ray cast against the true target surface: the first hit is no nearer than
+  the centroid, less a per-patch tolerance for how far the patch lies off that surface).
 """
 
 from __future__ import annotations
@@ -56,6 +57,9 @@ class PatchArrays:
     def __len__(self) -> int:
         return len(self.centroids)
 
+    def subset(self, index: np.ndarray) -> PatchArrays:
+        return PatchArrays(self.corners[index], self.centroids[index], self.normals[index])
+
 
 class RayCaster:
     """First-hit ray casting against a triangle soup (F, 3, 3) with Embree."""
@@ -97,16 +101,16 @@ class RayCaster:
 
 def visibility_matrix(positions: np.ndarray, directions: np.ndarray, patches: PatchArrays,
                       intrinsics: Intrinsics, constraints: Constraints, caster: RayCaster,
-                      occlusion_tolerance_m: float,
+                      occlusion_tolerance_m: float | np.ndarray,
                       progress: Callable[[int], None] | None = None,
                       pairs_per_chunk: int = 2_000_000) -> sp.csr_matrix:
     """Boolean visibility matrix A (M, N): A[i, j] when patch j is visible from viewpoint i.
 
     ``positions`` (M, 3) metres and unit ``directions`` (M, 3) define zero-roll cameras;
-    ``caster`` casts against the occluding surface (usually the patches themselves, so the face
-    index hit equals the patch index); ``occlusion_tolerance_m`` is how much nearer than the
-    centroid a hit may be and still count as the patch itself. ``progress`` is called with the
-    number of viewpoints finished after each chunk.
+    ``caster`` casts against the occluding surface; ``occlusion_tolerance_m`` (scalar or (N,)
+    per patch) is how much nearer than the centroid a hit may be, measured perpendicular to
+    the patch, and still count as the patch itself (it is divided by cos beta along the ray).
+    ``progress`` is called with the number of viewpoints finished after each chunk.
     """
     positions = np.asarray(positions, dtype=np.float64)
     m, n = len(positions), len(patches)
@@ -119,6 +123,7 @@ def visibility_matrix(positions: np.ndarray, directions: np.ndarray, patches: Pa
     corners_t = np.transpose(patches.corners, (2, 1, 0)).reshape(3, -1).astype(np.float32)
     normal_offset = np.einsum("nk,nk->n", normals, centroids)  # n . c, (N,)
     cos_limit = max(float(np.cos(constraints.max_incidence_rad)), 1e-7)
+    tolerance = np.broadcast_to(np.asarray(occlusion_tolerance_m, dtype=np.float32), (n,))
     chunk = max(1, pairs_per_chunk // n)
     rows: list[np.ndarray] = []
     cols: list[np.ndarray] = []
@@ -135,8 +140,9 @@ def visibility_matrix(positions: np.ndarray, directions: np.ndarray, patches: Pa
         if len(ci):
             d = dist[ci, pj]
             rays = to_patch[ci, pj] / d[:, None]
-            hit_distance, hit_face = caster.first_hit(pos[ci], rays)
-            clear = (hit_face == pj) | (hit_distance >= d - occlusion_tolerance_m)
+            hit_distance, _ = caster.first_hit(pos[ci], rays)
+            cos_beta = np.maximum(facing[ci, pj] / d, 0.17)  # beyond 80 deg: capped
+            clear = hit_distance >= d - tolerance[pj] / cos_beta
             ci, pj = ci[clear], pj[clear]
         rows.append(ci.astype(np.int64) + lo)
         cols.append(pj.astype(np.int64))
@@ -146,6 +152,27 @@ def visibility_matrix(positions: np.ndarray, directions: np.ndarray, patches: Pa
     col = np.concatenate(cols)
     data = np.ones(len(row), dtype=bool)
     return sp.csr_matrix((data, (row, col)), shape=(m, n), dtype=bool)
+
+
+def may_see(points: np.ndarray, patches: PatchArrays, constraints: Constraints,
+             chunk_pairs: int = 4_000_000) -> np.ndarray:
+    """Whether each point (K, 3) could see at least one of ``patches``: within FOD max of its
+    centroid and inside its viewing-angle cone (necessary, not sufficient), (K,) bool."""
+    cos_limit = max(float(np.cos(constraints.max_incidence_rad)), 1e-7)
+    result = np.zeros(len(points), dtype=bool)
+    if len(patches) == 0:
+        return result
+    offset = np.einsum("nk,nk->n", patches.normals, patches.centroids)
+    centroid_sq = np.einsum("nk,nk->n", patches.centroids, patches.centroids)
+    step = max(1, chunk_pairs // len(patches))
+    for lo in range(0, len(points), step):
+        p = points[lo:lo + step]
+        dist = np.sqrt(np.maximum(centroid_sq[None, :] - 2.0 * p @ patches.centroids.T
+                                  + np.einsum("ci,ci->c", p, p)[:, None], 0.0))
+        facing = p @ patches.normals.T - offset[None, :]
+        result[lo:lo + step] = np.any((dist <= constraints.fod_max_m)
+                                      & (facing >= cos_limit * dist), axis=1)
+    return result
 
 
 def _in_view(rotations: np.ndarray, translations: np.ndarray, corners_t: np.ndarray,
