@@ -26,6 +26,7 @@ from vpsim import artifacts
 from vpsim.camera import Intrinsics, poses
 from vpsim.cover import CoverResult, greedy_multicover, patch_counts
 from vpsim.directions import potential_directions
+from vpsim.remesh import decimate
 from vpsim.sampling import SamplingSpace, feasible, sample_positions, sampling_space
 from vpsim.settings import CameraSettings, PlanSettings
 from vpsim.visibility import Constraints, PatchArrays, RayCaster, may_see, visibility_matrix
@@ -34,6 +35,7 @@ log = logging.getLogger(__name__)
 
 PLAN_SCHEMA = "vpsim.plan/1"
 PLAN_ALGORITHM_VERSION = 1  # bump when the planner's output for the same inputs changes
+SOLID_PROXY_FACES = 8_000
 
 
 @dataclass
@@ -79,6 +81,11 @@ class Planner:
         """``target`` is the true surface (m, Z up): it bounds the solid and occludes;
         ``patches`` approximate it and are the units to cover."""
         self.target = target
+        # the solid's inside and distance queries run on a decimated copy of a huge target
+        self.solid = target
+        if len(target.faces) > SOLID_PROXY_FACES:
+            vertices, faces = decimate(target.vertices, target.faces, SOLID_PROXY_FACES)
+            self.solid = trimesh.Trimesh(vertices, faces, process=False)
         self.patches = patches
         self.intrinsics = intrinsics
         self.settings = settings
@@ -97,7 +104,7 @@ class Planner:
         """The feasible space (Algorithm 1, lines 1-3), shared by all methods' feasibility."""
         if self._space is None:
             s = self.settings
-            self._space = sampling_space(self.target, s.fod_min_m, s.fod_max_m,
+            self._space = sampling_space(self.solid, s.fod_min_m, s.fod_max_m,
                                          s.min_altitude_m, s.voxel_m)
         return self._space
 
@@ -153,7 +160,7 @@ class Planner:
             # later iterations sample where some attracting patch could be seen from
             accept = None if iteration == 0 else partial(
                 may_see, patches=self.patches.subset(attract), constraints=self.constraints)
-            positions = sample_positions(space, self.target, s.candidates_per_iteration, rng,
+            positions = sample_positions(space, self.solid, s.candidates_per_iteration, rng,
                                          accept=accept)
             directions = potential_directions(positions, self.patches.centroids[attract],
                                               radius, s.direction_noise, rng)
@@ -178,7 +185,7 @@ class Planner:
         distance = s.offset_distance_m or 0.5 * (s.fod_min_m + s.fod_max_m)
         positions = self.patches.centroids + distance * self.patches.normals
         directions = -self.patches.normals
-        keep = feasible(self.target, positions, s.fod_min_m, s.fod_max_m, s.min_altitude_m,
+        keep = feasible(self.solid, positions, s.fod_min_m, s.fod_max_m, s.min_altitude_m,
                         self.space)
         self._timed("candidates", start)
         return self._single_round(positions[keep], directions[keep],

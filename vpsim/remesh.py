@@ -130,26 +130,13 @@ def remesh_patches(
     if not area > 0:
         raise ValueError("cannot remesh a surface of zero area")
 
-    base = pymeshlab.MeshSet()
-    base.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces))
     decimated_from = None
+    src_v, src_f = vertices, faces
     if len(faces) > DECIMATE_ABOVE * n_target:
         decimated_from = len(faces)
-        base.meshing_decimation_quadric_edge_collapse(
-            targetfacenum=int(DECIMATE_TO * n_target),
-            qualitythr=0.5,
-            preserveboundary=True,
-            preservetopology=True,
-            planarquadric=True,
-            autoclean=True,
-        )
-        log.info(
-            "decimated %d faces to %d before remeshing",
-            decimated_from,
-            base.current_mesh().face_number(),
-        )
-    src = base.current_mesh()
-    src_v, src_f = src.vertex_matrix(), src.face_matrix()
+        src_v, src_f = decimate(vertices, faces, DECIMATE_TO * n_target)
+        src_f = src_f.astype(np.int32)
+        log.info("decimated %d faces to %d before remeshing", decimated_from, len(src_f))
 
     length = target_edge_length(area, n_target)
     # a coarse input (a 12-triangle box, a regular icosphere) is first split exactly, so that the
@@ -190,6 +177,22 @@ def remesh_patches(
         decimated_from=decimated_from,
         quality=triangle_quality(v, f),
     )
+
+
+def decimate(vertices: np.ndarray, faces: np.ndarray, n_faces: int
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric edge-collapse decimation of (V, 3), (F, 3) to about ``n_faces`` faces, keeping
+    boundaries and topology. Returns float64 vertices and int64 faces."""
+    ms = _meshset(vertices, faces)
+    ms.meshing_decimation_quadric_edge_collapse(
+        targetfacenum=int(n_faces),
+        qualitythr=0.5,
+        preserveboundary=True,
+        preservetopology=True,
+        planarquadric=True,
+        autoclean=True,
+    )
+    return _arrays(ms)
 
 
 def _meshset(

@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pymeshlab
 import trimesh
 from scipy import sparse
 from scipy.sparse import csgraph
@@ -612,7 +611,7 @@ def _render_mesh(
     note: dict[str, Any] = {}
     cap = texture.max_atlas_faces(settings.texture_size)
     if len(faces) > cap:
-        vertices, faces = decimate(vertices, faces, int(cap * 0.9))
+        vertices, faces = remesh.decimate(vertices, faces, int(cap * 0.9))
         note["decimated_from"] = int(len(target.faces))
         log.info(
             "render mesh decimated from %d to %d faces to fit the %d^2 texture atlas",
@@ -624,32 +623,6 @@ def _render_mesh(
         vertices, faces, edge_length, settings.texture_size, diagonal, settings.texture_seed
     )
     return render, note
-
-
-def decimate(
-    vertices: np.ndarray, faces: np.ndarray, n_faces: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Quadric edge-collapse decimation to about ``n_faces`` faces (boundaries kept)."""
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(
-        pymeshlab.Mesh(
-            vertex_matrix=np.ascontiguousarray(vertices, dtype=np.float64),
-            face_matrix=np.ascontiguousarray(faces, dtype=np.int32),
-        )
-    )
-    ms.meshing_decimation_quadric_edge_collapse(
-        targetfacenum=int(n_faces),
-        qualitythr=0.5,
-        preserveboundary=True,
-        preservetopology=True,
-        planarquadric=True,
-        autoclean=True,
-    )
-    out = ms.current_mesh()
-    return (
-        np.array(out.vertex_matrix(), dtype=np.float64),
-        np.array(out.face_matrix(), dtype=np.int64),
-    )
 
 
 def _preview(patches: trimesh.Trimesh, size: int = 480) -> np.ndarray:
