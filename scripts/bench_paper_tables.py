@@ -29,7 +29,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from vpsim.cover import patch_counts  # noqa: E402
+from vpsim.cover import greedy_multicover, patch_counts  # noqa: E402
 from vpsim.plan import load_visibility, run_plan  # noqa: E402
 from vpsim.scene import build_scene  # noqa: E402
 from vpsim.settings import apply_variant, load_scene_file  # noqa: E402
@@ -104,8 +104,14 @@ def headline(out: Path) -> dict:
 
 
 def summarise(scene_name: str, variant: str, gamma: int, runs: list[dict]) -> dict:
-    counts = sum(patch_counts(load_visibility(r["dir"] / "visibility.npz")) for r in runs)
+    for r in runs:
+        r["visibility"] = load_visibility(r["dir"] / "visibility.npz")
+    counts = sum(patch_counts(r["visibility"]) for r in runs)
     coverable = counts >= gamma
+    # patches every method can cover: n_res on these compares methods at equal coverage
+    common = np.logical_and.reduce([
+        np.logical_or.reduce([patch_counts(r["visibility"]) >= gamma for r in runs
+                              if r["method"] == m]) for m in METHODS])
     rows = {}
     for method in METHODS:
         mine = [r for r in runs if r["method"] == method]
@@ -115,17 +121,23 @@ def summarise(scene_name: str, variant: str, gamma: int, runs: list[dict]) -> di
         for r in mine:
             covered = np.asarray(r["plan"]["patch_counts"]) >= gamma
             of_coverable.append(covered[coverable].mean() if coverable.any() else 0.0)
+        n_common = np.array([len(greedy_multicover(r["visibility"][:, common], gamma).selected)
+                             for r in mine], float)
         t = {k: float(np.mean([r["plan"]["timings_s"][k] for r in mine]))
              for k in ("candidates", "visibility", "cover", "total")}
         pairs = float(np.mean([r["plan"]["visibility_pairs_per_s"] or 0 for r in mine]))
         rows[method] = {"n_res": [n_res.mean(), n_res.std()], "delta": [delta.mean(), delta.std()],
+                        "n_res_common": [n_common.mean(), n_common.std()],
                         "of_coverable": [float(np.mean(of_coverable)),
                                          float(np.std(of_coverable))],
                         "timings_s": t, "pairs_per_s": pairs,
                         "n_candidates": float(np.mean([r["plan"]["n_candidates"] for r in mine])),
                         "runs": len(mine)}
+    for r in runs:
+        del r["visibility"]
     return {"scene": scene_name, "variant": variant, "gamma": gamma,
-            "n_patches": int(len(counts)), "coverable": float(coverable.mean()), "rows": rows,
+            "n_patches": int(len(counts)), "coverable": float(coverable.mean()),
+            "common": float(common.mean()), "rows": rows,
             "paper": PAPER.get((scene_name, variant))}
 
 
@@ -169,12 +181,23 @@ def print_tables(results: dict) -> None:
                   f"{t['candidates']:12.2f} {t['visibility']:12.2f} {t['cover']:8.2f} "
                   f"{t['total']:8.2f} {r['pairs_per_s'] / 1e6:10.1f}")
     print()
+    print("At equal coverage: n_res to cover the patches that every method can cover")
+    print(f"{'scene':7} {'setting':11} {'common':>7} | " + " | ".join(f"{m:^11}" for m in METHODS))
+    for s in results["settings"]:
+        cells = [f"{s['rows'][m]['n_res_common'][0]:5.1f}±{s['rows'][m]['n_res_common'][1]:<4.1f}"
+                 for m in METHODS]
+        print(f"{s['scene']:7} {s['variant']:11} {100 * s['common']:6.1f}% | " + " | ".join(cells))
+    print()
     for s in results["settings"]:
         sm = s["rows"]["sampling"]["n_res"][0]
         fewer = [100 * (1 - sm / s["rows"][m]["n_res"][0]) if s["rows"][m]["n_res"][0] else 0
                  for m in ("offset", "sphere")]
-        print(f"{s['scene']} {s['variant']}: sampling needs {fewer[0]:.1f} % fewer viewpoints "
-              f"than offset, {fewer[1]:.1f} % fewer than the view sphere")
+        sc = s["rows"]["sampling"]["n_res_common"][0]
+        common = [100 * (1 - sc / s["rows"][m]["n_res_common"][0])
+                  if s["rows"][m]["n_res_common"][0] else 0 for m in ("offset", "sphere")]
+        print(f"{s['scene']} {s['variant']}: sampling needs {fewer[0]:.1f} % / {fewer[1]:.1f} % "
+              f"fewer viewpoints than offset / view sphere ({common[0]:.1f} % / {common[1]:.1f} "
+              f"% at equal coverage)")
     print(f"\npeak RSS of the benchmark process: {results['peak_rss_mb']:.0f} MB")
 
 

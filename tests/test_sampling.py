@@ -1,7 +1,12 @@
 import numpy as np
 import trimesh
 
-from vpsim.sampling import sample_positions, sampling_space, winding_numbers
+from vpsim.sampling import (
+    sample_positions,
+    sampling_space,
+    uniform_in_view_cones,
+    winding_numbers,
+)
 
 
 def floating_sphere(radius=1.0, height=10.0):
@@ -72,3 +77,22 @@ def test_winding_number_inside_and_outside():
     mesh = floating_sphere()
     w = winding_numbers(mesh, np.array([[0, 0, 10.0], [0, 0, 12.0], [5, 5, 5.0]]))
     np.testing.assert_allclose(w, [1.0, 0.0, 0.0], atol=1e-6)
+
+
+def test_view_cone_proposals_lie_in_the_cone_and_fill_it_by_volume():
+    centroids = np.array([[0.0, 0.0, 5.0], [3.0, 0.0, 5.0]])
+    normals = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    rng = np.random.default_rng(4)
+    points = uniform_in_view_cones(centroids, normals, 0.5, 2.0, np.radians(30), rng, 20000)
+    rel0 = points - centroids[0]
+    rel1 = points - centroids[1]
+    d0, d1 = np.linalg.norm(rel0, axis=1), np.linalg.norm(rel1, axis=1)
+    in0 = (rel0 @ normals[0] >= np.cos(np.radians(30)) * d0 - 1e-9) & (d0 >= 0.5 - 1e-9) & (
+        d0 <= 2.0 + 1e-9)
+    in1 = (rel1 @ normals[1] >= np.cos(np.radians(30)) * d1 - 1e-9) & (d1 >= 0.5 - 1e-9) & (
+        d1 <= 2.0 + 1e-9)
+    assert np.all(in0 | in1)
+    assert 0.45 < in0.mean() < 0.55  # both patches equally often
+    # uniform in volume: the share nearer than 1.25 m is (1.25^3 - 0.5^3) / (2^3 - 0.5^3)
+    share = np.mean(np.where(in0, d0, d1) < 1.25)
+    assert abs(share - (1.25**3 - 0.5**3) / (2.0**3 - 0.5**3)) < 0.02

@@ -27,7 +27,13 @@ from vpsim.camera import Intrinsics, poses
 from vpsim.cover import CoverResult, greedy_multicover, patch_counts
 from vpsim.directions import potential_directions
 from vpsim.remesh import decimate
-from vpsim.sampling import SamplingSpace, feasible, sample_positions, sampling_space
+from vpsim.sampling import (
+    SamplingSpace,
+    feasible,
+    sample_positions,
+    sampling_space,
+    uniform_in_view_cones,
+)
 from vpsim.settings import CameraSettings, PlanSettings
 from vpsim.visibility import Constraints, PatchArrays, RayCaster, may_see, visibility_matrix
 
@@ -157,11 +163,9 @@ class Planner:
                              iteration + 1, threshold)
                     break
             start = time.perf_counter()
-            # later iterations sample where some attracting patch could be seen from
-            accept = None if iteration == 0 else partial(
-                may_see, patches=self.patches.subset(attract), constraints=self.constraints)
+            propose, accept = self._later_sampling(attract) if iteration else (None, None)
             positions = sample_positions(space, self.solid, s.candidates_per_iteration, rng,
-                                         accept=accept)
+                                         propose=propose, accept=accept)
             directions = potential_directions(positions, self.patches.centroids[attract],
                                               radius, s.direction_noise, rng)
             self._timed("candidates", start)
@@ -177,6 +181,18 @@ class Planner:
                      iteration + 1, len(candidates), len(result.selected), result.coverage)
         extra = {"sampling_space_m3": space.volume_m3, "voxel_m": space.pitch}
         return self._result(candidates, matrix, result, history, extra)
+
+    def _later_sampling(self, attract: np.ndarray):
+        """How iterations after the first draw positions (Section III-D): ``"space"`` uniform
+        in the sampling space where some attracting patch may be seen from (the paper's
+        reading); ``"cones"`` (default) uniform in the view cone of a random attracting
+        patch, so a patch seen from only a sliver of the space still gets candidates."""
+        patches = self.patches.subset(attract)
+        s = self.settings
+        if s.later_positions == "space":
+            return None, partial(may_see, patches=patches, constraints=self.constraints)
+        return partial(uniform_in_view_cones, patches.centroids, patches.normals, s.fod_min_m,
+                       s.fod_max_m, self.constraints.max_incidence_rad), None
 
     def offset(self) -> PlanResult:
         """Offset baseline: a viewpoint along each patch normal at the offset distance."""

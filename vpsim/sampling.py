@@ -13,6 +13,7 @@ import functools
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import trimesh
@@ -172,19 +173,48 @@ def feasible(mesh: trimesh.Trimesh, points: np.ndarray, fod_min_m: float, fod_ma
     return ok
 
 
+def uniform_in_space(space: SamplingSpace, rng: np.random.Generator, count: int) -> np.ndarray:
+    """``count`` points (count, 3) uniform in the voxels of the sampling space."""
+    pick = space.voxels[rng.integers(0, len(space.voxels), count)]
+    return space.origin + (pick + rng.random((count, 3))) * space.pitch
+
+
+def uniform_in_view_cones(centroids: np.ndarray, normals: np.ndarray, fod_min_m: float,
+                          fod_max_m: float, max_incidence_rad: float, rng: np.random.Generator,
+                          count: int) -> np.ndarray:
+    """``count`` points (count, 3): each in the view cone of a random one of the patches
+    (centroids, normals (K, 3)), uniform in that cone's volume between FOD min and FOD max
+    (half-angle ``max_incidence_rad`` about the normal)."""
+    k = rng.integers(0, len(centroids), count)
+    n = normals[k]
+    cos_theta = rng.uniform(np.cos(max_incidence_rad), 1.0, count)
+    sin_theta = np.sqrt(np.maximum(0.0, 1.0 - cos_theta**2))
+    phi = rng.uniform(0.0, 2.0 * np.pi, count)
+    helper = np.where(np.abs(n[:, [0]]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u = np.cross(n, helper)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(n, u)
+    direction = (cos_theta[:, None] * n + sin_theta[:, None]
+                 * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v))
+    lo, hi = fod_min_m**3, fod_max_m**3
+    radius = np.cbrt(lo + rng.random(count) * (hi - lo))
+    return centroids[k] + radius[:, None] * direction
+
+
 def sample_positions(space: SamplingSpace, mesh: trimesh.Trimesh, count: int,
                      rng: np.random.Generator,
+                     propose: Callable[[np.random.Generator, int], np.ndarray] | None = None,
                      accept: Callable[[np.ndarray], np.ndarray] | None = None,
                      max_rounds: int = 40) -> np.ndarray:
     """Algorithm 1, lines 4-7: ``count`` positions (count, 3) uniform in the sampling space.
 
-    With ``accept`` (points (K, 3) -> bool (K,)), only the part of the space it accepts is
-    sampled (uniformly, by rejection). Fewer than ``count`` positions come back (with a
-    warning) when that part is nearly empty. Raises InputError when the space is empty (no
-    viewpoint can satisfy the constraints).
+    ``propose(rng, n)`` draws n proposals (default: uniform in the space's voxels); proposals
+    outside the sampling space or infeasible are rejected. With ``accept`` (points (K, 3) ->
+    bool (K,)), only the part of the space it accepts is sampled (uniformly, by rejection).
+    Fewer than ``count`` positions come back (with a warning) when that part is nearly empty.
+    Raises InputError when the space is empty (no viewpoint can satisfy the constraints).
     """
-    voxels = space.voxels
-    if len(voxels) == 0:
+    if len(space.voxels) == 0:
         raise InputError("the sampling space is empty: no position satisfies the FOD and the "
                          "minimum altitude")
     accepted: list[np.ndarray] = []
@@ -192,8 +222,7 @@ def sample_positions(space: SamplingSpace, mesh: trimesh.Trimesh, count: int,
     for _ in range(max_rounds):
         rate = (have + 1) / (drawn + 1) if drawn else 1.0
         draw = int(np.clip(1.3 * (count - have) / rate, 64, 500_000))
-        pick = voxels[rng.integers(0, len(voxels), draw)]
-        points = space.origin + (pick + rng.random((draw, 3))) * space.pitch
+        points = (propose or partial(uniform_in_space, space))(rng, draw)
         if accept is not None:
             points = points[accept(points)]
         good = points[feasible(mesh, points, space.fod_min_m, space.fod_max_m,

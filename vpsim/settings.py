@@ -117,6 +117,8 @@ class PlanSettings:
     attraction_radius_m: float | None = None  # d_max of Eq. 3; None: fod_max_m
     undercovered_below: int | None = None  # later iterations attract patches seen < this
     #                                          by the candidates so far; None: 2 gamma
+    later_positions: str = "cones"  # iterations > 1 sample in the attracting patches' view
+    #                                 cones ("cones") or anywhere they may be seen ("space")
     voxel_m: float | None = None  # sampling-space voxel size; None: automatic
     offset_distance_m: float | None = None  # offset baseline; None: middle of the FOD
     sphere_radius_m: float | None = None  # view-sphere baseline; None: automatic
@@ -142,6 +144,9 @@ class PlanSettings:
             raise InputError(f"iterations must be at least 1, not {self.iterations}", source)
         if self.candidates_per_iteration < 1:
             raise InputError("candidates per iteration must be at least 1", source)
+        if self.later_positions not in ("cones", "space"):
+            raise InputError(f"later_positions must be 'cones' or 'space', not "
+                             f"{self.later_positions!r}", source)
         if self.direction_noise < 0:
             raise InputError("direction noise must be non-negative", source)
 
