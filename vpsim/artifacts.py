@@ -72,3 +72,15 @@ def settings_hash(*parts: Any) -> str:
         else:
             digest.update(json.dumps(to_jsonable(part), sort_keys=True).encode("utf-8"))
     return digest.hexdigest()[:16]
+
+
+def current_record(json_path: Path, schema: str, input_hash: str) -> dict | None:
+    """The JSON record at ``json_path`` when it has this schema and input hash, else None:
+    a stage whose record is current (and whose other outputs exist) can be skipped."""
+    try:
+        record = json.loads(Path(json_path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or record.get("schema") != schema:
+        return None
+    return record if record.get("input_hash") == input_hash else None

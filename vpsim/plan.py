@@ -9,7 +9,6 @@ Section III-D), ``offset`` (one viewpoint along each patch normal, looking back 
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import os
 import time
@@ -285,7 +284,8 @@ def run_plan(scene_dir: Path, out_dir: Path, camera: CameraSettings,
     plan_path = out_dir / "plan.json"
     input_hash = artifacts.settings_hash(scene.info.get("input_hash"), dataclasses.asdict(camera),
                                          dataclasses.asdict(settings), PLAN_ALGORITHM_VERSION)
-    if _up_to_date(plan_path, input_hash):
+    if artifacts.current_record(plan_path, PLAN_SCHEMA, input_hash) and all(
+            (out_dir / name).is_file() for name in ("candidates.npz", "visibility.npz")):
         log.info("plan is up to date: %s", plan_path)
         return plan_path
     intrinsics = Intrinsics.from_settings(camera)
@@ -296,15 +296,6 @@ def run_plan(scene_dir: Path, out_dir: Path, camera: CameraSettings,
     result.timings_s["total"] = time.perf_counter() - start
     write_plan(out_dir, scene, intrinsics, settings, result, input_hash)
     return plan_path
-
-
-def _up_to_date(plan_path: Path, input_hash: str) -> bool:
-    if not plan_path.is_file():
-        return False
-    try:
-        return json.loads(plan_path.read_text()).get("input_hash") == input_hash
-    except (OSError, ValueError):
-        return False
 
 
 def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSettings,

@@ -32,7 +32,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 
 from vpsim import remesh, texture
-from vpsim.artifacts import settings_hash, write_bytes, write_json
+from vpsim.artifacts import current_record, settings_hash, write_bytes, write_json
 from vpsim.errors import InputError
 from vpsim.settings import SceneSettings
 
@@ -555,22 +555,10 @@ def build_scene(
 
 
 def _up_to_date(json_path: Path, input_hash: str) -> bool:
+    info = current_record(json_path, SCENE_SCHEMA, input_hash)
     try:
-        info = json.loads(json_path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return False
-    if not isinstance(info, dict) or info.get("schema") != SCENE_SCHEMA:
-        return False
-    if info.get("input_hash") != input_hash:
-        return False
-    try:
-        names = [
-            info["target"]["mesh"],
-            info["patches"]["mesh"],
-            info["render"]["mesh"],
-            info["render"]["mtl"],
-            info["render"]["texture"],
-        ]
+        names = [info["target"]["mesh"], info["patches"]["mesh"], info["render"]["mesh"],
+                 info["render"]["mtl"], info["render"]["texture"]]
     except (KeyError, TypeError):
         return False
     return all((json_path.parent / n).is_file() for n in names)
