@@ -2,9 +2,10 @@ import numpy as np
 import trimesh
 
 from vpsim.sampling import (
+    points_in_view_cones,
+    sample_in_view_cones,
     sample_positions,
     sampling_space,
-    uniform_in_view_cones,
     winding_numbers,
 )
 
@@ -79,20 +80,31 @@ def test_winding_number_inside_and_outside():
     np.testing.assert_allclose(w, [1.0, 0.0, 0.0], atol=1e-6)
 
 
-def test_view_cone_proposals_lie_in_the_cone_and_fill_it_by_volume():
-    centroids = np.array([[0.0, 0.0, 5.0], [3.0, 0.0, 5.0]])
-    normals = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
-    rng = np.random.default_rng(4)
-    points = uniform_in_view_cones(centroids, normals, 0.5, 2.0, np.radians(30), rng, 20000)
-    rel0 = points - centroids[0]
-    rel1 = points - centroids[1]
-    d0, d1 = np.linalg.norm(rel0, axis=1), np.linalg.norm(rel1, axis=1)
-    in0 = (rel0 @ normals[0] >= np.cos(np.radians(30)) * d0 - 1e-9) & (d0 >= 0.5 - 1e-9) & (
-        d0 <= 2.0 + 1e-9)
-    in1 = (rel1 @ normals[1] >= np.cos(np.radians(30)) * d1 - 1e-9) & (d1 >= 0.5 - 1e-9) & (
-        d1 <= 2.0 + 1e-9)
-    assert np.all(in0 | in1)
-    assert 0.45 < in0.mean() < 0.55  # both patches equally often
+def test_view_cone_points_lie_in_the_cone_and_fill_it_by_volume():
+    centroids = np.repeat([[0.0, 0.0, 5.0]], 20000, axis=0)
+    normals = np.repeat([[0.0, 0.6, 0.8]], 20000, axis=0)
+    points = points_in_view_cones(centroids, normals, 0.5, 2.0, np.radians(30),
+                                  np.random.default_rng(4))
+    rel = points - centroids
+    d = np.linalg.norm(rel, axis=1)
+    assert np.all(rel @ normals[0] >= np.cos(np.radians(30)) * d - 1e-9)
+    assert d.min() >= 0.5 - 1e-9 and d.max() <= 2.0 + 1e-9
     # uniform in volume: the share nearer than 1.25 m is (1.25^3 - 0.5^3) / (2^3 - 0.5^3)
-    share = np.mean(np.where(in0, d0, d1) < 1.25)
-    assert abs(share - (1.25**3 - 0.5**3) / (2.0**3 - 0.5**3)) < 0.02
+    assert abs(np.mean(d < 1.25) - (1.25**3 - 0.5**3) / (2.0**3 - 0.5**3)) < 0.02
+
+
+def test_cone_sampling_gives_each_patch_its_share_even_a_hard_one():
+    box = trimesh.creation.box((2.0, 2.0, 2.0))
+    box.apply_translation([0, 0, 1.0])
+    space = sampling_space(box, 0.3, 3.0, 0.0)
+    # an easy patch (top face) and a hard one: an underside 0.6 m above the ground, whose
+    # 60 degree cone lies mostly below the ground (a few per cent of it is feasible)
+    centroids = np.array([[0.0, 0.0, 2.0], [1.6, 0.0, 0.6]])
+    normals = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])
+    rng = np.random.default_rng(0)
+    points = sample_in_view_cones(space, box, centroids, normals, np.radians(60), 40, rng)
+    assert len(points) == 40
+    rel = points - centroids[1]
+    in_hard_cone = -rel[:, 2] >= np.cos(np.radians(60)) * np.linalg.norm(rel, axis=1)
+    assert in_hard_cone.sum() == 20  # half of them serve the hard patch
+    assert np.all(points[:, 2] > 0)

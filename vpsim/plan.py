@@ -29,9 +29,9 @@ from vpsim.remesh import decimate
 from vpsim.sampling import (
     SamplingSpace,
     feasible,
+    sample_in_view_cones,
     sample_positions,
     sampling_space,
-    uniform_in_view_cones,
 )
 from vpsim.settings import CameraSettings, PlanSettings
 from vpsim.visibility import Constraints, PatchArrays, RayCaster, may_see, visibility_matrix
@@ -162,9 +162,7 @@ class Planner:
                              iteration + 1, threshold)
                     break
             start = time.perf_counter()
-            propose, accept = self._later_sampling(attract) if iteration else (None, None)
-            positions = sample_positions(space, self.solid, s.candidates_per_iteration, rng,
-                                         propose=propose, accept=accept)
+            positions = self._positions(space, attract if iteration else None, rng)
             directions = potential_directions(positions, self.patches.centroids[attract],
                                               radius, s.direction_noise, rng)
             self._timed("candidates", start)
@@ -181,17 +179,23 @@ class Planner:
         extra = {"sampling_space_m3": space.volume_m3, "voxel_m": space.pitch}
         return self._result(candidates, matrix, result, history, extra)
 
-    def _later_sampling(self, attract: np.ndarray):
-        """How iterations after the first draw positions (Section III-D): ``"space"`` uniform
-        in the sampling space where some attracting patch may be seen from (the paper's
-        reading); ``"cones"`` (default) uniform in the view cone of a random attracting
-        patch, so a patch seen from only a sliver of the space still gets candidates."""
-        patches = self.patches.subset(attract)
+    def _positions(self, space: SamplingSpace, attract: np.ndarray | None,
+                   rng: np.random.Generator) -> np.ndarray:
+        """Candidate positions of one iteration. The first samples the sampling space
+        uniformly (Algorithm 1). Later ones (Section III-D) target the attracting patches:
+        ``"space"`` uniformly where some attracting patch may be seen from (the paper's
+        reading), ``"cones"`` (default) spread evenly over the attracting patches' view cones,
+        so a patch seen from only a sliver of the space still gets candidates."""
         s = self.settings
+        count = s.candidates_per_iteration
+        if attract is None:
+            return sample_positions(space, self.solid, count, rng)
+        patches = self.patches.subset(attract)
         if s.later_positions == "space":
-            return None, partial(may_see, patches=patches, constraints=self.constraints)
-        return partial(uniform_in_view_cones, patches.centroids, patches.normals, s.fod_min_m,
-                       s.fod_max_m, self.constraints.max_incidence_rad), None
+            accept = partial(may_see, patches=patches, constraints=self.constraints)
+            return sample_positions(space, self.solid, count, rng, accept=accept)
+        return sample_in_view_cones(space, self.solid, patches.centroids, patches.normals,
+                                    self.constraints.max_incidence_rad, count, rng)
 
     def offset(self) -> PlanResult:
         """Offset baseline: a viewpoint along each patch normal at the offset distance."""

@@ -13,7 +13,6 @@ import functools
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import partial
 
 import numpy as np
 import trimesh
@@ -179,37 +178,80 @@ def uniform_in_space(space: SamplingSpace, rng: np.random.Generator, count: int)
     return space.origin + (pick + rng.random((count, 3))) * space.pitch
 
 
-def uniform_in_view_cones(centroids: np.ndarray, normals: np.ndarray, fod_min_m: float,
-                          fod_max_m: float, max_incidence_rad: float, rng: np.random.Generator,
-                          count: int) -> np.ndarray:
-    """``count`` points (count, 3): each in the view cone of a random one of the patches
-    (centroids, normals (K, 3)), uniform in that cone's volume between FOD min and FOD max
-    (half-angle ``max_incidence_rad`` about the normal)."""
-    k = rng.integers(0, len(centroids), count)
-    n = normals[k]
+def points_in_view_cones(centroids: np.ndarray, normals: np.ndarray, fod_min_m: float,
+                         fod_max_m: float, max_incidence_rad: float,
+                         rng: np.random.Generator) -> np.ndarray:
+    """One point (K, 3) per row: uniform in the volume of the view cone of the patch with
+    that centroid and normal (K, 3), half-angle ``max_incidence_rad``, between FOD min and
+    FOD max from the centroid."""
+    count = len(centroids)
     cos_theta = rng.uniform(np.cos(max_incidence_rad), 1.0, count)
     sin_theta = np.sqrt(np.maximum(0.0, 1.0 - cos_theta**2))
     phi = rng.uniform(0.0, 2.0 * np.pi, count)
-    helper = np.where(np.abs(n[:, [0]]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    u = np.cross(n, helper)
+    helper = np.where(np.abs(normals[:, [0]]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u = np.cross(normals, helper)
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    v = np.cross(n, u)
-    direction = (cos_theta[:, None] * n + sin_theta[:, None]
+    v = np.cross(normals, u)
+    direction = (cos_theta[:, None] * normals + sin_theta[:, None]
                  * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v))
     lo, hi = fod_min_m**3, fod_max_m**3
     radius = np.cbrt(lo + rng.random(count) * (hi - lo))
-    return centroids[k] + radius[:, None] * direction
+    return centroids + radius[:, None] * direction
+
+
+def sample_in_view_cones(space: SamplingSpace, mesh: trimesh.Trimesh, centroids: np.ndarray,
+                         normals: np.ndarray, max_incidence_rad: float, count: int,
+                         rng: np.random.Generator, max_draws_per_patch: int = 2000
+                         ) -> np.ndarray:
+    """``count`` feasible positions (<= count, 3) spread evenly over the view cones of K
+    patches (centroids, normals (K, 3)): each patch (or ``count`` random ones when K > count)
+    gets its share, uniform in the part of its cone that lies in the sampling space, so a
+    patch that is visible only from a sliver of the space (an underside near the ground, a
+    niche) gets as many candidates as an open one. A patch whose cone yields nothing in
+    ``max_draws_per_patch`` draws gets none."""
+    k = len(centroids)
+    if k == 0 or count <= 0:
+        return np.zeros((0, 3))
+    chosen = rng.permutation(k)[:count] if k > count else np.arange(k)
+    quota = np.full(len(chosen), count // len(chosen))
+    quota[: count - int(quota.sum())] += 1
+    have = np.zeros(len(chosen), dtype=np.int64)
+    drawn = np.zeros(len(chosen), dtype=np.int64)
+    accepted: list[np.ndarray] = []
+    while True:
+        need = quota - have
+        active = np.flatnonzero((need > 0) & (drawn < max_draws_per_patch))
+        if len(active) == 0:
+            break
+        rate = (have[active] + 1.0) / (drawn[active] + 1.0)
+        per = np.minimum(np.ceil(1.5 * need[active] / rate).astype(np.int64),
+                         max_draws_per_patch - drawn[active])
+        owner = np.repeat(active, per)
+        points = points_in_view_cones(centroids[chosen[owner]], normals[chosen[owner]],
+                                      space.fod_min_m, space.fod_max_m, max_incidence_rad, rng)
+        ok = feasible(mesh, points, space.fod_min_m, space.fod_max_m, space.min_altitude_m,
+                      space)
+        drawn[active] += per
+        owner, points = owner[ok], points[ok]
+        # keep at most each patch's remaining need, in draw order
+        order = np.argsort(owner, kind="stable")
+        owner, points = owner[order], points[order]
+        first = np.searchsorted(owner, owner, side="left")
+        rank = np.arange(len(owner)) - first
+        keep = rank < need[owner]
+        accepted.append(points[keep])
+        np.add.at(have, owner[keep], 1)
+    positions = np.concatenate(accepted) if accepted else np.zeros((0, 3))
+    return positions[rng.permutation(len(positions))]
 
 
 def sample_positions(space: SamplingSpace, mesh: trimesh.Trimesh, count: int,
                      rng: np.random.Generator,
-                     propose: Callable[[np.random.Generator, int], np.ndarray] | None = None,
                      accept: Callable[[np.ndarray], np.ndarray] | None = None,
                      max_rounds: int = 40) -> np.ndarray:
     """Algorithm 1, lines 4-7: ``count`` positions (count, 3) uniform in the sampling space.
 
-    ``propose(rng, n)`` draws n proposals (default: uniform in the space's voxels); proposals
-    outside the sampling space or infeasible are rejected. With ``accept`` (points (K, 3) ->
+    Infeasible proposals are rejected (see ``feasible``). With ``accept`` (points (K, 3) ->
     bool (K,)), only the part of the space it accepts is sampled (uniformly, by rejection).
     Fewer than ``count`` positions come back (with a warning) when that part is nearly empty.
     Raises InputError when the space is empty (no viewpoint can satisfy the constraints).
@@ -222,7 +264,7 @@ def sample_positions(space: SamplingSpace, mesh: trimesh.Trimesh, count: int,
     for _ in range(max_rounds):
         rate = (have + 1) / (drawn + 1) if drawn else 1.0
         draw = int(np.clip(1.3 * (count - have) / rate, 64, 500_000))
-        points = (propose or partial(uniform_in_space, space))(rng, draw)
+        points = uniform_in_space(space, rng, draw)
         if accept is not None:
             points = points[accept(points)]
         good = points[feasible(mesh, points, space.fod_min_m, space.fod_max_m,
