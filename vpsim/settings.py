@@ -152,6 +152,44 @@ class PlanSettings:
 
 
 @dataclass(frozen=True)
+class FlySettings:
+    """How the simulated drone flies a plan and captures its images (`vpsim fly`)."""
+
+    seed: int = 0
+    image_scale: float = 1.0 / 3.0  # rendered size = plan pixels x scale (K scaled alike)
+    wind_mps: float = 2.0  # mean wind speed (m/s), horizontal
+    wind_direction_deg: float = 45.0  # direction the wind blows towards, from +X, counter-cw
+    gust_mps: float = 0.5  # std dev of the gusts (m/s), first-order filtered noise
+    gust_time_s: float = 2.0  # correlation time of the gusts
+    gnss_noise_m: float = 0.02  # std dev of the telemetry position per axis (RTK-class)
+    attitude_noise_deg: float = 0.1  # std dev of the telemetry camera attitude per axis
+    distortion_k1: float = 0.0  # OpenCV radial distortion applied to the images
+    distortion_k2: float = 0.0
+    safety_margin_m: float | None = None  # clearance from the target; None: 0.8 x FOD min
+    cruise_speed_mps: float = 3.0
+    settle_position_m: float = 0.03  # capture when within this of the viewpoint ...
+    settle_velocity_mps: float = 0.05  # ... this slow ...
+    settle_gimbal_deg: float = 0.2  # ... and the gimbal within this of its target
+    capture_timeout_s: float = 30.0  # per viewpoint: give up and record a missed capture
+    physics_hz: int = 240
+    control_hz: int = 48
+
+    def validate(self, source: Path | None = None) -> None:
+        if not 0 < self.image_scale <= 4:
+            raise InputError(f"image scale must be in (0, 4], not {self.image_scale}", source)
+        for name in ("wind_mps", "gust_mps", "gnss_noise_m", "attitude_noise_deg"):
+            value = getattr(self, name)
+            if not (_finite(value) and value >= 0):
+                raise InputError(f"{name} must be a non-negative number, not {value}", source)
+        if self.gust_time_s <= 0 or self.cruise_speed_mps <= 0 or self.capture_timeout_s <= 0:
+            raise InputError("gust time, cruise speed and capture timeout must be positive",
+                             source)
+        if self.physics_hz < 240 or self.control_hz < 48 or self.physics_hz % self.control_hz:
+            raise InputError("physics must run at >= 240 Hz and control at >= 48 Hz, physics "
+                             "a multiple of control", source)
+
+
+@dataclass(frozen=True)
 class SceneFile:
     """A parsed scene file: the mesh it names and the settings of each section."""
 
