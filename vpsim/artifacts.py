@@ -84,3 +84,8 @@ def current_record(json_path: Path, schema: str, input_hash: str) -> dict | None
     if not isinstance(record, dict) or record.get("schema") != schema:
         return None
     return record if record.get("input_hash") == input_hash else None
+
+
+def relative_path(path: Path, start: Path) -> str:
+    """``path`` relative to the folder ``start``, POSIX style (how JSON files name files)."""
+    return Path(os.path.relpath(Path(path).resolve(), Path(start).resolve())).as_posix()

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import os
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -324,6 +323,10 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
         for k, row in enumerate(selected)
     ]
     pairs = len(cands) * csr.shape[1]
+
+    def rel(path: Path) -> str:
+        return artifacts.relative_path(path, out_dir)
+
     timings = {k: round(v, 4) for k, v in result.timings_s.items()}
     plan = {
         "schema": PLAN_SCHEMA,
@@ -333,9 +336,9 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
         "input_hash": input_hash,
         "scene": {
             "name": scene.info.get("name"),
-            "scene_json": _relative(scene.directory / "scene.json", out_dir),
-            "mesh": _relative(scene.directory / scene.info["target"]["mesh"], out_dir),
-            "patches": _relative(scene.directory / scene.info["patches"]["mesh"], out_dir),
+            "scene_json": rel(scene.directory / "scene.json"),
+            "mesh": rel(scene.path("target")),
+            "patches": rel(scene.path("patches")),
             "n_patches": int(csr.shape[1]),
             "diagonal_m": scene.info.get("diagonal_m"),
         },
@@ -366,10 +369,6 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
         "viewpoints": viewpoints,
     }
     return artifacts.write_json(out_dir / "plan.json", plan)
-
-
-def _relative(path: Path, start: Path) -> str:
-    return Path(os.path.relpath(Path(path).resolve(), Path(start).resolve())).as_posix()
 
 
 def load_visibility(path: Path) -> sp.csr_matrix:

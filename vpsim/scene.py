@@ -19,7 +19,6 @@ import dataclasses
 import json
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass
 from functools import cached_property
@@ -32,7 +31,13 @@ from scipy import sparse
 from scipy.sparse import csgraph
 
 from vpsim import remesh, texture
-from vpsim.artifacts import current_record, settings_hash, write_bytes, write_json
+from vpsim.artifacts import (
+    current_record,
+    relative_path,
+    settings_hash,
+    write_bytes,
+    write_json,
+)
 from vpsim.errors import InputError
 from vpsim.settings import SceneSettings
 
@@ -511,7 +516,7 @@ def build_scene(
     info: dict[str, Any] = {
         "schema": SCENE_SCHEMA,
         "name": name or mesh_path.stem,
-        "source": Path(os.path.relpath(mesh_path.resolve(), out_dir.resolve())).as_posix(),
+        "source": relative_path(mesh_path, out_dir),
         "input_hash": input_hash,
         "settings": dataclasses.asdict(settings),
         "transform": transform,
