@@ -7,8 +7,10 @@ consistently wound solid with outward normals. They are written in the world fra
 
 * statue -- a cloaked figure on a pedestal, 1.12 x 1.37 x 1.68 m (like the paper's Target 2):
   legs with a gap between them, a solid folded skirt whose hem overhangs them, one arm
-  outstretched, one arm akimbo (a loop between arm and torso), a folded cape hanging behind, a
-  head wider than the neck, and a pedestal with an arched niche and an overhanging cornice.
+  outstretched with a torch, one arm akimbo (a wide-open loop between arm and torso), a folded
+  cape hanging from the shoulders and lying on the back (solid, no gap behind it) whose flared
+  hem overhangs the skirt, a head wider than the neck, and a pedestal with two niches and an
+  overhanging cornice.
 * tower -- a high-rise, 85 x 100 x 180 m (like the paper's Target 1): a podium with a street
   colonnade and a sunken courtyard, an L-shaped lower tier (deep re-entrant corner) with loggia
   bands, set-back upper tiers, a cantilevered sky block overhanging the lower tiers, and a roof
@@ -177,26 +179,26 @@ def build_statue() -> Manifold:
     parts.append(zcyl((-0.14, 0.69), z1 + 0.98, z1 + 1.16, 0.018, 0.022, 24))
     parts.append(zcyl((-0.14, 0.69), z1 + 1.16, z1 + 1.20, 0.022, 0.045, 32))
 
-    # ---- left arm akimbo: hand on the hip, a loop between arm and torso
+    # ---- left arm akimbo: hand on the hip, the elbow well out, so that the loop between arm
+    # and torso is a wide opening (about 0.25 m across) rather than a slot
     parts.append(limb(
-        [(0.0, -0.20, z1 + 0.91), (0.03, -0.37, z1 + 0.72), (0.0, -0.17, z1 + 0.60)],
-        [0.055, 0.043, 0.038], 24))
+        [(0.0, -0.20, z1 + 0.91), (0.02, -0.48, z1 + 0.77), (0.0, -0.19, z1 + 0.62)],
+        [0.055, 0.045, 0.038], 24))
 
     # ---- solid skirt (a filled bell, radial folds on the outside); its flat hem overhangs the
     # legs, which emerge below it with the gap between them
     skirt = revolved_solid(z1 + 0.64, z1 + 0.34, 0.150, 0.235, 16, 72, flare=1.2)
-    skirt = skirt.warp_batch(fold_warp(z1 + 0.64, z1 + 0.34, 0.07, 11, sx=0.78))
+    skirt = skirt.warp_batch(fold_warp(z1 + 0.64, z1 + 0.34, 0.03, 11, sx=0.78))
     parts.append(skirt)
     # belt at the waist, over the top of the skirt
     parts.append(zcyl((0.0, 0.0), z1 + 0.60, z1 + 0.67, 0.155, 0.15, 72).scale((0.78, 1.0, 1.0)))
 
-    # ---- cape hanging behind (+x), folded, flaring out above the back of the legs; thick
-    # enough to fill the space behind the torso (no pocket open only from below)
-    cape = revolved_shell(z1 + 0.97, z1 + 0.26, 0.17, 0.34, 0.06, 24, 72, degrees=200.0,
-                          flare=1.15)
-    cape = cape.rotate((0.0, 0.0, -100.0))
-    cape = cape.warp_batch(fold_warp(z1 + 0.97, z1 + 0.26, 0.08, 9, sx=0.72))
-    cape = cape.trim_by_plane((1.0, 0.0, 0.0), 0.02)
+    # ---- cape hanging from the shoulders and lying on the back: a solid half-bell behind the
+    # figure (+x), merged with the torso (no gap behind it), folded, flaring out towards its
+    # hem, which overhangs the back of the skirt
+    cape = revolved_solid(z1 + 0.95, z1 + 0.345, 0.17, 0.32, 20, 72, flare=2.0)
+    cape = cape.warp_batch(fold_warp(z1 + 0.95, z1 + 0.345, 0.05, 9, sx=0.75))
+    cape = cape.trim_by_plane((1.0, 0.0, 0.0), 0.0)
     parts.append(cape)
 
     return Manifold.batch_boolean(parts, mf.OpType.Add)

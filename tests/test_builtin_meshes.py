@@ -91,10 +91,13 @@ def _hidden_fraction(m: trimesh.Trimesh, n_samples: int = 1500,
 
 def test_statue_has_occluded_patches(meshes):
     m = meshes["statue"]
-    occluded, unseen = _hidden_fraction(m) if FAST_RAYS else _hidden_fraction(m, 200, 45.0)
-    # concavities (leg gap below the hem, arm loop, cape, niches) hide surface that faces
-    # the cameras; overhangs (hem, arms, cornice, head) face down, away from all of them
-    assert occluded > 0.03, occluded
+    occluded, unseen = _hidden_fraction(m) if FAST_RAYS else _hidden_fraction(m, 600, 45.0)
+    # concavities (the niches' arched ceilings, the corners under the cornice and where the
+    # cape's hem meets the skirt) hide surface that faces the cameras; overhangs (hem, cape hem,
+    # arms, cornice, head) face down, away from all of them. Measured: occluded 0.0040 (0.0059
+    # on the coarse path), unseen 0.089 (0.107); the old mesh's slots (a gap behind the cape,
+    # a narrow arm loop) gave 0.061 occluded, but made the planner need ~65 viewpoints
+    assert occluded > 0.002, occluded
     assert unseen > 0.08, unseen
     # far from convex
     assert m.volume < 0.5 * m.convex_hull.volume
@@ -122,6 +125,25 @@ def test_statue_skirt_is_solid_with_an_overhanging_hem(meshes):
     assert m.area_faces[under].sum() > 0.1
 
 
+def test_statue_cape_lies_on_the_back_and_the_arm_loop_is_open(meshes):
+    m = meshes["statue"]
+    base = m.vertices[m.vertices[:, 2] < 1e-9]
+    axis = (base.min(axis=0) + base.max(axis=0)) / 2.0
+    # behind the figure (+x) the torso and the cape are one solid: going back from the axis,
+    # once outside the surface, nothing is inside again (no gap between cape and back)
+    xs = np.linspace(axis[0], axis[0] + 0.4, 401)
+    for z in (0.85, 0.95, 1.05, 1.15, 1.25, 1.35):
+        inside = m.contains(np.column_stack([xs, np.full_like(xs, axis[1]), np.full_like(xs, z)]))
+        first_out = np.argmin(inside)
+        assert inside[0] and not inside[first_out:].any(), z
+    # the akimbo arm (-y) leaves a wide opening between itself and the torso at elbow height
+    ys = np.linspace(axis[1] - 0.7, axis[1], 701)
+    inside = m.contains(np.column_stack([np.full_like(ys, axis[0]), ys, np.full_like(ys, 1.25)]))
+    hit = np.nonzero(inside)[0]
+    gap = (~inside[hit[0]:hit[-1] + 1]).sum() * (ys[1] - ys[0])
+    assert gap > 0.16, gap  # measured 0.189 m
+
+
 def _cone_directions(normals: np.ndarray, rings_deg=(20.0, 40.0, 60.0),
                      per_ring=(6, 10, 14)) -> np.ndarray:
     """(P, K, 3) unit directions: each normal itself plus rings around it out to 60 degrees."""
@@ -141,8 +163,8 @@ def test_statue_has_no_closed_pockets(meshes):
     """Almost every surface point has a clear ray within 60 degrees of its outward normal.
 
     Points inside a pocket that opens only downwards (like a hollow skirt's inner surface) fail.
-    Measured: 0.936 with the solid skirt (0.917 with the old hollow one); the misses are the
-    back of the torso and the inside of the cape, which hangs behind it open at the bottom.
+    Measured: 1.000 with the solid cape lying on the back (0.936 with the old cape hanging
+    behind the torso with a gap open at the bottom, 0.917 with the old hollow skirt).
     """
     m = meshes["statue"]
     pts, fi = trimesh.sample.sample_surface(m, 3000, seed=0)
@@ -154,7 +176,7 @@ def test_statue_has_no_closed_pockets(meshes):
     n_pts, n_dirs = dirs.shape[:2]
     blocked = m.ray.intersects_any(np.repeat(origins, n_dirs, axis=0), dirs.reshape(-1, 3))
     clear = (~blocked.reshape(n_pts, n_dirs)).any(axis=1)
-    assert clear.mean() > 0.92, clear.mean()
+    assert clear.mean() > 0.99, clear.mean()
 
 
 @pytest.mark.skipif(not FAST_RAYS, reason="needs embreex for fast ray casting")
