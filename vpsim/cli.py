@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import logging
 import sys
 from pathlib import Path
@@ -14,6 +15,7 @@ from vpsim.settings import (
     METHODS,
     UP_AXES,
     CameraSettings,
+    FlySettings,
     PlanSettings,
     SceneFile,
     SceneSettings,
@@ -79,7 +81,65 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--patches", type=int, metavar="N", help="number of surface patches")
     plan.add_argument("--iterations", type=int, metavar="N")
     plan.add_argument("--candidates", type=int, metavar="N", help="candidates per iteration")
+    fly = sub.add_parser("fly", help="fly a plan with the simulated drone and capture images")
+    fly.add_argument("plan", type=Path, help="plan.json (or the folder holding it)")
+    fly.add_argument("-o", "--output", required=True, type=Path, help="flight folder")
+    fly.add_argument("--seed", type=int, help="seed of wind gusts and telemetry noise")
+    fly.add_argument("--wind", type=float, metavar="M/S", help="mean wind speed")
+    fly.add_argument("--wind-direction", type=float, metavar="DEG",
+                     help="direction the wind blows towards (from +X, counter-clockwise)")
+    fly.add_argument("--gusts", type=float, metavar="M/S", help="gust standard deviation")
+    fly.add_argument("--gnss-noise", type=float, metavar="M",
+                     help="telemetry position noise (std dev per axis)")
+    fly.add_argument("--attitude-noise", type=float, metavar="DEG",
+                     help="telemetry attitude noise (std dev per axis)")
+    fly.add_argument("--calm", action="store_true",
+                     help="no wind, no gusts, no telemetry noise")
+    fly.add_argument("--image-scale", type=float, metavar="F",
+                     help="rendered size / plan's pixel count (default 1/3)")
+    fly.add_argument("--distortion", type=_fod, metavar="K1,K2",
+                     help="OpenCV radial distortion of the rendered images")
+    fly.add_argument("--safety-margin", type=float, metavar="M",
+                     help="clearance kept from the target (default 0.8 x FOD min)")
+    fly.add_argument("--speed", type=float, metavar="M/S", help="cruise speed")
     return parser
+
+
+def fly_settings_from_args(args: argparse.Namespace) -> FlySettings:
+    settings = FlySettings()
+    if args.calm:
+        settings = dataclasses.replace(settings, wind_mps=0.0, gust_mps=0.0, gnss_noise_m=0.0,
+                                       attitude_noise_deg=0.0)
+    settings = _override(settings, {
+        "seed": args.seed, "wind_mps": args.wind, "wind_direction_deg": args.wind_direction,
+        "gust_mps": args.gusts, "gnss_noise_m": args.gnss_noise,
+        "attitude_noise_deg": args.attitude_noise, "image_scale": args.image_scale,
+        "safety_margin_m": args.safety_margin, "cruise_speed_mps": args.speed})
+    if args.distortion is not None:
+        settings = _override(settings, {"distortion_k1": args.distortion[0],
+                                        "distortion_k2": args.distortion[1]})
+    settings.validate()
+    return settings
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    from vpsim.fly import run_flight
+
+    captures = run_flight(args.plan, args.output, fly_settings_from_args(args))
+    record = json.loads(captures.read_text())
+    summary = record["summary"]
+    pos, ang = summary["position_error_m"], summary["direction_error_deg"]
+    print(f"flight: {summary['n_captured']} of {summary['n_planned']} viewpoints captured "
+          f"({summary['n_missed']} missed, {summary['n_skipped']} skipped); route "
+          f"{summary['route_length_m']:.1f} m, {summary['sim_time_s']:.0f} s simulated in "
+          f"{summary['wall_time_s']:.0f} s")
+    if pos["median"] is not None:
+        print(f"pose error at capture: median {pos['median'] * 100:.1f} cm, "
+              f"{ang['median']:.2f} deg (p90 {pos['p90'] * 100:.1f} cm, {ang['p90']:.2f} deg)")
+    for item in record["skipped"] + record["missed"]:
+        print(f"warning: viewpoint {item['viewpoint_id']}: {item['reason']}", file=sys.stderr)
+    print(f"wrote {captures}")
+    return 0
 
 
 def resolve_target(target: str) -> SceneFile:
@@ -141,8 +201,6 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def _summarise_plan(plan_json: Path) -> None:
-    import json
-
     plan = json.loads(plan_json.read_text())
     t = plan["timings_s"]
     print(f"{plan['method']} plan: {plan['n_viewpoints']} viewpoints from "
@@ -154,7 +212,7 @@ def _summarise_plan(plan_json: Path) -> None:
     print(f"wrote {plan_json}")
 
 
-COMMANDS = {"plan": cmd_plan}
+COMMANDS = {"plan": cmd_plan, "fly": cmd_fly}
 
 
 def main(argv: list[str] | None = None) -> int:

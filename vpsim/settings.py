@@ -110,7 +110,7 @@ class PlanSettings:
     fod_min_m: float = 0.5
     fod_max_m: float = 5.0
     max_incidence_deg: float = 80.0
-    min_altitude_m: float = 0.0
+    min_altitude_m: float = 0.3  # the lowest a camera drone holds its camera (Phantom-class)
     iterations: int = 3
     candidates_per_iteration: int = 1500
     direction_noise: float = 0.1  # std dev of the Gaussian added to the unit direction (Eq. 4)
