@@ -14,7 +14,7 @@ import pybullet
 import pytest
 import trimesh
 
-from vpsim.camera import Intrinsics, poses, project
+from vpsim.camera import Intrinsics, fill_triangles, poses, project, silhouette
 from vpsim.scene import build_scene, load_scene
 from vpsim.settings import SceneSettings
 from vpsim.sim import render as R
@@ -110,28 +110,7 @@ def _centroids(seg: np.ndarray, uids: list[int]) -> np.ndarray:
 
 
 def _rasterise(mesh: trimesh.Trimesh, intrinsics: Intrinsics, rot, t) -> np.ndarray:
-    """Pixels (H, W) bool whose centre lies in (or on the edge of) a projected triangle."""
-    uv, depth = project(np.asarray(mesh.vertices), rot[None], t[None], intrinsics)
-    assert depth.min() > 0
-    return _rasterise_uv(uv[0], mesh.faces, intrinsics)
-
-
-def _rasterise_uv(uv: np.ndarray, faces: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
-    tri = uv[np.asarray(faces)]  # (F, 3, 2)
-    h, w = intrinsics.height, intrinsics.width
-    out = np.zeros((h, w), dtype=bool)
-    lo = np.clip(np.ceil(tri.min(axis=1)), 0, [w, h]).astype(int)
-    hi = np.clip(np.floor(tri.max(axis=1)), -1, [w - 1, h - 1]).astype(int)
-    for f in np.nonzero(np.all(hi >= lo, axis=1))[0]:
-        (x0, y0), (x1, y1) = lo[f], hi[f]
-        py, px = np.mgrid[y0 : y1 + 1, x0 : x1 + 1]
-        a, b, c = tri[f]
-        e = [(q[0] - p[0]) * (py - p[1]) - (q[1] - p[1]) * (px - p[0])
-             for p, q in ((a, b), (b, c), (c, a))]
-        inside = ((e[0] >= 0) & (e[1] >= 0) & (e[2] >= 0)) | ((e[0] <= 0) & (e[1] <= 0)
-                                                              & (e[2] <= 0))
-        out[y0 : y1 + 1, x0 : x1 + 1] |= inside
-    return out
+    return silhouette(mesh.vertices, mesh.faces, intrinsics, rot, t)
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -379,7 +358,8 @@ def test_distorted_markers_land_on_distorted_projections(client, renderer, scene
         # straight edges stay straight enough), the image differs from the ideal one
         distorted = trimesh.Trimesh(scene.target.vertices, scene.target.faces, process=False)
         uv_v, _ = project(np.asarray(distorted.vertices), rot[None], t[None], k)
-        expected_mask = _rasterise_uv(distort_points(uv_v[0], k, k1, k2), distorted.faces, k)
+        expected_mask = fill_triangles(distort_points(uv_v[0], k, k1, k2), distorted.faces, k.width,
+                                       k.height)
         iou = _iou(frame.mask, expected_mask)
         print(f"\ndistorted mask IoU {iou:.4f}")
         assert iou >= 0.98
