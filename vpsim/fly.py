@@ -155,6 +155,7 @@ class Mission:
         self.margin = (settings.safety_margin_m if settings.safety_margin_m is not None
                        else 0.8 * float(constraints["fod_min_m"]))
         self.telemetry: list[list[float]] = []
+        self.render_wall_s = 0.0
 
     # -- route --------------------------------------------------------------------------
     def _route(self):
@@ -206,6 +207,7 @@ class Mission:
         self.steps_per_control = s.physics_hz // s.control_hz
         self.rotors = np.zeros(4)
         captures = []
+        flight_start = time.perf_counter()
         try:
             order = [int(i) for i in route.order]
             bar = tqdm(total=len(order), desc="flight", unit="view", disable=None, leave=False)
@@ -227,6 +229,7 @@ class Mission:
             self._fly_leg(home, None, len(route.legs) - 1, hold=False,
                           timeout_extra=s.capture_timeout_s)
             sim_time = world.time_s
+            self.flight_wall_s = time.perf_counter() - flight_start
         finally:
             renderer.close()
             world.close()
@@ -286,7 +289,9 @@ class Mission:
         rotation, translation = self.world.camera_pose()
         distortion = ((s.distortion_k1, s.distortion_k2)
                       if (s.distortion_k1 or s.distortion_k2) else None)
+        start = time.perf_counter()
         frame = self.renderer.render(self.plan.intrinsics, rotation, translation, distortion)
+        self.render_wall_s += time.perf_counter() - start
         name = f"vp_{view.id:04d}.png"
         artifacts.write_bytes(self.out_dir / "images" / name, _png(frame.rgb[:, :, ::-1]))
         artifacts.write_bytes(self.out_dir / "masks" / name,
@@ -354,6 +359,11 @@ class Mission:
                 "n_skipped": len(skipped),
                 "route_length_m": route.length_m,
                 "sim_time_s": sim_time,
+                # the flight loop's wall time without rendering, and the rendering's
+                "simulation_wall_s": self.flight_wall_s - self.render_wall_s,
+                "render_wall_s": self.render_wall_s,
+                "simulation_realtime_factor": sim_time / max(1e-9, self.flight_wall_s
+                                                             - self.render_wall_s),
                 "position_error_m": _stats(pos_err),
                 "direction_error_deg": _stats(dir_err),
             },
