@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from step_response import step_metrics
 
 from vpsim.camera import look_rotations
 from vpsim.control import (
@@ -79,23 +80,12 @@ def _at(setpoint, t, yaw, velocity_limit):
     return (position, yaw, velocity_limit, *feedforward)
 
 
-def step_metrics(log, start, target):
-    """(time after which the error stays < 0.1 m, overshoot fraction along the step)."""
-    start, target = np.asarray(start, float), np.asarray(target, float)
-    err = np.linalg.norm(log - target, axis=1)
-    outside = np.nonzero(err >= 0.1)[0]
-    settle = (outside[-1] + 1) / PHYSICS_HZ if outside.size else 0.0
-    length = np.linalg.norm(target - start)
-    progress = (log - start) @ ((target - start) / length)
-    return settle, (progress.max() - length) / length
-
-
 @pytest.mark.parametrize("target", [(5.0, 0.0, 2.0), (0.0, -5.0, 2.0), (0.0, 0.0, 7.0)],
                          ids=["x", "y", "up"])
 def test_five_metre_steps_settle_within_8_s_without_overshoot(target):
     start = (0.0, 0.0, 2.0)
     log, state = simulate(start, target, 10.0)
-    settle, overshoot = step_metrics(log, start, target)
+    settle, overshoot = step_metrics(log, start, target, PHYSICS_HZ)
     assert settle <= 8.0
     assert overshoot <= 0.10
     assert np.linalg.norm(state.position - target) < 0.03
@@ -105,7 +95,7 @@ def test_five_metre_steps_settle_within_8_s_without_overshoot(target):
 def test_descent_step_respects_the_descent_limit_and_settles():
     start, target = (0.0, 0.0, 7.0), (0.0, 0.0, 2.0)
     log, _ = simulate(start, target, 10.0)
-    settle, overshoot = step_metrics(log, start, target)
+    settle, overshoot = step_metrics(log, start, target, PHYSICS_HZ)
     assert settle <= 8.0 and overshoot <= 0.10
     vz = np.diff(log[:, 2]) * PHYSICS_HZ
     assert vz.min() > -PARAMS.max_descent_mps - 0.1

@@ -6,6 +6,7 @@ import time
 import numpy as np
 import pybullet as p
 import pytest
+from step_response import step_metrics
 
 from vpsim.control import (
     CascadedController,
@@ -42,16 +43,6 @@ def fly(world, target, seconds, yaw=0.0, wind=(0.0, 0.0, 0.0), direction=None,
     return log
 
 
-def step_metrics(log, start, target):
-    start, target = np.asarray(start, float), np.asarray(target, float)
-    err = np.linalg.norm(log - target, axis=1)
-    outside = np.nonzero(err >= 0.1)[0]
-    settle = (outside[-1] + 1) / PHYSICS_HZ if outside.size else 0.0
-    length = np.linalg.norm(target - start)
-    progress = (log - start) @ ((target - start) / length)
-    return settle, (progress.max() - length) / length
-
-
 @pytest.fixture
 def world():
     w = SimWorld(PARAMS, PHYSICS_HZ, start_position=(0.0, 0.0, 2.0))
@@ -62,7 +53,7 @@ def world():
 @pytest.mark.parametrize("target", [(5.0, 0.0, 2.0), (0.0, 0.0, 7.0)], ids=["x", "up"])
 def test_five_metre_steps_in_pybullet(world, target):
     log = fly(world, target, 9.0)
-    settle, overshoot = step_metrics(log, (0.0, 0.0, 2.0), target)
+    settle, overshoot = step_metrics(log, (0.0, 0.0, 2.0), target, PHYSICS_HZ)
     assert settle <= 8.0
     assert overshoot <= 0.10
     assert np.linalg.norm(log[-1] - target) < 0.03
