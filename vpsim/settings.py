@@ -190,6 +190,33 @@ class FlySettings:
 
 
 @dataclass(frozen=True)
+class ReconSettings:
+    """How `vpsim reconstruct` rebuilds the target from a flight folder."""
+
+    mode: str = "sfm"  # "sfm": incremental SfM; "known-poses": triangulate telemetry poses
+    dense: str = "auto"  # "auto" (CUDA if available, else CPU), "cpu", "cuda", "off"
+    matching: str = "auto"  # "auto" (exhaustive up to exhaustive_max images), "exhaustive",
+    #                         "spatial" (pairs from telemetry positions)
+    exhaustive_max: int = 60
+    max_features: int = 8192  # SIFT features per image
+    min_registered: int = 3  # fewer registered images is a failure
+    dense_max_image_size: int = 1000  # CPU MVS works on images at most this wide
+    use_masks: bool = True  # dense stereo only where the flight's masks say the target is
+    seed: int = 0
+
+    def validate(self, source: Path | None = None) -> None:
+        choices = {"mode": ("sfm", "known-poses"), "dense": ("auto", "cpu", "cuda", "off"),
+                   "matching": ("auto", "exhaustive", "spatial")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise InputError(f"{name} must be one of {', '.join(allowed)}, not "
+                                 f"{getattr(self, name)!r}", source)
+        if self.exhaustive_max < 2 or self.max_features < 100 or self.min_registered < 2:
+            raise InputError("exhaustive_max >= 2, max_features >= 100, min_registered >= 2",
+                             source)
+
+
+@dataclass(frozen=True)
 class SceneFile:
     """A parsed scene file: the mesh it names and the settings of each section."""
 
