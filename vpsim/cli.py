@@ -17,6 +17,7 @@ from vpsim.settings import (
     CameraSettings,
     FlySettings,
     PlanSettings,
+    ReconSettings,
     SceneFile,
     SceneSettings,
     apply_variant,
@@ -102,7 +103,90 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--safety-margin", type=float, metavar="M",
                      help="clearance kept from the target (default 0.8 x FOD min)")
     fly.add_argument("--speed", type=float, metavar="M/S", help="cruise speed")
+    recon = sub.add_parser("reconstruct", help="rebuild the target from a flight's images")
+    recon.add_argument("flight", type=Path, help="flight folder (holding captures.json)")
+    recon.add_argument("-o", "--output", required=True, type=Path, help="reconstruction folder")
+    recon.add_argument("--mode", choices=("sfm", "known-poses"))
+    recon.add_argument("--dense", choices=("auto", "cpu", "cuda", "off"))
+    recon.add_argument("--matching", choices=("auto", "exhaustive", "spatial"))
+    recon.add_argument("--no-masks", action="store_true",
+                       help="dense stereo over whole images, not only the target's masks")
+
+    evaluate = sub.add_parser("evaluate", help="claimed coverage vs the reconstruction")
+    evaluate.add_argument("plan", type=Path, help="plan.json (or the folder holding it)")
+    evaluate.add_argument("recon", type=Path, help="reconstruction folder")
+    evaluate.add_argument("-o", "--output", required=True, type=Path, help="evaluation folder")
+    evaluate.add_argument("--tau", type=float, metavar="M",
+                          help="distance threshold (default 0.5 %% of the bounding diagonal)")
     return parser
+
+
+def recon_settings_from_args(args: argparse.Namespace) -> ReconSettings:
+    settings = _override(ReconSettings(), {"mode": args.mode, "dense": args.dense,
+                                           "matching": args.matching})
+    if args.no_masks:
+        settings = dataclasses.replace(settings, use_masks=False)
+    settings.validate()
+    return settings
+
+
+def dense_backend(choice: str):
+    """The dense stereo for ``--dense``: CPU multi-view stereo (OpenCV), or None for off."""
+    import pycolmap
+
+    if choice == "off":
+        return None
+    if choice == "cuda" and not pycolmap.has_cuda:
+        raise InputError("--dense cuda: this pycolmap was built without CUDA (install "
+                         "pycolmap-cuda12 on a machine with an NVIDIA GPU), use --dense cpu")
+    if choice == "cuda" or (choice == "auto" and pycolmap.has_cuda):
+        log.warning("CUDA patch-match stereo is not wired in yet; using the CPU stereo")
+    from vpsim.mvs import dense_cpu
+
+    return dense_cpu
+
+
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from vpsim.reconstruct import ReconstructionFailed, run_reconstruction
+
+    settings = recon_settings_from_args(args)
+    try:
+        summary_path = run_reconstruction(args.flight, args.output, settings,
+                                          dense=dense_backend(settings.dense))
+    except ReconstructionFailed as exc:
+        print(f"vpsim: reconstruction failed: {exc} (see {args.output / 'summary.json'})",
+              file=sys.stderr)
+        return 1
+    summary = json.loads(summary_path.read_text())
+    dense = summary.get("dense") or {}
+    print(f"reconstruction: {summary['registered']} of {summary['n_images']} images "
+          f"registered, {summary['n_points']} sparse points, mean reprojection error "
+          f"{summary['mean_reprojection_error_px']:.2f} px; dense: {dense.get('method')} "
+          f"({dense.get('n_points', 0)} points)")
+    for name in summary.get("unregistered_names", []):
+        print(f"warning: image {name} not registered", file=sys.stderr)
+    for name in summary.get("missing_images", []):
+        print(f"warning: image {name} is missing from the flight folder", file=sys.stderr)
+    print(f"wrote {summary_path}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from vpsim.evaluate import run_evaluation
+
+    plan = args.plan / "plan.json" if args.plan.is_dir() else args.plan
+    metrics_path = run_evaluation(plan, args.recon, args.output, args.tau)
+    m = json.loads(metrics_path.read_text())
+    patches = m["patches"]
+    print(f"claimed coverage {100 * m['claimed_coverage']:.1f} %, realised "
+          f"{100 * m['realised_coverage']:.1f} % of patches; completeness "
+          f"{100 * m['completeness']:.1f} %, precision {100 * m['precision']:.1f} % at tau = "
+          f"{1000 * m['tau_m']:.1f} mm; {patches['claimed_not_realised']} patches claimed "
+          f"but not realised")
+    if m.get("failure"):
+        print(f"warning: the reconstruction failed: {m['failure']}", file=sys.stderr)
+    print(f"wrote {metrics_path.parent / 'report.html'}")
+    return 0
 
 
 def fly_settings_from_args(args: argparse.Namespace) -> FlySettings:
@@ -212,7 +296,8 @@ def _summarise_plan(plan_json: Path) -> None:
     print(f"wrote {plan_json}")
 
 
-COMMANDS = {"plan": cmd_plan, "fly": cmd_fly}
+COMMANDS = {"plan": cmd_plan, "fly": cmd_fly, "reconstruct": cmd_reconstruct,
+            "evaluate": cmd_evaluate}
 
 
 def main(argv: list[str] | None = None) -> int:
