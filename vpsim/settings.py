@@ -198,7 +198,7 @@ class ReconSettings:
     matching: str = "auto"  # "auto" (exhaustive up to exhaustive_max images), "exhaustive",
     #                         "spatial" (pairs from telemetry positions)
     exhaustive_max: int = 60
-    max_features: int = 8192  # SIFT features per image
+    max_features: int = 4096  # SIFT features per image (8192 doubles matching for ~no gain)
     min_registered: int = 3  # fewer registered images is a failure
     dense_max_image_size: int = 1000  # CPU MVS works on images at most this wide
     use_masks: bool = True  # dense stereo only where the flight's masks say the target is

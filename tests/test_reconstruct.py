@@ -1,0 +1,243 @@
+"""`vpsim reconstruct` (vpsim.reconstruct) on a small real flight: SfM registration, the Sim3
+to the telemetry checked against the true poses, points on the target, known-poses
+triangulation, a dense callable, missing images, bad folders and a failed reconstruction."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from vpsim.cli import main
+from vpsim.errors import InputError
+from vpsim.reconstruct import (
+    ReconstructionFailed,
+    load_reconstruction,
+    ransac_sim3,
+    read_points_ply,
+    run_reconstruction,
+    spatial_pairs,
+    umeyama,
+)
+from vpsim.settings import ReconSettings
+
+N_VIEWS = 10
+IMAGE_SCALE = "0.25"  # 3000 x 2000 -> 750 x 500
+GNSS_NOISE_M = 0.01
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    """A 10-view flight of the statue: the plan's views within the narrowest azimuth window
+    (so that they overlap), flown without wind, with 1 cm telemetry noise."""
+    work = tmp_path_factory.mktemp("recon")
+    assert main(["-q", "plan", "statue", "-o", str(work / "plan"), "--candidates", "300",
+                 "--iterations", "1"]) == 0
+    plan = json.loads((work / "plan" / "plan.json").read_text())
+    views = plan["viewpoints"]
+    azimuth = np.array([np.arctan2(v["position"][1], v["position"][0]) for v in views])
+    order = np.argsort(azimuth)
+    wrapped = np.concatenate([azimuth[order], azimuth[order] + 2 * np.pi])
+    first = int(np.argmin([wrapped[i + N_VIEWS - 1] - wrapped[i] for i in range(len(views))]))
+    pick = sorted(int(order[(first + k) % len(views)]) for k in range(N_VIEWS))
+    plan["viewpoints"] = [views[i] for i in pick]
+    subset = work / "plan" / "plan_subset.json"
+    subset.write_text(json.dumps(plan))
+    assert main(["-q", "fly", str(subset), "-o", str(work / "flight"), "--wind", "0",
+                 "--gusts", "0", "--gnss-noise", str(GNSS_NOISE_M), "--image-scale",
+                 IMAGE_SCALE]) == 0
+    return work / "flight"
+
+
+@pytest.fixture(scope="module")
+def captures(flight):
+    return json.loads((flight / "captures.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def target(flight, captures):
+    plan_path = (flight / captures["plan"]).resolve()
+    plan = json.loads(plan_path.read_text())
+    mesh = trimesh.load(plan_path.parent / plan["scene"]["mesh"], process=False)
+    return mesh, float(plan["scene"]["diagonal_m"])
+
+
+@pytest.fixture(scope="module")
+def sfm(flight, tmp_path_factory):
+    out = tmp_path_factory.mktemp("sfm") / "recon"
+    return run_reconstruction(flight, out, ReconSettings(mode="sfm", dense="off"))
+
+
+def _actual(captures):
+    return {c["image"].split("/", 1)[1]: np.array(c["actual"]["position"])
+            for c in captures["captures"]}
+
+
+def test_sfm_registers_and_aligns_to_the_true_poses(sfm, captures):
+    summary, rec = load_reconstruction(sfm.parent)
+    assert summary["schema"] == "vpsim.recon/1" and summary["failure"] is None
+    assert summary["n_images"] == N_VIEWS and summary["missing_images"] == []
+    assert summary["registered"] >= 0.8 * N_VIEWS
+    assert summary["registered"] == rec.num_reg_images() == len(summary["registered_names"])
+    assert sorted(summary["registered_names"] + summary["unregistered_names"]) == sorted(
+        _actual(captures))
+    assert 0 < summary["mean_reprojection_error_px"] < 1.0
+    assert summary["mean_track_length"] > 2
+    assert summary["matching"]["method"] == "exhaustive"
+    camera = next(iter(rec.cameras.values()))
+    k = captures["camera"]
+    np.testing.assert_allclose(camera.params, [k["fx"], k["fy"], k["cx"] + 0.5,
+                                               k["cy"] + 0.5], atol=1e-9)  # held fixed
+    alignment = summary["alignment"]
+    assert alignment["target"] == "telemetry"
+    assert alignment["n_inliers"] == summary["registered"]
+    assert alignment["residuals_m"]["max"] < 0.05
+    # the model (in the world frame after the Sim3 from telemetry) against the TRUE poses
+    actual = _actual(captures)
+    errors = [np.linalg.norm(image.projection_center() - actual[image.name])
+              for image in rec.images.values() if image.has_pose]
+    assert len(errors) == summary["registered"] and max(errors) < 0.05
+    timings = summary["timings_s"]
+    assert timings["total"] >= timings["extraction"] + timings["matching"] > 0
+    assert summary["dense"] == {"method": "off", "n_points": 0}
+
+
+def test_sfm_points_lie_on_the_target_and_the_ground(sfm, target):
+    mesh, diagonal = target
+    summary, rec = load_reconstruction(sfm.parent)
+    points, colours = read_points_ply(sfm.parent / "sparse.ply")
+    assert len(points) == summary["n_points"] == rec.num_points3D() > 50
+    assert colours.shape == (len(points), 3) and colours.max() > 0
+    above = points[points[:, 2] > 0.01 * diagonal]
+    assert len(above) > 20
+    _, distance, _ = trimesh.proximity.closest_point(mesh, above[:2000])
+    assert np.median(distance) < 0.01 * diagonal
+    ground = points[points[:, 2] <= 0.01 * diagonal]
+    if len(ground):
+        assert np.median(np.abs(ground[:, 2])) < 0.005 * diagonal
+    np.testing.assert_array_equal(read_points_ply(sfm.parent / "points.ply")[0], points)
+    log_text = (sfm.parent / "colmap.log").read_text(errors="replace")
+    assert "sift" in log_text.lower() and "bundle" in log_text.lower()
+
+
+def test_a_current_reconstruction_is_skipped(sfm, flight):
+    before = sfm.stat().st_mtime_ns
+    assert run_reconstruction(flight, sfm.parent, ReconSettings(mode="sfm", dense="off")) == sfm
+    assert sfm.stat().st_mtime_ns == before
+
+
+@pytest.fixture(scope="module")
+def known_poses(flight, tmp_path_factory):
+    """Known-poses mode on a copy of the flight with one image deleted, with a stand-in dense
+    callable (it records its arguments and returns the model's points, shifted)."""
+    work = tmp_path_factory.mktemp("known")
+    copy = work / "flight"
+    shutil.copytree(flight, copy)
+    gone = sorted((copy / "images").iterdir())[0]
+    gone.unlink()
+    calls = []
+
+    def dense(rec, image_dir, mask_paths, out_dir, settings):
+        calls.append((rec.num_reg_images(), Path(image_dir), dict(mask_paths), Path(out_dir)))
+        xyz = np.array([p.xyz for p in rec.points3D.values()]) + [0.0, 0.0, 10.0]
+        return xyz, np.full((len(xyz), 3), 7, np.uint8)
+
+    path = run_reconstruction(copy, work / "recon",
+                              ReconSettings(mode="known-poses", dense="cpu"), dense=dense)
+    return path, gone.name, calls, copy
+
+
+def test_known_poses_triangulates_at_the_telemetry_poses(known_poses, captures, target):
+    path, gone, calls, _ = known_poses
+    summary, rec = load_reconstruction(path.parent)
+    assert summary["mode"] == "known-poses" and summary["failure"] is None
+    assert summary["registered"] == N_VIEWS - 1 and summary["n_points"] > 50
+    telemetry = {c["image"].split("/", 1)[1]: c["telemetry"]["cam_from_world"]
+                 for c in captures["captures"]}
+    for image in rec.images.values():
+        pose = image.cam_from_world()
+        np.testing.assert_allclose(pose.rotation.matrix(), telemetry[image.name]["R"],
+                                   atol=1e-9)
+        np.testing.assert_allclose(pose.translation, telemetry[image.name]["t"], atol=1e-9)
+    mesh, diagonal = target
+    points, _ = read_points_ply(path.parent / "sparse.ply")
+    above = points[points[:, 2] > 0.01 * diagonal]
+    _, distance, _ = trimesh.proximity.closest_point(mesh, above[:2000])
+    assert np.median(distance) < 0.01 * diagonal
+
+
+def test_missing_images_are_named_and_dense_points_used(known_poses):
+    path, gone, calls, copy = known_poses
+    summary = json.loads(path.read_text())
+    assert summary["missing_images"] == [gone] and summary["n_images"] == N_VIEWS
+    assert gone not in summary["registered_names"] + summary["unregistered_names"]
+    assert len(calls) == 1
+    n_reg, image_dir, masks, out_dir = calls[0]
+    assert n_reg == N_VIEWS - 1 and image_dir == copy / "images" and out_dir == path.parent
+    assert len(masks) == N_VIEWS - 1 and all(p.is_file() for p in masks.values())
+    assert summary["dense"]["method"] == "cpu"
+    dense_points, dense_colours = read_points_ply(path.parent / "points.ply")
+    sparse_points, _ = read_points_ply(path.parent / "sparse.ply")
+    assert summary["dense"]["n_points"] == len(dense_points) == len(sparse_points)
+    np.testing.assert_allclose(dense_points, sparse_points + [0, 0, 10])
+    assert (dense_colours == 7).all()
+
+
+def test_two_usable_images_fail_with_a_summary(flight, tmp_path):
+    copy = tmp_path / "flight"
+    shutil.copytree(flight, copy)
+    for image in sorted((copy / "images").iterdir())[2:]:
+        image.unlink()
+    out = tmp_path / "recon"
+    with pytest.raises(ReconstructionFailed, match="min_registered"):
+        run_reconstruction(copy, out, ReconSettings())
+    summary, rec = load_reconstruction(out)
+    assert rec is None and "min_registered" in summary["failure"]
+    assert len(summary["missing_images"]) == N_VIEWS - 2
+    assert not (out / "points.ply").exists()
+    with pytest.raises(ReconstructionFailed):  # a current failed record fails again
+        run_reconstruction(copy, out, ReconSettings())
+
+
+def test_not_a_flight_raises_input_error(tmp_path):
+    with pytest.raises(InputError, match="captures.json") as info:
+        run_reconstruction(tmp_path, tmp_path / "out", ReconSettings())
+    assert str(tmp_path) in str(info.value)
+    (tmp_path / "captures.json").write_text('{"schema": "vpsim.plan/1"}')
+    with pytest.raises(InputError, match="schema"):
+        run_reconstruction(tmp_path, tmp_path / "out", ReconSettings())
+    (tmp_path / "captures.json").write_text("{not json")
+    with pytest.raises(InputError, match="readable"):
+        run_reconstruction(tmp_path, tmp_path / "out", ReconSettings())
+
+
+def test_a_flight_without_images_raises_input_error(flight, tmp_path):
+    copy = tmp_path / "flight"
+    shutil.copytree(flight, copy)
+    shutil.rmtree(copy / "images")
+    with pytest.raises(InputError, match="no images"):
+        run_reconstruction(copy, tmp_path / "out", ReconSettings())
+
+
+def test_spatial_pairs_are_symmetric_nearest_neighbours():
+    positions = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [10, 0, 0]], float)
+    assert spatial_pairs(positions, 1) == [(0, 1), (1, 2), (2, 3)]
+    assert len(spatial_pairs(positions, 5)) == 6
+
+
+def test_ransac_sim3_recovers_a_similarity_despite_outliers():
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(30, 3))
+    angle = 0.7
+    rotation = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0],
+                         [0, 0, 1]])
+    dst = 2.5 * src @ rotation.T + [1, 2, 3] + rng.normal(0, 0.001, (30, 3))
+    dst[:5] += 3.0  # outliers
+    scale, r, t = ransac_sim3(src, dst, 0.01)
+    assert scale == pytest.approx(2.5, rel=1e-3)
+    np.testing.assert_allclose(r, rotation, atol=1e-3)
+    np.testing.assert_allclose(t, [1, 2, 3], atol=1e-2)
+    s2, r2, _ = umeyama(src[5:], dst[5:])
+    assert s2 == pytest.approx(2.5, rel=1e-3)
