@@ -130,12 +130,14 @@ def recon_settings_from_args(args: argparse.Namespace) -> ReconSettings:
     return settings
 
 
-def dense_backend(choice: str):
-    """The dense stereo for ``--dense``: CPU multi-view stereo (OpenCV), or None for off."""
+def dense_backend(settings: ReconSettings) -> tuple[ReconSettings, object]:
+    """Resolve ``--dense``: the settings with the method actually used, and the dense stereo
+    function (CPU multi-view stereo on OpenCV) or None for off."""
     import pycolmap
 
+    choice = settings.dense
     if choice == "off":
-        return None
+        return settings, None
     if choice == "cuda" and not pycolmap.has_cuda:
         raise InputError("--dense cuda: this pycolmap was built without CUDA (install "
                          "pycolmap-cuda12 on a machine with an NVIDIA GPU), use --dense cpu")
@@ -143,16 +145,15 @@ def dense_backend(choice: str):
         log.warning("CUDA patch-match stereo is not wired in yet; using the CPU stereo")
     from vpsim.mvs import dense_cpu
 
-    return dense_cpu
+    return dataclasses.replace(settings, dense="cpu"), dense_cpu
 
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
     from vpsim.reconstruct import ReconstructionFailed, run_reconstruction
 
-    settings = recon_settings_from_args(args)
+    settings, dense = dense_backend(recon_settings_from_args(args))
     try:
-        summary_path = run_reconstruction(args.flight, args.output, settings,
-                                          dense=dense_backend(settings.dense))
+        summary_path = run_reconstruction(args.flight, args.output, settings, dense=dense)
     except ReconstructionFailed as exc:
         print(f"vpsim: reconstruction failed: {exc} (see {args.output / 'summary.json'})",
               file=sys.stderr)
