@@ -162,3 +162,15 @@ def test_broken_scene_file_names_the_file_and_key(tmp_path, capsys, box_obj):
     expect_bad_input(capsys, ["plan", str(path), "-o", str(tmp_path / "o")], "s.toml", "colour")
     path = write(tmp_path / "t.toml", "[scene\nmesh=")
     expect_bad_input(capsys, ["plan", str(path), "-o", str(tmp_path / "o")], "t.toml", "toml")
+
+
+def test_reconstruct_a_folder_that_is_not_a_flight(tmp_path, capsys):
+    (tmp_path / "notaflight").mkdir()
+    expect_bad_input(capsys, ["reconstruct", str(tmp_path / "notaflight"), "-o",
+                              str(tmp_path / "r")], "notaflight", "captures.json")
+
+
+def test_evaluate_without_a_plan(tmp_path, capsys):
+    (tmp_path / "recon").mkdir()
+    expect_bad_input(capsys, ["evaluate", str(tmp_path / "missing.json"), str(tmp_path / "recon"),
+                              "-o", str(tmp_path / "e")], "missing.json")
