@@ -91,7 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="direction the wind blows towards (from +X, counter-clockwise)")
     fly.add_argument("--gusts", type=float, metavar="M/S", help="gust standard deviation")
     fly.add_argument("--gnss-noise", type=float, metavar="M",
-                     help="telemetry position noise (std dev per axis)")
+                     help="telemetry position noise (std dev per horizontal axis)")
+    fly.add_argument("--gnss-vertical-noise", type=float, metavar="M",
+                     help="telemetry altitude noise (std dev)")
     fly.add_argument("--attitude-noise", type=float, metavar="DEG",
                      help="telemetry attitude noise (std dev per axis)")
     fly.add_argument("--calm", action="store_true",
@@ -194,10 +196,11 @@ def fly_settings_from_args(args: argparse.Namespace) -> FlySettings:
     settings = FlySettings()
     if args.calm:
         settings = dataclasses.replace(settings, wind_mps=0.0, gust_mps=0.0, gnss_noise_m=0.0,
-                                       attitude_noise_deg=0.0)
+                                       gnss_vertical_noise_m=0.0, attitude_noise_deg=0.0)
     settings = _override(settings, {
         "seed": args.seed, "wind_mps": args.wind, "wind_direction_deg": args.wind_direction,
         "gust_mps": args.gusts, "gnss_noise_m": args.gnss_noise,
+        "gnss_vertical_noise_m": args.gnss_vertical_noise,
         "attitude_noise_deg": args.attitude_noise, "image_scale": args.image_scale,
         "safety_margin_m": args.safety_margin, "cruise_speed_mps": args.speed})
     if args.distortion is not None:

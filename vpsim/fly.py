@@ -297,7 +297,8 @@ class Mission:
         artifacts.write_bytes(self.out_dir / "masks" / name,
                               _png(frame.mask.astype(np.uint8) * 255))
         position = -rotation.T @ translation
-        tel_position = position + self.rng.normal(0.0, s.gnss_noise_m, 3)
+        tel_position = position + self.rng.normal(
+            0.0, [s.gnss_noise_m, s.gnss_noise_m, s.gnss_vertical_noise_m])
         tel_rotation = _perturb(rotation, np.radians(s.attitude_noise_deg), self.rng)
         axis_error = np.degrees(np.arccos(np.clip(rotation[2] @ view.direction, -1.0, 1.0)))
         return {

@@ -36,11 +36,11 @@ from vpsim.settings import ReconSettings
 log = logging.getLogger(__name__)
 
 # Neighbour selection.
-MAX_NEIGHBOURS = 4  # stereo partners per reference view
+MAX_NEIGHBOURS = 6  # stereo partners per reference view (4: -0.6 points of completeness)
 MIN_ANGLE = np.radians(5.0)  # triangulation angle at the scene, lower and upper bound
-MAX_ANGLE = np.radians(45.0)
+MAX_ANGLE = np.radians(55.0)
 BEST_ANGLE = np.radians(20.0)  # preferred angle (accuracy against matching difficulty)
-MIN_ACROSS = 0.4  # sine of the angle between the baseline and either optical axis
+MIN_ACROSS = 0.3  # sine of the angle between the baseline and either optical axis
 MIN_SHARED = 10  # shared sparse points for a view to count as overlapping
 MAX_CHECK_VIEWS = 20  # views used for the multi-view geometric consistency check
 

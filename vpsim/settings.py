@@ -161,7 +161,10 @@ class FlySettings:
     wind_direction_deg: float = 45.0  # direction the wind blows towards, from +X, counter-cw
     gust_mps: float = 0.5  # std dev of the gusts (m/s), first-order filtered noise
     gust_time_s: float = 2.0  # correlation time of the gusts
-    gnss_noise_m: float = 0.02  # std dev of the telemetry position per axis (RTK-class)
+    # std dev of the telemetry position, per horizontal axis and vertically: an RTK camera
+    # drone (DJI Phantom 4 RTK spec: 1 cm + 1 ppm horizontal, 1.5 cm + 1 ppm vertical)
+    gnss_noise_m: float = 0.01
+    gnss_vertical_noise_m: float = 0.015
     attitude_noise_deg: float = 0.1  # std dev of the telemetry camera attitude per axis
     distortion_k1: float = 0.0  # OpenCV radial distortion applied to the images
     distortion_k2: float = 0.0
@@ -177,7 +180,8 @@ class FlySettings:
     def validate(self, source: Path | None = None) -> None:
         if not 0 < self.image_scale <= 4:
             raise InputError(f"image scale must be in (0, 4], not {self.image_scale}", source)
-        for name in ("wind_mps", "gust_mps", "gnss_noise_m", "attitude_noise_deg"):
+        for name in ("wind_mps", "gust_mps", "gnss_noise_m", "gnss_vertical_noise_m",
+                     "attitude_noise_deg"):
             value = getattr(self, name)
             if not (_finite(value) and value >= 0):
                 raise InputError(f"{name} must be a non-negative number, not {value}", source)
