@@ -89,3 +89,22 @@ def current_record(json_path: Path, schema: str, input_hash: str) -> dict | None
 def relative_path(path: Path, start: Path) -> str:
     """``path`` relative to the folder ``start``, POSIX style (how JSON files name files)."""
     return Path(os.path.relpath(Path(path).resolve(), Path(start).resolve())).as_posix()
+
+
+def read_record(path: Path, schema: str | None = None, missing: str = "no such file") -> dict:
+    """A stage's JSON record (a JSON object, of ``schema`` when given); anything else raises
+    InputError naming the file: ``missing`` when it does not exist."""
+    from vpsim.errors import InputError
+
+    path = Path(path)
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise InputError(missing, path) from exc
+    except (OSError, ValueError) as exc:
+        raise InputError(f"not a readable {path.name} ({exc})", path) from exc
+    if not isinstance(record, dict):
+        raise InputError(f"not a {path.name} (expected a JSON object)", path)
+    if schema is not None and record.get("schema") != schema:
+        raise InputError(f"schema is {record.get('schema')!r}, expected {schema!r}", path)
+    return record

@@ -258,18 +258,6 @@ def confusion(claimed: np.ndarray, realised: np.ndarray) -> dict:
 
 # -- inputs -----------------------------------------------------------------------------------
 
-def _read_json(path: Path, what: str) -> dict:
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise InputError(f"no {what}", path) from exc
-    except (OSError, ValueError) as exc:
-        raise InputError(f"not a readable {what} ({exc})", path) from exc
-    if not isinstance(data, dict):
-        raise InputError(f"not a {what} (expected a JSON object)", path)
-    return data
-
-
 def _load_mesh(path: Path, what: str) -> trimesh.Trimesh:
     if not path.is_file():
         raise InputError(f"the plan's {what} mesh is missing", path)
@@ -333,7 +321,7 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
     plan_path, recon_dir, out_dir = Path(plan_path), Path(recon_dir), Path(out_dir)
     if plan_path.is_dir():
         plan_path = plan_path / "plan.json"
-    plan = _read_json(plan_path, "plan.json (run the plan stage first)")
+    plan = artifacts.read_record(plan_path, missing="no plan.json (run the plan stage first)")
     if plan.get("schema") != PLAN_SCHEMA:
         raise InputError(f"schema is {plan.get('schema')!r}, expected {PLAN_SCHEMA!r}",
                          plan_path)
@@ -348,7 +336,8 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
     if not recon_dir.is_dir():
         raise InputError("no reconstruction folder", recon_dir)
     summary_path = recon_dir / "summary.json"
-    summary = _read_json(summary_path, "summary.json (run the reconstruct stage first)")
+    summary = artifacts.read_record(summary_path,
+                                    missing="no summary.json (run the reconstruct stage first)")
     if summary.get("schema") != RECON_SCHEMA:
         raise InputError(f"schema is {summary.get('schema')!r}, expected {RECON_SCHEMA!r}",
                          summary_path)
@@ -383,7 +372,7 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
         raise InputError(f"tau must be a positive number of metres, not {tau_m}")
     captures = None
     if captures_path is not None and captures_path.is_file():
-        captures = _read_json(captures_path, "captures.json")
+        captures = artifacts.read_record(captures_path, missing="no captures.json")
     elif captures_path is not None:
         log.warning("no flight record at %s: pose errors and capture failures are not reported",
                     captures_path)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import json
 import logging
 import time
 from dataclasses import dataclass
@@ -83,15 +82,7 @@ def load_plan(path: Path, image_scale: float = 1.0) -> LoadedPlan:
     path = Path(path)
     if path.is_dir():
         path = path / "plan.json"
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise InputError("no such file", path) from exc
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"not a readable plan.json ({exc})", path) from exc
-    if not isinstance(data, dict) or data.get("schema") != PLAN_SCHEMA:
-        found = data.get("schema") if isinstance(data, dict) else type(data).__name__
-        raise InputError(f"schema is {found!r}, expected {PLAN_SCHEMA!r}", path)
+    data = artifacts.read_record(path, PLAN_SCHEMA)
     try:
         camera = data["camera"]
         views = [PlannedView(int(v["id"]), np.asarray(v["position"], float),

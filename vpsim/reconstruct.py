@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import logging
 import os
 import shutil
@@ -78,13 +77,7 @@ def load_flight(flight_dir: Path) -> Flight:
     path = flight_dir if flight_dir.name == "captures.json" else flight_dir / "captures.json"
     if not path.is_file():
         raise InputError("not a flight folder (no captures.json)", flight_dir)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"not a readable captures.json ({exc})", path) from exc
-    if not isinstance(data, dict) or data.get("schema") != CAPTURES_SCHEMA:
-        found = data.get("schema") if isinstance(data, dict) else type(data).__name__
-        raise InputError(f"schema is {found!r}, expected {CAPTURES_SCHEMA!r}", path)
+    data = artifacts.read_record(path, CAPTURES_SCHEMA)
     root = path.parent
     try:
         camera = {k: float(data["camera"][k]) for k in ("fx", "fy", "cx", "cy")}
@@ -168,15 +161,8 @@ def load_reconstruction(recon_dir: Path):
 
     recon_dir = Path(recon_dir)
     path = recon_dir / "summary.json"
-    try:
-        summary = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise InputError("not a reconstruction folder (no summary.json)", recon_dir) from exc
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"not a readable summary.json ({exc})", path) from exc
-    if not isinstance(summary, dict) or summary.get("schema") != RECON_SCHEMA:
-        found = summary.get("schema") if isinstance(summary, dict) else type(summary).__name__
-        raise InputError(f"schema is {found!r}, expected {RECON_SCHEMA!r}", path)
+    summary = artifacts.read_record(path, RECON_SCHEMA,
+                                    missing="not a reconstruction folder (no summary.json)")
     if summary.get("failure") or not (recon_dir / "sparse").is_dir():
         return summary, None
     return summary, pycolmap.Reconstruction(str(recon_dir / "sparse"))

@@ -16,7 +16,6 @@ preview.png, scene.json (see ``build_scene``).
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
 import time
@@ -33,6 +32,7 @@ from scipy.sparse import csgraph
 from vpsim import remesh, texture
 from vpsim.artifacts import (
     current_record,
+    read_record,
     relative_path,
     settings_hash,
     write_bytes,
@@ -110,15 +110,7 @@ def load_scene(path: Path) -> Scene:
     """Load a scene folder (or its scene.json); the patch order of patches.ply is kept."""
     path = Path(path)
     json_path = path / "scene.json" if path.is_dir() else path
-    try:
-        info = json.loads(json_path.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise InputError("no scene.json (run the scene stage first)", json_path) from exc
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"not a valid scene.json ({exc})", json_path) from exc
-    if not isinstance(info, dict) or info.get("schema") != SCENE_SCHEMA:
-        found = info.get("schema") if isinstance(info, dict) else None
-        raise InputError(f"schema is {found!r}, expected {SCENE_SCHEMA!r}", json_path)
+    info = read_record(json_path, SCENE_SCHEMA, missing="no scene.json (run the scene stage first)")
     directory = json_path.parent
     meshes = []
     for key in ("target", "patches"):
