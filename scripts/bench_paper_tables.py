@@ -18,7 +18,6 @@ import argparse
 import json
 import logging
 import resource
-import subprocess
 import sys
 import tempfile
 import time
@@ -28,6 +27,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from bench_common import vpsim  # noqa: E402
 
 from vpsim.cover import greedy_multicover, patch_counts  # noqa: E402
 from vpsim.plan import load_visibility, run_plan  # noqa: E402
@@ -88,10 +89,7 @@ def main() -> int:
 
 def headline(out: Path) -> dict:
     """`vpsim plan statue` as a user runs it: a fresh process, scene and plan stages."""
-    start = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "vpsim.cli", "-q", "plan", "statue", "-o", str(out)],
-                   check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
-    wall = time.perf_counter() - start
+    wall = vpsim("plan", "statue", "-o", str(out))
     plan = json.loads((out / "plan.json").read_text())
     scene = json.loads((out / "scene" / "scene.json").read_text())
     return {"wall_s": wall, "plan_s": plan["timings_s"]["total"],

@@ -14,20 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def vpsim(*args: str) -> float:
-    start = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "vpsim.cli", "-q", *args], check=True, cwd=ROOT,
-                   stdout=subprocess.DEVNULL)
-    return time.perf_counter() - start
+from bench_common import vpsim
 
 
 def main() -> int:
