@@ -23,13 +23,8 @@ SMALL = ["--image-scale", "0.12"]  # 3000 x 2000 -> 360 x 240
 
 
 @pytest.fixture(scope="module")
-def plan_dir(tmp_path_factory):
-    work = tmp_path_factory.mktemp("fly")
-    mesh = trimesh.creation.box((0.8, 0.6, 1.0))
-    (work / "box.obj").write_text(mesh.export(file_type="obj"))
-    assert main(["-q", "plan", str(work / "box.obj"), "-o", str(work / "plan"), "--patches",
-                 "200", "--candidates", "120", "--iterations", "1", "--fod", "1,4"]) == 0
-    return work / "plan"
+def plan_dir(box_plan):
+    return box_plan
 
 
 def fly(capsys, plan, out, *extra):

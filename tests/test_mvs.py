@@ -67,16 +67,12 @@ def _reconstruction(captures, mesh, n_points=2000, seed=0):
 
 
 @pytest.fixture(scope="module")
-def flight(tmp_path_factory):
+def flight(tmp_path_factory, box_plan):
     work = tmp_path_factory.mktemp("mvs")
-    box = trimesh.creation.box((0.8, 0.6, 1.0))
-    (work / "box.obj").write_text(box.export(file_type="obj"))
-    assert main(["-q", "plan", str(work / "box.obj"), "-o", str(work / "plan"), "--patches",
-                 "200", "--candidates", "120", "--iterations", "1", "--fod", "1,4"]) == 0
-    assert main(["-q", "fly", str(work / "plan" / "plan.json"), "-o", str(work / "flight"),
+    assert main(["-q", "fly", str(box_plan / "plan.json"), "-o", str(work / "flight"),
                  "--image-scale", "0.2", "--calm"]) == 0
-    plan = json.loads((work / "plan" / "plan.json").read_text())
-    mesh = trimesh.load(work / "plan" / plan["scene"]["mesh"], force="mesh")
+    plan = json.loads((box_plan / "plan.json").read_text())
+    mesh = trimesh.load(box_plan / plan["scene"]["mesh"], force="mesh")
     captures = json.loads((work / "flight" / "captures.json").read_text())
     return work, mesh, captures
 

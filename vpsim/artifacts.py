@@ -13,6 +13,13 @@ from typing import Any
 
 import numpy as np
 
+# The file formats' schema names (design.md): each record says which format it is.
+SCENE_SCHEMA = "vpsim.scene/1"
+PLAN_SCHEMA = "vpsim.plan/1"
+CAPTURES_SCHEMA = "vpsim.captures/1"
+RECON_SCHEMA = "vpsim.recon/1"
+METRICS_SCHEMA = "vpsim.metrics/1"
+
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 
@@ -108,3 +115,12 @@ def read_record(path: Path, schema: str | None = None, missing: str = "no such f
     if schema is not None and record.get("schema") != schema:
         raise InputError(f"schema is {record.get('schema')!r}, expected {schema!r}", path)
     return record
+
+
+def summary_stats(values) -> dict:
+    """{median, p90, max} of a sequence of numbers (all None when it is empty)."""
+    v = np.asarray(values, dtype=np.float64)
+    if len(v) == 0:
+        return {"median": None, "p90": None, "max": None}
+    return {"median": float(np.median(v)), "p90": float(np.percentile(v, 90)),
+            "max": float(v.max())}

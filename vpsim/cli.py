@@ -45,7 +45,7 @@ def _pair(text: str, sep: str, kind: type = float) -> tuple:
         raise argparse.ArgumentTypeError(f"not numbers: {text!r}") from exc
 
 
-def _fod(text: str) -> tuple[float, float]:
+def _float_pair(text: str) -> tuple[float, float]:
     return _pair(text, ",")
 
 
@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--method", choices=METHODS)
     plan.add_argument("--gamma", type=int, help="coverage frequency (views per patch)")
     plan.add_argument("--seed", type=int)
-    plan.add_argument("--fod", type=_fod, metavar="MIN,MAX", help="field of depth (m)")
+    plan.add_argument("--fod", type=_float_pair, metavar="MIN,MAX", help="field of depth (m)")
     plan.add_argument("--max-incidence", type=float, metavar="DEG",
                       help="viewing-angle limit beta (degrees, in (0, 90])")
     plan.add_argument("--min-altitude", type=float, metavar="M", help="minimum flying height")
@@ -100,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="no wind, no gusts, no telemetry noise")
     fly.add_argument("--image-scale", type=float, metavar="F",
                      help="rendered size / plan's pixel count (default 1/3)")
-    fly.add_argument("--distortion", type=_fod, metavar="K1,K2",
+    fly.add_argument("--distortion", type=_float_pair, metavar="K1,K2",
                      help="OpenCV radial distortion of the rendered images")
     fly.add_argument("--safety-margin", type=float, metavar="M",
                      help="clearance kept from the target (default 0.8 x FOD min)")

@@ -49,9 +49,9 @@ from vpsim.scene import ground_faces
 
 log = logging.getLogger(__name__)
 
-METRICS_SCHEMA = "vpsim.metrics/1"
-PLAN_SCHEMA = "vpsim.plan/1"
-RECON_SCHEMA = "vpsim.recon/1"
+METRICS_SCHEMA = artifacts.METRICS_SCHEMA
+PLAN_SCHEMA = artifacts.PLAN_SCHEMA
+RECON_SCHEMA = artifacts.RECON_SCHEMA
 EVAL_ALGORITHM_VERSION = 1
 TAU_FRACTION = 0.005  # default tau: 0.5 % of the target's bounding-box diagonal
 CURVE_FRACTIONS = (0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02)
@@ -237,14 +237,6 @@ def pose_errors(r_est: np.ndarray, t_est: np.ndarray, r_true: np.ndarray,
     relative = np.einsum("mij,mkj->mik", r_est, r_true)
     cos = (np.trace(relative, axis1=1, axis2=2) - 1.0) / 2.0
     return np.linalg.norm(c_est - c_true, axis=1), np.degrees(np.arccos(np.clip(cos, -1, 1)))
-
-
-def stats(values: np.ndarray) -> dict:
-    v = np.asarray(values, dtype=np.float64)
-    if len(v) == 0:
-        return {"median": None, "p90": None, "max": None}
-    return {"median": float(np.median(v)), "p90": float(np.percentile(v, 90)),
-            "max": float(v.max())}
 
 
 def confusion(claimed: np.ndarray, realised: np.ndarray) -> dict:
@@ -513,8 +505,8 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
         "tau_definition": "given" if tau_m is not None else
         f"{TAU_FRACTION * 100:g} % of the target's bounding-box diagonal",
         "diagonal_m": diagonal,
-        "accuracy_m": {**stats(acc), "mean": float(acc.mean()) if len(acc) else None}
-        if len(acc) else {"median": None, "p90": None, "max": None, "mean": None},
+        "accuracy_m": {**artifacts.summary_stats(acc),
+                       "mean": float(acc.mean()) if len(acc) else None},
         "precision": precision,
         "completeness": completeness,
         "f_score": f,
@@ -523,8 +515,8 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
         "patch_table": table,
         "claimed_not_realised_ids": claimed_not_realised.tolist(),
         "curve": curve,
-        "pose_error": {"n": len(pose_pos), "position_m": stats(pose_pos),
-                       "rotation_deg": stats(pose_rot)},
+        "pose_error": {"n": len(pose_pos), "position_m": artifacts.summary_stats(pose_pos),
+                       "rotation_deg": artifacts.summary_stats(pose_rot)},
         "images": images,
         "points": {
             "file": points_path.name if points_path.is_file() else None,

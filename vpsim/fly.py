@@ -38,8 +38,7 @@ from vpsim.wind import Wind
 
 log = logging.getLogger(__name__)
 
-CAPTURES_SCHEMA = "vpsim.captures/1"
-PLAN_SCHEMA = "vpsim.plan/1"
+CAPTURES_SCHEMA = artifacts.CAPTURES_SCHEMA
 FLY_ALGORITHM_VERSION = 1
 LANDING_HEIGHT_M = 0.15  # the flight ends hovering this low over the take-off point
 ACCELERATION_MPS2 = 1.5  # of the setpoint's speed profile (gentle, as for photography)
@@ -82,7 +81,7 @@ def load_plan(path: Path, image_scale: float = 1.0) -> LoadedPlan:
     path = Path(path)
     if path.is_dir():
         path = path / "plan.json"
-    data = artifacts.read_record(path, PLAN_SCHEMA)
+    data = artifacts.read_record(path, artifacts.PLAN_SCHEMA)
     try:
         camera = data["camera"]
         views = [PlannedView(int(v["id"]), np.asarray(v["position"], float),
@@ -189,7 +188,7 @@ class Mission:
                      np.array([v.position for v in flyable]).reshape(-1, 3), directions,
                      self.out_dir / "route.png")
         missed = [{"viewpoint_id": flyable[int(i)].id, "reason": "unreachable: no free path"}
-                  for i in getattr(route, "unreachable", [])]
+                  for i in route.unreachable]
         world = SimWorld(self.params, s.physics_hz, start_position=route.takeoff + [0, 0, 0.05])
         renderer = Renderer(world.client, self.plan.scene, seed=s.seed)
         self.world, self.renderer = world, renderer
@@ -356,20 +355,12 @@ class Mission:
                 "render_wall_s": self.render_wall_s,
                 "simulation_realtime_factor": sim_time / max(1e-9, self.flight_wall_s
                                                              - self.render_wall_s),
-                "position_error_m": _stats(pos_err),
-                "direction_error_deg": _stats(dir_err),
+                "position_error_m": artifacts.summary_stats(pos_err),
+                "direction_error_deg": artifacts.summary_stats(dir_err),
             },
             "settings": dataclasses.asdict(s),
             "vehicle": dataclasses.asdict(self.params),
         }
-
-
-def _stats(values: list[float]) -> dict:
-    if not values:
-        return {"median": None, "p90": None, "max": None}
-    v = np.asarray(values)
-    return {"median": float(np.median(v)), "p90": float(np.percentile(v, 90)),
-            "max": float(v.max())}
 
 
 class PathProfile:

@@ -37,7 +37,7 @@ from vpsim.visibility import Constraints, PatchArrays, RayCaster, may_see, visib
 
 log = logging.getLogger(__name__)
 
-PLAN_SCHEMA = "vpsim.plan/1"
+PLAN_SCHEMA = artifacts.PLAN_SCHEMA
 PLAN_ALGORITHM_VERSION = 1  # bump when the planner's output for the same inputs changes
 SOLID_PROXY_FACES = 8_000
 

@@ -32,8 +32,8 @@ from vpsim.settings import ReconSettings
 
 log = logging.getLogger(__name__)
 
-RECON_SCHEMA = "vpsim.recon/1"
-CAPTURES_SCHEMA = "vpsim.captures/1"
+RECON_SCHEMA = artifacts.RECON_SCHEMA
+CAPTURES_SCHEMA = artifacts.CAPTURES_SCHEMA
 RECON_ALGORITHM_VERSION = 1
 SPATIAL_NEIGHBOURS = 12  # spatial matching: each image with its k nearest (telemetry) images
 MIN_ALIGNMENT_ERROR_M = 0.05  # Sim3 RANSAC inlier threshold: max(3 x GNSS noise, this)

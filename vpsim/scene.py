@@ -29,7 +29,7 @@ import trimesh
 from scipy import sparse
 from scipy.sparse import csgraph
 
-from vpsim import remesh, texture
+from vpsim import artifacts, remesh, texture
 from vpsim.artifacts import (
     current_record,
     read_record,
@@ -43,7 +43,7 @@ from vpsim.settings import SceneSettings
 
 log = logging.getLogger(__name__)
 
-SCENE_SCHEMA = "vpsim.scene/1"
+SCENE_SCHEMA = artifacts.SCENE_SCHEMA
 SCENE_ALGORITHM_VERSION = 2  # bump when the scene stage's output for the same inputs changes
 GROUND_NORMAL_Z = -0.9  # faces with n_z below this ...
 GROUND_TOLERANCE = 1e-3  # ... and all vertices within this fraction of the diagonal of z = 0
