@@ -183,9 +183,9 @@ class Mission:
         s = self.settings
         flyable, route, skipped = self._route()
         artifacts.write_json(self.out_dir / "route.json", route.to_json())
-        directions = np.array([v.direction for v in flyable]).reshape(-1, 3)
         route_figure(route, self.plan.scene.target,
-                     np.array([v.position for v in flyable]).reshape(-1, 3), directions,
+                     np.array([v.position for v in flyable]).reshape(-1, 3),
+                     np.array([v.direction for v in flyable]).reshape(-1, 3),
                      self.out_dir / "route.png")
         missed = [{"viewpoint_id": flyable[int(i)].id, "reason": "unreachable: no free path"}
                   for i in route.unreachable]
