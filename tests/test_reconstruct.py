@@ -17,6 +17,7 @@ from vpsim.reconstruct import (
     load_reconstruction,
     ransac_sim3,
     read_points_ply,
+    refine_sim3_with_attitudes,
     run_reconstruction,
     spatial_pairs,
     umeyama,
@@ -225,6 +226,48 @@ def test_spatial_pairs_are_symmetric_nearest_neighbours():
     positions = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [10, 0, 0]], float)
     assert spatial_pairs(positions, 1) == [(0, 1), (1, 2), (2, 3)]
     assert len(spatial_pairs(positions, 5)) == 6
+
+
+def _random_rotation(rng: np.random.Generator, std: float = np.pi) -> np.ndarray:
+    axis_angle = rng.normal(0.0, std, 3)
+    angle = np.linalg.norm(axis_angle)
+    k = np.array([[0, -axis_angle[2], axis_angle[1]], [axis_angle[2], 0, -axis_angle[0]],
+                  [-axis_angle[1], axis_angle[0], 0]]) / max(angle, 1e-12)
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))))
+
+
+def test_attitudes_sharpen_the_sim3_rotation():
+    """32 cameras on a 1.5 m ring, 1 cm position noise, 0.1 degree attitude noise: the
+    rotation refined with the attitudes is several times closer to the truth."""
+    rng = np.random.default_rng(3)
+    scale, rotation, translation = 0.8, _random_rotation(rng), np.array([5.0, -2.0, 1.0])
+    errors_positions, errors_refined = [], []
+    for _ in range(20):
+        angles = rng.uniform(0, 2 * np.pi, 32)
+        world = np.stack([1.5 * np.cos(angles), 1.5 * np.sin(angles),
+                          rng.uniform(0.3, 2.0, 32)], axis=1)
+        model = (world - translation) @ rotation / scale  # inverse of world = s R model + t
+        world_rot = np.array([_random_rotation(rng) for _ in range(32)])  # cam_from_world
+        model_rot = world_rot @ rotation  # the same cameras in the model frame
+        noisy_world = world + rng.normal(0, 0.01, world.shape)
+        noisy_rot = np.array([_random_rotation(rng, np.radians(0.1)) @ r for r in world_rot])
+        s0, r0, t0 = umeyama(model, noisy_world)
+        s1, r1, t1 = refine_sim3_with_attitudes(model, noisy_world, model_rot, noisy_rot, r0,
+                                                0.01, 0.1)
+        errors_positions.append(_angle_deg(r0, rotation))
+        errors_refined.append(_angle_deg(r1, rotation))
+        assert s1 == pytest.approx(scale, rel=0.01)
+        np.testing.assert_allclose(s1 * model @ r1.T + t1, world, atol=0.03)
+    assert np.median(errors_refined) < 0.4 * np.median(errors_positions)
+    # exact telemetry: exact similarity
+    s, r, t = refine_sim3_with_attitudes(model, world, model_rot, world_rot,
+                                         umeyama(model, world)[1], 0.0, 0.0)
+    assert s == pytest.approx(scale, rel=1e-6) and _angle_deg(r, rotation) < 1e-4
+    np.testing.assert_allclose(t, translation, atol=1e-6)
 
 
 def test_ransac_sim3_recovers_a_similarity_despite_outliers():

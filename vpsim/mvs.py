@@ -2,15 +2,16 @@
 
 pycolmap's PatchMatch stereo needs CUDA, so the CPU path is pairwise rectified stereo:
 
-1. neighbours: for every reference view, the 2-4 views that share the most sparse points at a
-   usable triangulation angle (5-40 degrees at the scene);
+1. neighbours: for every reference view, the (up to 6) views that share the most sparse points
+   at a usable triangulation angle (5-55 degrees at the scene) with a baseline across both
+   optical axes;
 2. pairwise stereo: rectify the pair (``cv2.initUndistortRectifyMap`` + ``cv2.remap``, with the
    camera's distortion where it has some), semi-global matching (``cv2.StereoSGBM``) over the
    disparity range that the sparse points imply, a left-right consistency check, then
    disparity -> depth along the reference camera's rays;
 3. masks: only depths inside the (slightly dilated) target mask of the reference view;
 4. fusion: per reference view the median of the neighbours' consistent depths; a pixel survives
-   only if its 3D point re-projects into >= 2 other views whose depth maps agree within 1 %;
+   only if its 3D point re-projects into >= 1 other view whose depth map agrees within 1 %;
    the survivors, averaged with the agreeing views' points, are subsampled to a voxel grid.
 
 Conventions: OpenCV pixels (centre of the top-left pixel at (0, 0)) inside this module; COLMAP's
