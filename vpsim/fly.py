@@ -19,7 +19,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from vpsim import artifacts
 from vpsim.camera import Intrinsics
@@ -31,6 +30,7 @@ from vpsim.control import (
     yaw_for_direction,
 )
 from vpsim.errors import InputError
+from vpsim.progress import progress
 from vpsim.route import ObstacleMap, plan_route, route_figure, takeoff_point
 from vpsim.scene import Scene, load_scene
 from vpsim.settings import FlySettings
@@ -200,7 +200,7 @@ class Mission:
         flight_start = time.perf_counter()
         try:
             order = [int(i) for i in route.order]
-            bar = tqdm(total=len(order), desc="flight", unit="view", disable=None, leave=False)
+            bar = progress(len(order), "flight", "view")
             for leg_index, leg in enumerate(route.legs[:-1]):
                 view = flyable[order[leg_index]]
                 ok = self._fly_leg(leg, view.direction, leg_index,

@@ -30,8 +30,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pycolmap
-from tqdm import tqdm
 
+from vpsim.progress import progress
 from vpsim.settings import ReconSettings
 
 log = logging.getLogger(__name__)
@@ -432,8 +432,7 @@ def dense_cpu(reconstruction: pycolmap.Reconstruction, image_dir: Path,
         _save_depth(depth_dir / (Path(views[i].name).stem + ".npy"), merged)
         return merged
 
-    depths = [work(i) for i in tqdm(range(len(views)), desc="dense stereo", unit="view",
-                                    disable=not log.isEnabledFor(logging.INFO))]
+    depths = [work(i) for i in _ticking(range(len(views)), "dense stereo")]
     all_pts, all_rgb = _fuse(views, depths)
     if not all_pts:
         log.warning("dense: no depth survived the consistency checks")
@@ -460,8 +459,7 @@ def _fuse(views: list[_View], depths: list[np.ndarray | None],
             if i != j:
                 overlap[i, j] = len(sets[i] & sets[j])
     all_pts, all_rgb = [], []
-    for i, ref in enumerate(tqdm(views, desc="dense fusion", unit="view",
-                                 disable=not log.isEnabledFor(logging.INFO))):
+    for i, ref in enumerate(_ticking(views, "dense fusion")):
         D = depths[i]
         if D is None:
             continue
@@ -499,6 +497,14 @@ def _fuse(views: list[_View], depths: list[np.ndarray | None],
         all_pts.append(acc[keep] / (count[keep] + 1)[:, None])
         all_rgb.append(ref.image[rows[keep], cols[keep], ::-1])
     return all_pts, all_rgb
+
+def _ticking(items, desc: str):
+    """``items`` (a sized iterable of views), ticking a progress bar."""
+    with progress(len(items), desc, "view") as bar:
+        for item in items:
+            yield item
+            bar.update(1)
+
 
 def _voxel_average(pts: np.ndarray, rgb: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
     keys = np.floor((pts - pts.min(0)) / voxel).astype(np.int64)

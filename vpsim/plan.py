@@ -18,12 +18,12 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 import trimesh
-from tqdm import tqdm
 
 from vpsim import artifacts
 from vpsim.camera import Intrinsics, poses
 from vpsim.cover import CoverResult, greedy_multicover, patch_counts
 from vpsim.directions import potential_directions
+from vpsim.progress import progress
 from vpsim.remesh import decimate
 from vpsim.sampling import (
     SamplingSpace,
@@ -115,8 +115,7 @@ class Planner:
     # -- shared steps -------------------------------------------------------------------
     def visibility(self, positions: np.ndarray, directions: np.ndarray) -> sp.csr_matrix:
         start = time.perf_counter()
-        with tqdm(total=len(positions), desc="visibility", unit="view", disable=None,
-                  leave=False) as bar:
+        with progress(len(positions), "visibility", "view") as bar:
             matrix = visibility_matrix(positions, directions, self.patches, self.intrinsics,
                                        self.constraints, self.caster,
                                        occlusion_tolerance_m=self.occlusion_tolerance,
