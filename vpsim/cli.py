@@ -11,6 +11,7 @@ from pathlib import Path
 
 from vpsim import __version__
 from vpsim.errors import InputError
+from vpsim.pipeline import STAGES
 from vpsim.settings import (
     METHODS,
     UP_AXES,
@@ -21,6 +22,7 @@ from vpsim.settings import (
     SceneFile,
     SceneSettings,
     apply_variant,
+    load_run_config,
     load_scene_file,
 )
 
@@ -53,6 +55,70 @@ def _pixels(text: str) -> tuple[int, int]:
     return _pair(text, "x", int)
 
 
+def _add_plan_options(parser: argparse.ArgumentParser) -> None:
+    """Scene, camera and planner options (``vpsim plan`` and ``vpsim run``)."""
+    group = parser.add_argument_group("scene and plan")
+    group.add_argument("--variant", help="named settings variant of the scene file")
+    group.add_argument("--method", choices=METHODS)
+    group.add_argument("--gamma", type=int, help="coverage frequency (views per patch)")
+    group.add_argument("--fod", type=_float_pair, metavar="MIN,MAX", help="field of depth (m)")
+    group.add_argument("--max-incidence", type=float, metavar="DEG",
+                       help="viewing-angle limit beta (degrees, in (0, 90])")
+    group.add_argument("--min-altitude", type=float, metavar="M", help="minimum flying height")
+    group.add_argument("--focal-35mm", type=float, metavar="MM")
+    group.add_argument("--pixels", type=_pixels, metavar="WxH")
+    group.add_argument("--up", choices=UP_AXES, help="up axis of the mesh file")
+    units = group.add_mutually_exclusive_group()
+    units.add_argument("--scale", type=float, metavar="S", help="mesh units -> metres")
+    units.add_argument("--height", type=float, metavar="M", help="rescale to this height")
+    group.add_argument("--keep-position", action="store_true", default=None,
+                       help="keep the mesh's coordinates (no centring, no placing on z = 0)")
+    group.add_argument("--patches", type=int, metavar="N", help="number of surface patches")
+    group.add_argument("--iterations", type=int, metavar="N")
+    group.add_argument("--candidates", type=int, metavar="N", help="candidates per iteration")
+
+
+def _add_fly_options(parser: argparse.ArgumentParser) -> None:
+    """Flight options (``vpsim fly`` and ``vpsim run``)."""
+    group = parser.add_argument_group("flight")
+    group.add_argument("--wind", type=float, metavar="M/S", help="mean wind speed")
+    group.add_argument("--wind-direction", type=float, metavar="DEG",
+                       help="direction the wind blows towards (from +X, counter-clockwise)")
+    group.add_argument("--gusts", type=float, metavar="M/S", help="gust standard deviation")
+    group.add_argument("--gnss-noise", type=float, metavar="M",
+                       help="telemetry position noise (std dev per horizontal axis)")
+    group.add_argument("--gnss-vertical-noise", type=float, metavar="M",
+                       help="telemetry altitude noise (std dev)")
+    group.add_argument("--attitude-noise", type=float, metavar="DEG",
+                       help="telemetry attitude noise (std dev per axis)")
+    group.add_argument("--calm", action="store_true",
+                       help="no wind, no gusts, no telemetry noise")
+    group.add_argument("--image-scale", type=float, metavar="F",
+                       help="rendered size / plan's pixel count (default 1/3)")
+    group.add_argument("--distortion", type=_float_pair, metavar="K1,K2",
+                       help="OpenCV radial distortion of the rendered images")
+    group.add_argument("--safety-margin", type=float, metavar="M",
+                       help="clearance kept from the target (default 0.8 x FOD min)")
+    group.add_argument("--speed", type=float, metavar="M/S", help="cruise speed")
+
+
+def _add_recon_options(parser: argparse.ArgumentParser) -> None:
+    """Reconstruction options (``vpsim reconstruct`` and ``vpsim run``)."""
+    group = parser.add_argument_group("reconstruction")
+    group.add_argument("--mode", choices=("sfm", "known-poses"))
+    group.add_argument("--dense", choices=("auto", "cpu", "cuda", "off"))
+    group.add_argument("--matching", choices=("auto", "exhaustive", "spatial"))
+    group.add_argument("--no-masks", action="store_true",
+                       help="dense stereo over whole images, not only the target's masks")
+
+
+def _add_eval_options(parser: argparse.ArgumentParser) -> None:
+    """Evaluation options (``vpsim evaluate`` and ``vpsim run``)."""
+    group = parser.add_argument_group("evaluation")
+    group.add_argument("--tau", type=float, metavar="M",
+                       help="distance threshold (default 0.5 %% of the bounding diagonal)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="vpsim", description=__doc__)
     parser.add_argument("--version", action="version", version=f"vpsim {__version__}")
@@ -60,97 +126,57 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
+    run = sub.add_parser("run", help="the whole mission: scene, plan, fly, reconstruct, "
+                                     "evaluate (resumable)")
+    run.add_argument("target", nargs="?", help=f"scene file (.toml), mesh file, or built-in "
+                                               f"scene name (default: {DEFAULT_SCENE})")
+    run.add_argument("-o", "--output", required=True, type=Path, help="run folder")
+    run.add_argument("--config", type=Path, metavar="FILE",
+                     help="settings of every stage: a config.json written by vpsim run, or a "
+                          "scene .toml")
+    run.add_argument("--force", choices=STAGES, metavar="STAGE",
+                     help=f"rerun this stage and all after it ({', '.join(STAGES)})")
+    run.add_argument("--seed", type=int, help="seed of the plan, the flight and the mapping")
+    for add in (_add_plan_options, _add_fly_options, _add_recon_options, _add_eval_options):
+        add(run)
+
     plan = sub.add_parser("plan", help="plan viewpoints for a target (scene .toml or mesh)")
     plan.add_argument("target", help="scene file (.toml), mesh file, or built-in scene name")
     plan.add_argument("-o", "--output", required=True, type=Path, help="output folder")
-    plan.add_argument("--variant", help="named settings variant of the scene file")
-    plan.add_argument("--method", choices=METHODS)
-    plan.add_argument("--gamma", type=int, help="coverage frequency (views per patch)")
     plan.add_argument("--seed", type=int)
-    plan.add_argument("--fod", type=_float_pair, metavar="MIN,MAX", help="field of depth (m)")
-    plan.add_argument("--max-incidence", type=float, metavar="DEG",
-                      help="viewing-angle limit beta (degrees, in (0, 90])")
-    plan.add_argument("--min-altitude", type=float, metavar="M", help="minimum flying height")
-    plan.add_argument("--focal-35mm", type=float, metavar="MM")
-    plan.add_argument("--pixels", type=_pixels, metavar="WxH")
-    plan.add_argument("--up", choices=UP_AXES, help="up axis of the mesh file")
-    units = plan.add_mutually_exclusive_group()
-    units.add_argument("--scale", type=float, metavar="S", help="mesh units -> metres")
-    units.add_argument("--height", type=float, metavar="M", help="rescale to this height")
-    plan.add_argument("--keep-position", action="store_true", default=None,
-                      help="keep the mesh's coordinates (no centring, no placing on z = 0)")
-    plan.add_argument("--patches", type=int, metavar="N", help="number of surface patches")
-    plan.add_argument("--iterations", type=int, metavar="N")
-    plan.add_argument("--candidates", type=int, metavar="N", help="candidates per iteration")
+    _add_plan_options(plan)
+
     fly = sub.add_parser("fly", help="fly a plan with the simulated drone and capture images")
     fly.add_argument("plan", type=Path, help="plan.json (or the folder holding it)")
     fly.add_argument("-o", "--output", required=True, type=Path, help="flight folder")
     fly.add_argument("--seed", type=int, help="seed of wind gusts and telemetry noise")
-    fly.add_argument("--wind", type=float, metavar="M/S", help="mean wind speed")
-    fly.add_argument("--wind-direction", type=float, metavar="DEG",
-                     help="direction the wind blows towards (from +X, counter-clockwise)")
-    fly.add_argument("--gusts", type=float, metavar="M/S", help="gust standard deviation")
-    fly.add_argument("--gnss-noise", type=float, metavar="M",
-                     help="telemetry position noise (std dev per horizontal axis)")
-    fly.add_argument("--gnss-vertical-noise", type=float, metavar="M",
-                     help="telemetry altitude noise (std dev)")
-    fly.add_argument("--attitude-noise", type=float, metavar="DEG",
-                     help="telemetry attitude noise (std dev per axis)")
-    fly.add_argument("--calm", action="store_true",
-                     help="no wind, no gusts, no telemetry noise")
-    fly.add_argument("--image-scale", type=float, metavar="F",
-                     help="rendered size / plan's pixel count (default 1/3)")
-    fly.add_argument("--distortion", type=_float_pair, metavar="K1,K2",
-                     help="OpenCV radial distortion of the rendered images")
-    fly.add_argument("--safety-margin", type=float, metavar="M",
-                     help="clearance kept from the target (default 0.8 x FOD min)")
-    fly.add_argument("--speed", type=float, metavar="M/S", help="cruise speed")
+    _add_fly_options(fly)
+
     recon = sub.add_parser("reconstruct", help="rebuild the target from a flight's images")
     recon.add_argument("flight", type=Path, help="flight folder (holding captures.json)")
     recon.add_argument("-o", "--output", required=True, type=Path, help="reconstruction folder")
-    recon.add_argument("--mode", choices=("sfm", "known-poses"))
-    recon.add_argument("--dense", choices=("auto", "cpu", "cuda", "off"))
-    recon.add_argument("--matching", choices=("auto", "exhaustive", "spatial"))
-    recon.add_argument("--no-masks", action="store_true",
-                       help="dense stereo over whole images, not only the target's masks")
+    _add_recon_options(recon)
 
     evaluate = sub.add_parser("evaluate", help="claimed coverage vs the reconstruction")
     evaluate.add_argument("plan", type=Path, help="plan.json (or the folder holding it)")
     evaluate.add_argument("recon", type=Path, help="reconstruction folder")
     evaluate.add_argument("-o", "--output", required=True, type=Path, help="evaluation folder")
-    evaluate.add_argument("--tau", type=float, metavar="M",
-                          help="distance threshold (default 0.5 %% of the bounding diagonal)")
+    _add_eval_options(evaluate)
     return parser
 
 
-def recon_settings_from_args(args: argparse.Namespace) -> ReconSettings:
-    settings = _override(ReconSettings(), {"mode": args.mode, "dense": args.dense,
-                                           "matching": args.matching})
+def recon_settings_from_args(args: argparse.Namespace,
+                             base: ReconSettings | None = None) -> ReconSettings:
+    settings = _override(base or ReconSettings(), {"mode": args.mode, "dense": args.dense,
+                                                   "matching": args.matching})
     if args.no_masks:
         settings = dataclasses.replace(settings, use_masks=False)
     settings.validate()
     return settings
 
 
-def dense_backend(settings: ReconSettings) -> tuple[ReconSettings, object]:
-    """Resolve ``--dense``: the settings with the method actually used, and the dense stereo
-    function (CPU multi-view stereo on OpenCV) or None for off."""
-    import pycolmap
-
-    choice = settings.dense
-    if choice == "off":
-        return settings, None
-    if choice == "cuda" and not pycolmap.has_cuda:
-        raise InputError("--dense cuda: this pycolmap was built without CUDA (install "
-                         "pycolmap-cuda12 on a machine with an NVIDIA GPU), use --dense cpu")
-    if choice == "cuda" or (choice == "auto" and pycolmap.has_cuda):
-        log.warning("CUDA patch-match stereo is not wired in yet; using the CPU stereo")
-    from vpsim.mvs import dense_cpu
-
-    return dataclasses.replace(settings, dense="cpu"), dense_cpu
-
-
 def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from vpsim.pipeline import dense_backend
     from vpsim.reconstruct import ReconstructionFailed, run_reconstruction
 
     settings, dense = dense_backend(recon_settings_from_args(args))
@@ -192,13 +218,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def fly_settings_from_args(args: argparse.Namespace) -> FlySettings:
-    settings = FlySettings()
+def fly_settings_from_args(args: argparse.Namespace,
+                           base: FlySettings | None = None) -> FlySettings:
+    settings = base or FlySettings()
     if args.calm:
         settings = dataclasses.replace(settings, wind_mps=0.0, gust_mps=0.0, gnss_noise_m=0.0,
                                        gnss_vertical_noise_m=0.0, attitude_noise_deg=0.0)
     settings = _override(settings, {
-        "seed": args.seed, "wind_mps": args.wind, "wind_direction_deg": args.wind_direction,
+        "wind_mps": args.wind, "wind_direction_deg": args.wind_direction,
         "gust_mps": args.gusts, "gnss_noise_m": args.gnss_noise,
         "gnss_vertical_noise_m": args.gnss_vertical_noise,
         "attitude_noise_deg": args.attitude_noise, "image_scale": args.image_scale,
@@ -213,7 +240,8 @@ def fly_settings_from_args(args: argparse.Namespace) -> FlySettings:
 def cmd_fly(args: argparse.Namespace) -> int:
     from vpsim.fly import run_flight
 
-    captures = run_flight(args.plan, args.output, fly_settings_from_args(args))
+    settings = _override(fly_settings_from_args(args), {"seed": args.seed})
+    captures = run_flight(args.plan, args.output, settings)
     record = json.loads(captures.read_text())
     summary = record["summary"]
     pos, ang = summary["position_error_m"], summary["direction_error_deg"]
@@ -256,7 +284,7 @@ def settings_from_args(args: argparse.Namespace, scene_file: SceneFile
     camera = _override(camera, {"focal_35mm": args.focal_35mm}, reset=("fx", "fy", "cx", "cy"))
     if args.pixels is not None:
         camera = _override(camera, {"width": args.pixels[0], "height": args.pixels[1]})
-    plan = _override(plan, {"method": args.method, "gamma": args.gamma, "seed": args.seed,
+    plan = _override(plan, {"method": args.method, "gamma": args.gamma,
                             "max_incidence_deg": args.max_incidence,
                             "min_altitude_m": args.min_altitude, "iterations": args.iterations,
                             "candidates_per_iteration": args.candidates})
@@ -281,6 +309,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
     scene_file = resolve_target(args.target)
     scene_settings, camera, plan_settings = settings_from_args(args, scene_file)
+    plan_settings = _override(plan_settings, {"seed": args.seed})
     out = args.output
     scene_json = build_scene(scene_file.mesh, out / "scene", scene_settings, scene_file.name)
     plan_json = run_plan(scene_json.parent, out, camera, plan_settings)
@@ -300,7 +329,58 @@ def _summarise_plan(plan_json: Path) -> None:
     print(f"wrote {plan_json}")
 
 
-COMMANDS = {"plan": cmd_plan, "fly": cmd_fly, "reconstruct": cmd_reconstruct,
+def run_config_from_args(args: argparse.Namespace) -> SceneFile:
+    """The settings of every stage for ``vpsim run``: the scene file (or --config) with the
+    command line's overrides applied."""
+    if args.config is not None and args.target is not None:
+        raise InputError("give a TARGET or --config FILE, not both")
+    base = (load_run_config(args.config) if args.config is not None
+            else resolve_target(args.target or DEFAULT_SCENE))
+    scene, camera, plan = settings_from_args(args, base)
+    fly = fly_settings_from_args(args, base.fly)
+    recon = recon_settings_from_args(args, base.reconstruct)
+    evaluate = _override(base.evaluate, {"tau_m": args.tau})
+    evaluate.validate()
+    if args.seed is not None:
+        plan, fly, recon = (dataclasses.replace(obj, seed=args.seed) for obj in (plan, fly, recon))
+    return dataclasses.replace(base, scene=scene, camera=camera, plan=plan, fly=fly,
+                               reconstruct=recon, evaluate=evaluate, variants={})
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from vpsim.pipeline import run_pipeline
+
+    config = run_config_from_args(args)
+    out = args.output
+    out.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(out / "vpsim.log", encoding="utf-8")
+    handler.setLevel(logging.DEBUG)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    vpsim_log = logging.getLogger("vpsim")
+    vpsim_log.addHandler(handler)
+    vpsim_log.setLevel(logging.DEBUG)
+    try:
+        log.info("vpsim run %s -> %s (log: %s)", config.name, out, out / "vpsim.log")
+        result = run_pipeline(config, out, force=args.force)
+    finally:
+        vpsim_log.removeHandler(handler)
+        handler.close()
+    m = json.loads(result.records["evaluate"].read_text())
+    ran = ", ".join(result.ran) or "nothing"
+    skipped = ", ".join(result.skipped) or "none"
+    print(f"run {config.name}: ran {ran}; up to date: {skipped} "
+          f"({sum(result.seconds.values()):.0f} s)")
+    print(f"claimed coverage {100 * m['claimed_coverage']:.1f} % of patches; realised "
+          f"{100 * m['realised_coverage']:.1f} %; completeness {100 * m['completeness']:.1f} % "
+          f"at tau = {1000 * m['tau_m']:.1f} mm")
+    print(f"registered images: {m['registered_images']} of {m['n_images']}")
+    if result.failure:
+        print(f"vpsim: reconstruction failed: {result.failure}", file=sys.stderr)
+    print(f"report: {result.report}")
+    return 1 if result.failure else 0
+
+
+COMMANDS = {"run": cmd_run, "plan": cmd_plan, "fly": cmd_fly, "reconstruct": cmd_reconstruct,
             "evaluate": cmd_evaluate}
 
 
@@ -313,7 +393,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose > 1
                                                 else logging.INFO)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    console = logging.StreamHandler()
+    console.setLevel(level)
+    console.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(level=level, handlers=[console], force=True)
+    logging.getLogger("vpsim").setLevel(level)
+    logging.getLogger("vpsim.progress").setLevel(logging.WARNING if args.quiet
+                                                 else logging.NOTSET)
     try:
         return COMMANDS[args.command](args)
     except InputError as exc:

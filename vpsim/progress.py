@@ -1,7 +1,8 @@
 """Progress bars for the long steps, shown the same way everywhere.
 
-A bar goes to stderr while stderr is a terminal and the ``vpsim`` logger shows INFO (hidden by
-``-q`` and in pipes and log files, where the stages' log lines tell the same story).
+A bar goes to stderr while stderr is a terminal and the ``vpsim.progress`` logger shows INFO
+(the command line sets it to WARNING for ``-q``); in pipes and log files the stages' log lines
+tell the same story.
 """
 
 from __future__ import annotations
@@ -13,6 +14,6 @@ from tqdm import tqdm
 
 def progress(total: int | None, desc: str, unit: str) -> tqdm:
     """A tqdm bar of ``total`` ``unit``s named ``desc``; use it as a context manager."""
-    quiet = not logging.getLogger("vpsim").isEnabledFor(logging.INFO)
+    quiet = not logging.getLogger(__name__).isEnabledFor(logging.INFO)
     return tqdm(total=total, desc=desc, unit=unit, leave=False, dynamic_ncols=True,
                 disable=True if quiet else None)

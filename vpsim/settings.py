@@ -1,4 +1,4 @@
-"""Settings of the scene and plan stages, and the scene file (TOML) that carries them.
+"""Settings of every stage, and the scene file (TOML) and run config (JSON) that carry them.
 
 A scene file looks like::
 
@@ -19,8 +19,20 @@ A scene file looks like::
     max_incidence_deg = 80.0
     min_altitude_m = 0.0
 
+    [fly]                      # any FlySettings field
+    wind_mps = 2.0
+
+    [reconstruct]              # any ReconSettings field
+    dense = "cpu"
+
+    [evaluate]                 # any EvalSettings field
+    tau_m = 0.01
+
     [variants."5m-70deg"]      # named overrides of [plan]/[camera] (e.g. the paper's tables)
     max_incidence_deg = 70.0
+
+Unknown tables and keys are errors naming the key and the file. ``vpsim run`` writes the resolved
+settings of all stages as config.json (`RunConfig.to_json`), which `load_run_config` reads back.
 
 Angles are degrees in files; the dataclasses below hold what the file says (degrees), and the code
 converts to radians where it computes.
@@ -29,6 +41,8 @@ converts to radians where it computes.
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +57,8 @@ from vpsim.errors import InputError
 
 UP_AXES = ("x", "y", "z")
 METHODS = ("sampling", "offset", "sphere")
+CONFIG_SCHEMA = "vpsim.config/1"
+STAGE_SECTIONS = ("scene", "camera", "plan", "fly", "reconstruct", "evaluate")  # config tables
 
 
 @dataclass(frozen=True)
@@ -221,8 +237,24 @@ class ReconSettings:
 
 
 @dataclass(frozen=True)
+class EvalSettings:
+    """How `vpsim evaluate` scores a reconstruction."""
+
+    tau_m: float | None = None  # distance threshold; None: 0.5 % of the bounding diagonal
+    samples: int = 200_000  # area-uniform samples of the ground-truth surface
+    seed: int = 0
+
+    def validate(self, source: Path | None = None) -> None:
+        if self.tau_m is not None and not (_finite(self.tau_m) and self.tau_m > 0):
+            raise InputError(f"tau must be a positive number of metres, not {self.tau_m}",
+                             source)
+        if self.samples < 1000:
+            raise InputError(f"samples must be at least 1000, not {self.samples}", source)
+
+
+@dataclass(frozen=True)
 class SceneFile:
-    """A parsed scene file: the mesh it names and the settings of each section."""
+    """A parsed scene file (or run config): the mesh it names and every stage's settings."""
 
     path: Path
     mesh: Path
@@ -231,6 +263,18 @@ class SceneFile:
     camera: CameraSettings
     plan: PlanSettings
     variants: dict[str, dict[str, Any]] = field(default_factory=dict)
+    fly: FlySettings = field(default_factory=FlySettings)
+    reconstruct: ReconSettings = field(default_factory=ReconSettings)
+    evaluate: EvalSettings = field(default_factory=EvalSettings)
+
+    def to_json(self, relative_to: Path) -> dict[str, Any]:
+        """The resolved settings of every stage (config.json); the mesh path is relative to
+        the folder ``relative_to`` (where the file goes)."""
+        mesh = Path(os.path.relpath(self.mesh.resolve(), Path(relative_to).resolve()))
+        return {"schema": CONFIG_SCHEMA, "name": self.name, "mesh": mesh.as_posix(),
+                **{section: dataclasses.asdict(getattr(self, section))
+                   for section in STAGE_SECTIONS}}
+
 
 
 def _finite(value: float) -> bool:
@@ -281,7 +325,7 @@ def load_scene_file(path: Path) -> SceneFile:
         raise InputError("no such file", path) from exc
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"not a valid TOML scene file ({exc})", path) from exc
-    unknown = sorted(set(data) - {"scene", "camera", "plan", "variants", "name", "description"})
+    unknown = sorted(set(data) - set(STAGE_SECTIONS) - {"variants", "name", "description"})
     if unknown:
         raise InputError(f"unknown table or key {unknown[0]!r}", path)
     scene_table = dict(data.get("scene", {}))
@@ -302,6 +346,53 @@ def load_scene_file(path: Path) -> SceneFile:
         camera=camera_from_table(data.get("camera", {}), path),
         plan=plan_from_table(data.get("plan", {}), path),
         variants=dict(variants),
+        **_stage_tables(data, path),
+    )
+
+
+def _stage_tables(data: dict[str, Any], path: Path) -> dict[str, Any]:
+    """The fly, reconstruct and evaluate settings of a parsed scene file or config."""
+    classes = {"fly": FlySettings, "reconstruct": ReconSettings, "evaluate": EvalSettings}
+    out = {}
+    for section, cls in classes.items():
+        table = data.get(section, {})
+        if not isinstance(table, dict):
+            raise InputError(f"{section} must be a table of settings", path)
+        out[section] = _build(cls, table, section, path)
+    return out
+
+
+def load_run_config(path: Path) -> SceneFile:
+    """A run config: config.json as `vpsim run` writes it, or a scene TOML file."""
+    path = Path(path)
+    if path.suffix.lower() == ".toml":
+        return load_scene_file(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise InputError("no such file", path) from exc
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise InputError(f"not a valid JSON run config ({exc})", path) from exc
+    if not isinstance(data, dict) or data.get("schema") != CONFIG_SCHEMA:
+        raise InputError(f"not a vpsim run config (schema must be {CONFIG_SCHEMA!r})", path)
+    unknown = sorted(set(data) - set(STAGE_SECTIONS) - {"schema", "name", "mesh"})
+    if unknown:
+        raise InputError(f"unknown key {unknown[0]!r}", path)
+    if not isinstance(data.get("mesh"), str) or not data["mesh"]:
+        raise InputError("no mesh path", path)
+    for section in ("scene", "camera", "plan"):
+        if not isinstance(data.get(section, {}), dict):
+            raise InputError(f"{section} must be a table of settings", path)
+    camera = {k: v for k, v in data.get("camera", {}).items()}
+    camera.setdefault("focal_35mm", None if camera.get("fx") is not None else 30.0)
+    return SceneFile(
+        path=path,
+        mesh=(path.parent / data["mesh"]).resolve(),
+        name=str(data.get("name", path.stem)),
+        scene=_build(SceneSettings, data.get("scene", {}), "scene", path),
+        camera=_build(CameraSettings, camera, "camera", path),
+        plan=_build(PlanSettings, data.get("plan", {}), "plan", path),
+        **_stage_tables(data, path),
     )
 
 

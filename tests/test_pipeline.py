@@ -1,0 +1,172 @@
+"""`vpsim run` end to end on a small statue (600 x 400 images): all five stages, the resolved
+config, the log, resuming after SIGINT and SIGKILL with the same result, a repeated run doing
+nothing, --force, --config, and bad settings."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from vpsim.cli import main
+
+SMALL = Path(__file__).parent / "data" / "small_statue.toml"
+STAGE_DIRS = ("scene", "plan", "flight", "recon", "eval")
+RECORDS = ("scene/scene.json", "plan/plan.json", "flight/captures.json", "recon/summary.json",
+           "eval/metrics.json")
+
+
+def vpsim_process(*argv: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "vpsim.cli", *argv],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def run_to_end(*argv: str, timeout: float = 400) -> tuple[int, str, str]:
+    proc = vpsim_process(*argv)
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out, err
+
+
+def stop_when(proc: subprocess.Popen, ready, sig: int, timeout: float = 300) -> None:
+    """Send ``sig`` to ``proc`` as soon as ``ready()`` holds (fail if it ends first)."""
+    deadline = time.monotonic() + timeout
+    while not ready():
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "the run never reached the point to stop it"
+        time.sleep(0.05)
+    proc.send_signal(sig)
+    proc.communicate(timeout=60)
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """One uninterrupted run: (folder, stdout)."""
+    out = tmp_path_factory.mktemp("run") / "A"
+    code, stdout, err = run_to_end("run", str(SMALL), "-o", str(out))
+    assert code == 0, err
+    return out, stdout
+
+
+def _metrics(folder: Path) -> dict:
+    return json.loads((folder / "eval" / "metrics.json").read_text())
+
+
+def test_a_run_writes_every_stage_config_log_and_summary(finished):
+    out, stdout = finished
+    for name in STAGE_DIRS:
+        assert (out / name).is_dir()
+    for record in RECORDS:
+        assert (out / record).is_file(), record
+    assert (out / "eval" / "report.html").stat().st_size > 10_000
+    m = _metrics(out)
+    assert m["registered_images"] >= 0.9 * m["n_images"]
+    assert m["claimed_coverage"] > 0.9 and m["completeness"] > 0.6
+    # the summary says what a user needs first
+    assert f"registered images: {m['registered_images']} of {m['n_images']}" in stdout
+    assert f"claimed coverage {100 * m['claimed_coverage']:.1f} %" in stdout
+    assert "report: " in stdout and "report.html" in stdout
+    # the resolved settings of every stage, with the scene file's values
+    config = json.loads((out / "config.json").read_text())
+    assert config["schema"] == "vpsim.config/1"
+    assert config["scene"]["patches"] == 400 and config["fly"]["image_scale"] == 0.5
+    assert config["reconstruct"]["dense_max_image_size"] == 400
+    assert config["evaluate"]["samples"] == 60000
+    assert (out / config["mesh"]).resolve() == (SMALL.parent / "../../scenes/statue.ply").resolve()
+    # the log has every stage, DEBUG detail, and COLMAP's own log folded in
+    log = (out / "vpsim.log").read_text()
+    for stage in ("scene", "plan", "fly", "reconstruct", "evaluate"):
+        assert f"stage {stage}: done" in log
+    assert "colmap | " in log and "feature_extraction" in log
+
+
+def test_a_repeated_run_does_nothing_and_force_reruns_from_a_stage(finished):
+    out, _ = finished
+    stamps = {r: (out / r).stat().st_mtime_ns for r in RECORDS}
+    code, stdout, err = run_to_end("run", str(SMALL), "-o", str(out))
+    assert code == 0, err
+    assert "ran nothing" in stdout
+    assert {r: (out / r).stat().st_mtime_ns for r in RECORDS} == stamps
+    # the saved config reproduces the run: nothing to do either
+    code, stdout, err = run_to_end("run", "--config", str(out / "config.json"), "-o", str(out))
+    assert code == 0 and "ran nothing" in stdout, err
+    before = _metrics(out)
+    code, stdout, err = run_to_end("run", str(SMALL), "-o", str(out), "--force", "evaluate")
+    assert code == 0, err
+    assert "ran evaluate;" in stdout
+    assert (out / "eval/metrics.json").stat().st_mtime_ns != stamps["eval/metrics.json"]
+    assert all((out / r).stat().st_mtime_ns == stamps[r] for r in RECORDS[:-1])
+    assert _metrics(out)["completeness"] == before["completeness"]
+
+
+def test_a_run_killed_twice_resumes_to_the_same_result(finished, tmp_path):
+    out = tmp_path / "K"
+    images = out / "flight" / "images"
+    # SIGINT in the middle of the flight: exit 130, no flight record
+    proc = vpsim_process("run", str(SMALL), "-o", str(out))
+    stop_when(proc, lambda: images.is_dir() and len(list(images.glob("*.png"))) >= 3,
+              signal.SIGINT)
+    assert proc.returncode == 130
+    assert (out / "plan/plan.json").is_file() and not (out / "flight/captures.json").exists()
+    # SIGKILL in the middle of the reconstruction: no summary, no evaluation
+    proc = vpsim_process("run", str(SMALL), "-o", str(out))
+    stop_when(proc, lambda: (out / "recon" / "database.db").is_file(), signal.SIGKILL)
+    assert proc.returncode == -signal.SIGKILL
+    assert (out / "flight/captures.json").is_file()
+    assert not (out / "recon/summary.json").exists() and not (out / "eval").exists()
+    # started again, it does only what is left and ends where the uninterrupted run did
+    code, stdout, err = run_to_end("run", str(SMALL), "-o", str(out))
+    assert code == 0, err
+    assert "ran reconstruct, evaluate; up to date: scene, plan, fly" in stdout
+    assert not [p for p in out.rglob("*.part")], "temporary files left behind"
+    reference, _ = finished
+    for record in ("plan/plan.json", "flight/captures.json"):
+        a = json.loads((reference / record).read_text())
+        b = json.loads((out / record).read_text())
+        key = "viewpoints" if record.startswith("plan") else "captures"
+        assert a[key] == b[key], record
+    m, ref = _metrics(out), _metrics(reference)
+    assert m["registered_images"] == ref["registered_images"]
+    assert m["claimed_coverage"] == ref["claimed_coverage"]
+    assert m["completeness"] == pytest.approx(ref["completeness"], abs=0.01)
+
+
+def test_unknown_settings_keys_name_the_key_and_the_file(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(SMALL.read_text().replace("[fly]\n", "[fly]\nwindd_mps = 3.0\n").replace(
+        "../../scenes/statue.ply", str((SMALL.parent / "../../scenes/statue.ply").resolve())))
+    assert main(["run", str(bad), "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "windd_mps" in err and "bad.toml" in err
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({"schema": "vpsim.config/1", "mesh": "x.ply",
+                                  "reconstruct": {"dense": "cpu", "bogus": 1}}))
+    assert main(["run", "--config", str(config), "-o", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "bogus" in err and "config.json" in err
+    assert main(["run", str(SMALL), "--config", str(config), "-o", str(tmp_path / "o")]) == 2
+    assert "not both" in capsys.readouterr().err
+    broken = tmp_path / "broken.json"
+    broken.write_text("{not json")
+    assert main(["run", "--config", str(broken), "-o", str(tmp_path / "out")]) == 2
+    assert "broken.json" in capsys.readouterr().err
+
+
+def test_command_line_overrides_the_scene_file(tmp_path, capsys):
+    from vpsim.cli import build_parser, run_config_from_args
+
+    args = build_parser().parse_args(["run", str(SMALL), "-o", str(tmp_path), "--wind", "5",
+                                      "--dense", "off", "--tau", "0.02", "--seed", "4",
+                                      "--patches", "300"])
+    config = run_config_from_args(args)
+    assert config.fly.wind_mps == 5.0 and config.fly.image_scale == 0.5
+    assert config.reconstruct.dense == "off" and config.reconstruct.dense_max_image_size == 400
+    assert config.evaluate.tau_m == 0.02 and config.evaluate.samples == 60000
+    assert config.plan.seed == config.fly.seed == config.reconstruct.seed == 4
+    assert config.scene.patches == 300
+    default = run_config_from_args(build_parser().parse_args(["run", "-o", str(tmp_path)]))
+    assert default.name == "statue" and default.plan.max_incidence_deg == 80.0
+    assert os.path.basename(default.mesh) == "statue.ply"

@@ -1,0 +1,174 @@
+"""The whole mission in one call: scene -> plan -> fly -> reconstruct -> evaluate.
+
+``run_pipeline(config, DIR)`` writes DIR/config.json (the resolved settings of every stage)
+and runs the stages into DIR/{scene,plan,flight,recon,eval}. Every stage records a content
+hash of its inputs and settings beside its output and skips itself when that record is current,
+and every file is written atomically (vpsim.artifacts), so a run that was killed resumes where
+it stopped and a finished run repeated does nothing. ``force`` reruns one stage and all after
+it, by removing their records first.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import fcntl
+import logging
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from vpsim import artifacts
+from vpsim.errors import InputError
+from vpsim.settings import ReconSettings, SceneFile
+
+log = logging.getLogger(__name__)
+
+STAGES = ("scene", "plan", "fly", "reconstruct", "evaluate")
+FOLDERS = {"scene": "scene", "plan": "plan", "fly": "flight", "reconstruct": "recon",
+           "evaluate": "eval"}
+RECORDS = {"scene": "scene.json", "plan": "plan.json", "fly": "captures.json",
+           "reconstruct": "summary.json", "evaluate": "metrics.json"}
+
+
+@dataclass
+class RunResult:
+    """What a run did: per stage its record's path and whether it ran or was up to date."""
+
+    out_dir: Path
+    records: dict[str, Path] = field(default_factory=dict)
+    ran: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+    failure: str | None = None  # the reconstruction's failure reason, if it failed
+
+    @property
+    def report(self) -> Path:
+        return self.out_dir / FOLDERS["evaluate"] / "report.html"
+
+
+def stage_record(out_dir: Path, stage: str) -> Path:
+    """The record file that marks ``stage`` of the run in ``out_dir`` as done."""
+    return Path(out_dir) / FOLDERS[stage] / RECORDS[stage]
+
+
+def run_pipeline(config: SceneFile, out_dir: Path, force: str | None = None) -> RunResult:
+    """Run every stage of ``config`` into ``out_dir``; see the module docstring.
+
+    Raises InputError for bad input (naming the file). A reconstruction that registers too
+    few images is not an exception here: the evaluation still writes its report, and
+    ``RunResult.failure`` says why.
+    """
+    if force is not None and force not in STAGES:
+        raise InputError(f"--force takes one of {', '.join(STAGES)}, not {force!r}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with _exclusive(out_dir):
+        return _run_stages(config, out_dir, force)
+
+
+@contextlib.contextmanager
+def _exclusive(out_dir: Path) -> Iterator[None]:
+    """Hold DIR/.vpsim.lock for the run (a second run on the same folder is refused); the
+    kernel releases it however the process ends. Temporary files a killed run left behind
+    (``.NAME.XXXX.part``, never a final name) are removed."""
+    lock = open(out_dir / ".vpsim.lock", "a")  # noqa: SIM115 (held for the whole run)
+    try:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as exc:
+            raise InputError("another vpsim run is using this folder", out_dir) from exc
+        for stale in out_dir.rglob(".*.part"):
+            stale.unlink(missing_ok=True)
+        yield
+    finally:
+        lock.close()
+
+
+def _run_stages(config: SceneFile, out_dir: Path, force: str | None) -> RunResult:
+    from vpsim.evaluate import run_evaluation
+    from vpsim.fly import run_flight
+    from vpsim.plan import run_plan
+    from vpsim.reconstruct import ReconstructionFailed, run_reconstruction
+    from vpsim.scene import build_scene
+
+    artifacts.write_json(out_dir / "config.json", config.to_json(out_dir))
+    if force is not None:
+        for stage in STAGES[STAGES.index(force):]:
+            stage_record(out_dir, stage).unlink(missing_ok=True)
+    folder = {stage: out_dir / name for stage, name in FOLDERS.items()}
+    result = RunResult(out_dir)
+    recon_settings, dense = dense_backend(config.reconstruct)
+
+    def reconstruct() -> Path:
+        try:
+            return run_reconstruction(folder["fly"], folder["reconstruct"], recon_settings,
+                                      dense=dense)
+        except ReconstructionFailed as exc:
+            result.failure = str(exc)
+            log.error("reconstruction failed: %s", exc)
+            return stage_record(out_dir, "reconstruct")
+
+    steps = {
+        "scene": lambda: build_scene(config.mesh, folder["scene"], config.scene, config.name),
+        "plan": lambda: run_plan(folder["scene"], folder["plan"], config.camera, config.plan),
+        "fly": lambda: run_flight(folder["plan"] / RECORDS["plan"], folder["fly"], config.fly),
+        "reconstruct": reconstruct,
+        "evaluate": lambda: run_evaluation(folder["plan"] / RECORDS["plan"],
+                                           folder["reconstruct"], folder["evaluate"],
+                                           config.evaluate.tau_m,
+                                           samples=config.evaluate.samples,
+                                           seed=config.evaluate.seed),
+    }
+    for number, stage in enumerate(STAGES, start=1):
+        record = stage_record(out_dir, stage)
+        before = _stamp(record)
+        log.info("stage %d/%d: %s", number, len(STAGES), stage)
+        start = time.perf_counter()
+        result.records[stage] = steps[stage]()
+        result.seconds[stage] = time.perf_counter() - start
+        if before is not None and _stamp(record) == before:
+            result.skipped.append(stage)
+            log.info("stage %s: up to date, skipped", stage)
+        else:
+            result.ran.append(stage)
+            log.info("stage %s: done in %.1f s", stage, result.seconds[stage])
+            if stage == "reconstruct":
+                _fold_colmap_log(folder["reconstruct"] / "colmap.log")
+    return result
+
+
+def dense_backend(settings: ReconSettings) -> tuple[ReconSettings, object]:
+    """Resolve ``dense``: the settings with the method actually used, and the dense stereo
+    function (CPU multi-view stereo on OpenCV) or None for off."""
+    choice = settings.dense
+    if choice == "off":
+        return settings, None
+    import pycolmap
+
+    if choice == "cuda" and not pycolmap.has_cuda:
+        raise InputError("dense = cuda: this pycolmap was built without CUDA (install "
+                         "pycolmap-cuda12 on a machine with an NVIDIA GPU), use dense = cpu")
+    if choice == "cuda" or (choice == "auto" and pycolmap.has_cuda):
+        log.warning("CUDA patch-match stereo is not wired in yet; using the CPU stereo")
+    from vpsim.mvs import dense_cpu
+
+    return dataclasses.replace(settings, dense="cpu"), dense_cpu
+
+
+def _stamp(path: Path) -> tuple[int, int] | None:
+    """(mtime in ns, inode) of a file, None when there is none: changes when it is rewritten."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return st.st_mtime_ns, st.st_ino
+
+
+def _fold_colmap_log(path: Path) -> None:
+    """COLMAP's own log lines into vpsim's log (DEBUG: the run's log file, not the console)."""
+    if not path.is_file():
+        return
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        log.debug("colmap | %s", line)
