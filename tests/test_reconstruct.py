@@ -1,22 +1,35 @@
 """`vpsim reconstruct` (vpsim.reconstruct) on a small real flight: SfM registration, the Sim3
 to the telemetry checked against the true poses, points on the target, known-poses
-triangulation, a dense callable, missing images, bad folders and a failed reconstruction."""
+triangulation, a dense callable, missing images, bad folders and a failed reconstruction;
+matching in chunks against pycolmap's exhaustive matching, and the log-following progress."""
 
+import io
 import json
+import os
 import shutil
+import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 import pytest
 import trimesh
+from tqdm import tqdm
 
 from vpsim.cli import main
 from vpsim.errors import InputError
 from vpsim.reconstruct import (
+    CHUNK_FILE,
+    EXTRACTED_LINE,
+    MIN_CHUNK_PAIRS,
     ReconstructionFailed,
+    _log_progress,
     load_reconstruction,
     ransac_sim3,
     read_points_ply,
+    redirect_native_output,
     refine_sim3_with_attitudes,
     run_reconstruction,
     spatial_pairs,
@@ -127,6 +140,78 @@ def test_a_current_reconstruction_is_skipped(sfm, flight):
     before = sfm.stat().st_mtime_ns
     assert run_reconstruction(flight, sfm.parent, ReconSettings(mode="sfm", dense="off")) == sfm
     assert sfm.stat().st_mtime_ns == before
+
+
+def _verified_pairs(db_path: Path) -> tuple[int, set[int]]:
+    """The database's verified-pair count and the ids of the pairs with inlier matches."""
+    with pycolmap.Database.open(db_path) as db:
+        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+        with_inliers = {p for p, k in zip(pair_ids, inliers, strict=True) if k > 0}
+        return db.num_verified_image_pairs(), with_inliers
+
+
+def test_matching_in_chunks_verifies_what_exhaustive_matching_does(sfm, tmp_path):
+    out = sfm.parent
+    summary = json.loads(sfm.read_text())
+    pairs = (out / "pairs.txt").read_text().splitlines()
+    assert len(pairs) == summary["matching"]["n_pairs"] == N_VIEWS * (N_VIEWS - 1) // 2
+    assert len(pairs) > MIN_CHUNK_PAIRS  # so matched in more than one chunk
+    assert not (out / CHUNK_FILE).exists()
+    exhaustive = tmp_path / "exhaustive.db"
+    shutil.copy(out / "database.db", exhaustive)
+    with pycolmap.Database.open(exhaustive) as db:
+        db.clear_matches()
+        db.clear_two_view_geometries()
+    pycolmap.match_exhaustive(exhaustive)
+    chunked, reference = _verified_pairs(out / "database.db"), _verified_pairs(exhaustive)
+    assert chunked == reference and len(reference[1]) > N_VIEWS
+    assert summary["matching"]["n_verified_pairs"] == reference[0]
+
+
+def _wait_for(bar: tqdm, n: int) -> int:
+    deadline = time.monotonic() + 5.0
+    while bar.n < n and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return bar.n
+
+
+def test_log_progress_follows_the_lines_appended_to_a_log(tmp_path):
+    path = tmp_path / "colmap.log"
+    path.write_text("Processed file [7/9]\n")  # before the block: not counted
+
+    def append(text: str) -> None:
+        with open(path, "a") as handle:
+            handle.write(text)
+
+    bar = tqdm(total=9, file=io.StringIO(), disable=False)
+    with _log_progress(path, EXTRACTED_LINE, bar, interval_s=0.01):
+        time.sleep(0.05)
+        assert bar.n == 0
+        append("I1214 feature_extraction.cc:270] Processed file [2/9]\nnoise\n")
+        assert _wait_for(bar, 2) == 2
+        append("Processed fi")  # a line written in two parts
+        time.sleep(0.05)
+        append("le [5/9]\n")
+        assert _wait_for(bar, 5) == 5
+    assert bar.n == 9  # the block returned: the bar ends at its total
+    bar = tqdm(total=9, file=io.StringIO(), disable=False)
+    with pytest.raises(RuntimeError), _log_progress(path, EXTRACTED_LINE, bar):
+        append("Processed file [3/9]\n")
+        raise RuntimeError("the native call failed")
+    assert bar.n == 3  # the lines written before it failed, read as it stopped
+    assert not any(t.name.startswith("log progress") for t in threading.enumerate())
+
+
+def test_native_output_goes_to_the_log_and_python_stderr_does_not(tmp_path, capfd,
+                                                                  monkeypatch):
+    path = tmp_path / "native.log"
+    with open(2, "w", closefd=False) as stderr:  # Python's stderr on fd 2, as in a terminal
+        monkeypatch.setattr(sys, "stderr", stderr)
+        with redirect_native_output(path):
+            os.write(2, b"native\n")
+            print("a progress bar", file=sys.stderr, flush=True)
+    assert path.read_text() == "native\n"
+    assert "a progress bar" in capfd.readouterr().err
 
 
 @pytest.fixture(scope="module")

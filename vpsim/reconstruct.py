@@ -7,29 +7,38 @@ true poses), its rotation refined with the telemetry attitudes. Mode "known-pose
 at its telemetry pose, matched features triangulated, no pose refinement. Optionally a dense
 stereo callable adds dense points.
 
-Writes into the output folder: database.db, sparse/ (COLMAP binary model, world frame),
-sparse.ply, points.ply (dense points when there are some, else the sparse ones), colmap.log
-(COLMAP's own log) and summary.json (last).
+Writes into the output folder: database.db, pairs.txt (the image pairs matched), sparse/
+(COLMAP binary model, world frame), sparse.ply, points.ply (dense points when there are some,
+else the sparse ones), colmap.log (COLMAP's own log) and summary.json (last). Extraction,
+matching and mapping each show a progress bar.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import itertools
 import logging
 import os
+import re
 import shutil
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, BinaryIO
 
 import numpy as np
 
 from vpsim import artifacts
 from vpsim.errors import InputError
+from vpsim.progress import progress
 from vpsim.settings import ReconSettings
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +47,10 @@ CAPTURES_SCHEMA = artifacts.CAPTURES_SCHEMA
 RECON_ALGORITHM_VERSION = 2
 SPATIAL_NEIGHBOURS = 12  # spatial matching: each image with its k nearest (telemetry) images
 MIN_ALIGNMENT_ERROR_M = 0.05  # Sim3 RANSAC inlier threshold: max(3 x GNSS noise, this)
+MATCH_CHUNKS = 20  # matching runs in about this many calls, for its progress bar ...
+MIN_CHUNK_PAIRS = 25  # ... of at least this many pairs each
+EXTRACTED_LINE = r"Processed file \[(\d+)/\d+\]"  # COLMAP's log line per image extracted
+CHUNK_FILE = ".pairs.chunk.txt"  # the pairs of the matching call in progress
 
 DenseFn = Callable[..., "tuple[np.ndarray, np.ndarray] | None"]
 
@@ -198,7 +211,7 @@ class _Run:
         start = time.perf_counter()
         s, flight = self.settings, self.flight
         for stale in ("database.db", "database.db-wal", "database.db-shm", "summary.json",
-                      "pairs.txt"):
+                      "pairs.txt", CHUNK_FILE):
             (self.out / stale).unlink(missing_ok=True)
         self.log_path.write_text(f"vpsim reconstruct {flight.path} ({s.mode})\n",
                                  encoding="utf-8")
@@ -294,7 +307,8 @@ class _Run:
         t = time.perf_counter()
         options = pycolmap.FeatureExtractionOptions()
         options.sift.max_num_features = self.settings.max_features
-        with self._colmap_log():
+        with (self._colmap_log(), progress(len(self.flight.images), "extraction", "image") as bar,
+              _log_progress(self.log_path, EXTRACTED_LINE, bar)):
             pycolmap.extract_features(self.db_path, self.flight.image_dir,
                                       image_names=[im.name for im in self.flight.images],
                                       camera_mode=pycolmap.CameraMode.SINGLE,
@@ -311,6 +325,8 @@ class _Run:
         log.info("extraction: %d keypoints in %.1f s", n_keypoints, self.timings["extraction"])
 
     def _match(self) -> None:
+        """Match the exhaustive (all i < j) or spatial pairs, listed in pairs.txt, in about
+        MATCH_CHUNKS calls of pycolmap.match_image_pairs so that a bar can follow them."""
         import pycolmap
 
         s, n = self.settings, len(self.flight.images)
@@ -318,32 +334,36 @@ class _Run:
         if method == "auto":
             method = "exhaustive" if n <= s.exhaustive_max else "spatial"
         if method == "exhaustive":
-            n_pairs = n * (n - 1) // 2
-            log.info("matching: exhaustive, %d pairs", n_pairs)
+            pairs = list(itertools.combinations(range(n), 2))
+            log.info("matching: exhaustive, %d pairs", len(pairs))
         else:
             pairs = spatial_pairs(np.array([im.position for im in self.flight.images]),
                                   SPATIAL_NEIGHBOURS)
-            n_pairs = len(pairs)
             log.info("matching: spatial (telemetry positions, %d nearest), %d pairs",
-                     SPATIAL_NEIGHBOURS, n_pairs)
-            names = [im.name for im in self.flight.images]
-            pairs_path = self.out / "pairs.txt"
-            text = "".join(f"{names[i]} {names[j]}\n" for i, j in pairs)
-            artifacts.write_bytes(pairs_path, text.encode("utf-8"))
-            pairing = pycolmap.ImportedPairingOptions()
-            pairing.match_list_path = str(pairs_path)
+                     SPATIAL_NEIGHBOURS, len(pairs))
+        names = [im.name for im in self.flight.images]
+        lines = [f"{names[i]} {names[j]}\n" for i, j in pairs]
+        artifacts.write_bytes(self.out / "pairs.txt", "".join(lines).encode("utf-8"))
+        size = max(MIN_CHUNK_PAIRS, -(-len(lines) // MATCH_CHUNKS))
+        chunk_path = self.out / CHUNK_FILE
+        pairing = pycolmap.ImportedPairingOptions()
+        pairing.match_list_path = str(chunk_path)
         t = time.perf_counter()
-        with self._colmap_log():
-            if method == "exhaustive":
-                pycolmap.match_exhaustive(self.db_path)
-            else:
-                pycolmap.match_image_pairs(self.db_path, pairing_options=pairing)
+        try:
+            with self._colmap_log(), progress(len(lines), "matching", "pair") as bar:
+                for k in range(0, len(lines), size):
+                    chunk = lines[k:k + size]
+                    artifacts.write_bytes(chunk_path, "".join(chunk).encode("utf-8"))
+                    pycolmap.match_image_pairs(self.db_path, pairing_options=pairing)
+                    bar.update(len(chunk))
+        finally:
+            chunk_path.unlink(missing_ok=True)
         with pycolmap.Database.open(self.db_path) as db:
             verified = db.num_verified_image_pairs()
         self.timings["matching"] = time.perf_counter() - t
-        self.summary["matching"] = {"method": method, "n_pairs": n_pairs,
+        self.summary["matching"] = {"method": method, "n_pairs": len(pairs),
                                     "n_verified_pairs": verified}
-        log.info("matching: %d of %d pairs verified in %.1f s", verified, n_pairs,
+        log.info("matching: %d of %d pairs verified in %.1f s", verified, len(pairs),
                  self.timings["matching"])
 
     def _mapping_options(self):
@@ -370,10 +390,16 @@ class _Run:
         work = self.out / ".mapping"
         shutil.rmtree(work, ignore_errors=True)
         work.mkdir()
+        n = len(self.flight.images)
         try:
-            with self._colmap_log():
-                models = pycolmap.incremental_mapping(self.db_path, self.flight.image_dir, work,
-                                                      options=self._mapping_options())
+            with self._colmap_log(), progress(n, "mapping", "image") as bar:
+                def registered(k: int) -> None:  # within n, should a later model start again
+                    bar.update(max(0, min(k, n - bar.n)))
+
+                models = pycolmap.incremental_mapping(
+                    self.db_path, self.flight.image_dir, work, options=self._mapping_options(),
+                    initial_image_pair_callback=lambda: registered(2),
+                    next_image_callback=lambda: registered(1))
         finally:
             shutil.rmtree(work, ignore_errors=True)
         self.timings["mapping"] = time.perf_counter() - t
@@ -578,7 +604,8 @@ def _dense_method(dense: DenseFn, settings: ReconSettings) -> str:
 @contextlib.contextmanager
 def redirect_native_output(path: Path) -> Iterator[None]:
     """Append everything written to file descriptors 1 and 2 (C++ code included) to ``path``
-    during the block."""
+    during the block; Python's ``sys.stderr`` (progress bars made in the block) still writes to
+    the original stderr."""
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
             stream.flush()
@@ -588,7 +615,10 @@ def redirect_native_output(path: Path) -> Iterator[None]:
             for fd in (1, 2):
                 saved.append((fd, os.dup(fd)))
                 os.dup2(handle.fileno(), fd)
-            yield
+            encoding = getattr(sys.stderr, "encoding", None) or "utf-8"
+            with (open(dict(saved)[2], "w", encoding=encoding, errors="replace",
+                       closefd=False) as stderr, contextlib.redirect_stderr(stderr)):
+                yield
         finally:
             for stream in (sys.stdout, sys.stderr):
                 with contextlib.suppress(Exception):
@@ -596,6 +626,43 @@ def redirect_native_output(path: Path) -> Iterator[None]:
             for fd, copy in saved:
                 os.dup2(copy, fd)
                 os.close(copy)
+
+
+@contextlib.contextmanager
+def _log_progress(path: Path, pattern: str, bar: tqdm, interval_s: float = 0.2) -> Iterator[None]:
+    """Advance ``bar`` (a tqdm) while the block runs to the latest count that ``pattern``'s
+    first group finds in the lines appended to the log file ``path`` (it must exist) from now
+    on, read by a daemon thread every ``interval_s``; when the block returns, the bar ends at
+    its total, even if the log was missed."""
+    regex = re.compile(pattern.encode("utf-8"))
+    stop = threading.Event()
+    done = 0
+
+    def follow(handle: BinaryIO) -> None:
+        nonlocal done
+        rest = b""
+        while True:
+            stopped = stop.wait(interval_s)
+            *lines, rest = (rest + handle.read()).split(b"\n")
+            counts = [int(m.group(1)) for line in lines if (m := regex.search(line))]
+            if counts and max(counts) > done:
+                bar.update(max(counts) - done)
+                done = max(counts)
+            if stopped:
+                return
+
+    with open(path, "rb") as handle:
+        handle.seek(0, os.SEEK_END)
+        thread = threading.Thread(target=follow, args=(handle,), daemon=True,
+                                  name=f"log progress {Path(path).name}")
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join()
+    if bar.total is not None and done < bar.total:
+        bar.update(bar.total - done)
 
 
 # -- pure helpers ------------------------------------------------------------------------
