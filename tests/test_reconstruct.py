@@ -165,7 +165,7 @@ def test_matching_in_chunks_verifies_what_exhaustive_matching_does(sfm, tmp_path
     pycolmap.match_exhaustive(exhaustive)
     chunked, reference = _verified_pairs(out / "database.db"), _verified_pairs(exhaustive)
     assert chunked == reference and len(reference[1]) > N_VIEWS
-    assert summary["matching"]["n_verified_pairs"] == reference[0]
+    assert summary["matching"]["n_verified_pairs"] == len(reference[1])  # with inliers
 
 
 def _wait_for(bar: tqdm, n: int) -> int:

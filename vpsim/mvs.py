@@ -342,8 +342,10 @@ def _pair_depth(ref: _View, other: _View, xyz: np.ndarray) -> np.ndarray | None:
     ray3 = np.concatenate([rays, np.ones((h, w, 1), np.float32)], axis=-1)
     rr = ray3 @ R_ref.T.astype(np.float32)  # rays in the rectified frame
     qz = rr[..., 2]
-    qu = (f * rr[..., 0] / qz + cx_l).astype(np.float32)
-    qv = (f * rr[..., 1] / qz + cy).astype(np.float32)
+    behind = qz <= 1e-6  # rays parallel to or behind the rectified image plane: no disparity
+    qz_safe = np.where(behind, 1.0, qz)
+    qu = np.where(behind, -1.0, f * rr[..., 0] / qz_safe + cx_l).astype(np.float32)
+    qv = np.where(behind, -1.0, f * rr[..., 1] / qz_safe + cy).astype(np.float32)
     d_lin = cv2.remap(disp_l, qu, qv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     ok = cv2.remap(valid.astype(np.float32), qu, qv, cv2.INTER_LINEAR,
                    borderMode=cv2.BORDER_CONSTANT) > 0.999

@@ -359,7 +359,9 @@ class _Run:
         finally:
             chunk_path.unlink(missing_ok=True)
         with pycolmap.Database.open(self.db_path) as db:
-            verified = db.num_verified_image_pairs()
+            # pairs with a geometrically verified relation (num_verified_image_pairs also
+            # counts the pairs COLMAP recorded as degenerate, with no inliers)
+            verified = int(np.count_nonzero(db.read_two_view_geometry_num_inliers()[1]))
         self.timings["matching"] = time.perf_counter() - t
         self.summary["matching"] = {"method": method, "n_pairs": len(pairs),
                                     "n_verified_pairs": verified}
