@@ -162,6 +162,33 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("recon", type=Path, help="reconstruction folder")
     evaluate.add_argument("-o", "--output", required=True, type=Path, help="evaluation folder")
     _add_eval_options(evaluate)
+
+    mission = sub.add_parser("mission", help="MAVLink missions: export a plan, import a "
+                                             "ground station's mission")
+    mission_sub = mission.add_subparsers(dest="mission_command", required=True,
+                                         parser_class=_Parser)
+    export = mission_sub.add_parser("export", help="the plan's flown route as a MAVLink "
+                                                   "mission (.plan or QGC WPL 110)")
+    export.add_argument("plan", type=Path, help="plan.json (or the folder holding it)")
+    export.add_argument("-o", "--output", required=True, type=Path, help="mission file")
+    export.add_argument("--home", required=True, metavar="LAT,LON,ALT",
+                        help="WGS84 position of the local origin (degrees, metres AMSL)")
+    export.add_argument("--format", choices=("plan", "wpl"),
+                        help="QGroundControl .plan JSON or QGC WPL 110 text (default: from the "
+                             "file name: .plan -> plan, else wpl)")
+    export.add_argument("--gimbal", choices=("manager", "mount"), default="manager",
+                        help="MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW (default) or "
+                             "MAV_CMD_DO_MOUNT_CONTROL for older autopilots")
+    export.add_argument("--hold", type=float, default=2.0, metavar="S",
+                        help="hold time at each viewpoint (s)")
+    imp = mission_sub.add_parser("import", help="a mission from vpsim, QGroundControl or "
+                                                "Mission Planner as a plan.json")
+    imp.add_argument("mission", type=Path, help=".plan or WPL (.waypoints, .txt) file")
+    imp.add_argument("--scene", required=True, metavar="TARGET",
+                     help="scene file (.toml), mesh file, or built-in scene name")
+    imp.add_argument("-o", "--output", required=True, type=Path, help="plan folder")
+    imp.add_argument("--home", metavar="LAT,LON,ALT",
+                     help="local origin (default: the file's home position)")
     return parser
 
 
@@ -329,6 +356,21 @@ def _summarise_plan(plan_json: Path) -> None:
     print(f"wrote {plan_json}")
 
 
+def cmd_mission(args: argparse.Namespace) -> int:
+    from vpsim.mission import export_mission, import_mission_for_target, parse_home
+
+    home = parse_home(args.home) if args.home else None
+    if args.mission_command == "export":
+        fmt = args.format or ("plan" if args.output.suffix.lower() == ".plan" else "wpl")
+        path = export_mission(args.plan, args.output, home, fmt, args.gimbal, args.hold)
+        print(f"wrote {path}")
+        return 0
+    plan_json = import_mission_for_target(args.mission, resolve_target(args.scene),
+                                          args.output, home)
+    _summarise_plan(plan_json)
+    return 0
+
+
 def run_config_from_args(args: argparse.Namespace) -> SceneFile:
     """The settings of every stage for ``vpsim run``: the scene file (or --config) with the
     command line's overrides applied."""
@@ -381,7 +423,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"run": cmd_run, "plan": cmd_plan, "fly": cmd_fly, "reconstruct": cmd_reconstruct,
-            "evaluate": cmd_evaluate}
+            "evaluate": cmd_evaluate, "mission": cmd_mission}
 
 
 def main(argv: list[str] | None = None) -> int:
