@@ -189,6 +189,25 @@ def build_parser() -> argparse.ArgumentParser:
     imp.add_argument("-o", "--output", required=True, type=Path, help="plan folder")
     imp.add_argument("--home", metavar="LAT,LON,ALT",
                      help="local origin (default: the file's home position)")
+
+    sitl = sub.add_parser("sitl", help="a simulated MAVLink 2 vehicle that ground-control "
+                                       "software can fly (a dry run)")
+    sitl.add_argument("target", help="plan.json, a plan folder or a vpsim run folder (its "
+                                     "scene and camera are used)")
+    sitl.add_argument("-o", "--output", required=True, type=Path, help="flight folder")
+    sitl.add_argument("--listen", default="udpin:127.0.0.1:14550", metavar="ADDRESS",
+                      help="udpin:HOST:PORT to bind (default, loopback), or udpout:HOST:PORT "
+                           "to send to a listening ground station (QGroundControl)")
+    sitl.add_argument("--home", metavar="LAT,LON,ALT",
+                      help="WGS84 position of the local origin (default: PX4 SITL's Zurich)")
+    sitl.add_argument("--realtime", action="store_true", help="pace the flight to the clock")
+    sitl.add_argument("--signing-key", type=Path, metavar="FILE",
+                      help="require MAVLink 2 signing with this key (64 hex digits, 32 raw "
+                           "bytes, or a passphrase hashed with SHA-256)")
+    sitl.add_argument("--timeout", type=float, metavar="S",
+                      help="give up after this many seconds (default: wait for a mission)")
+    sitl.add_argument("--seed", type=int, help="seed of wind gusts and telemetry noise")
+    _add_fly_options(sitl)
     return parser
 
 
@@ -371,6 +390,23 @@ def cmd_mission(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sitl(args: argparse.Namespace) -> int:
+    from vpsim.sitl import read_signing_key, run_sitl
+
+    key = read_signing_key(args.signing_key) if args.signing_key is not None else None
+    settings = _override(fly_settings_from_args(args), {"seed": args.seed})
+    try:
+        captures = run_sitl(args.target, args.output, args.listen, args.home, args.realtime,
+                            key, args.timeout, settings)
+    except TimeoutError as exc:
+        print(f"vpsim: sitl: {exc}", file=sys.stderr)
+        return 1
+    summary = json.loads(captures.read_text())["summary"]
+    print(f"sitl flight: {summary['n_captured']} of {summary['n_planned']} captures; wrote "
+          f"{captures}")
+    return 0
+
+
 def run_config_from_args(args: argparse.Namespace) -> SceneFile:
     """The settings of every stage for ``vpsim run``: the scene file (or --config) with the
     command line's overrides applied."""
@@ -423,7 +459,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"run": cmd_run, "plan": cmd_plan, "fly": cmd_fly, "reconstruct": cmd_reconstruct,
-            "evaluate": cmd_evaluate, "mission": cmd_mission}
+            "evaluate": cmd_evaluate, "mission": cmd_mission, "sitl": cmd_sitl}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,6 +14,7 @@ import dataclasses
 import io
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +26,7 @@ from vpsim.camera import Intrinsics
 from vpsim.control import (
     CascadedController,
     QuadParams,
+    QuadState,
     body_position_for_camera,
     gimbal_angles,
     yaw_for_direction,
@@ -130,11 +132,18 @@ def run_flight(plan_path: Path, out_dir: Path, settings: FlySettings,
 
 
 class Mission:
-    """One flight of a plan: route, simulation, capture."""
+    """One flight of a plan: route, simulation, capture.
+
+    ``on_step(sim_time_s, state)``, when given, is called at every control step of a leg
+    (after the telemetry row is logged, before the physics steps); returning True ends the
+    leg at once, as not settled (``vpsim.sitl`` uses it to serve MAVLink during the flight).
+    """
 
     def __init__(self, plan: LoadedPlan, out_dir: Path, settings: FlySettings,
-                 params: QuadParams) -> None:
+                 params: QuadParams,
+                 on_step: Callable[[float, QuadState], bool] | None = None) -> None:
         self.plan = plan
+        self.on_step = on_step
         self.out_dir = out_dir
         self.settings = settings
         self.params = params
@@ -148,17 +157,23 @@ class Mission:
         self.render_wall_s = 0.0
 
     # -- route --------------------------------------------------------------------------
-    def _route(self):
-        views = self.plan.views
+    def _obstacle_map(self, positions: np.ndarray) -> tuple[ObstacleMap, np.ndarray]:
+        """The clearance map over the target's and ``positions``' (K, 3) bounding box,
+        padded; and that box (2, 3)."""
         target = self.plan.scene.target
-        positions = np.array([v.position for v in views]).reshape(-1, 3)
-        bounds = np.vstack([target.bounds, positions]) if len(views) else target.bounds
+        bounds = np.vstack([target.bounds, positions]) if len(positions) else target.bounds
         box = np.array([bounds.min(axis=0), bounds.max(axis=0)])
         pad = 2.0 * self.margin + 0.05 * float(np.linalg.norm(np.ptp(target.bounds, axis=0)))
         box[0] -= pad
         box[1] += pad
         box[0, 2] = 0.0
-        obstacle = ObstacleMap(target, box, self.margin, self.min_altitude)
+        return ObstacleMap(target, box, self.margin, self.min_altitude), box
+
+    def _route(self):
+        views = self.plan.views
+        target = self.plan.scene.target
+        positions = np.array([v.position for v in views]).reshape(-1, 3)
+        obstacle, box = self._obstacle_map(positions)
         free = obstacle.is_free(positions) if len(views) else np.zeros(0, bool)
         skipped = []
         for view, ok in zip(views, free, strict=True):
@@ -176,10 +191,26 @@ class Mission:
         return flyable, route, skipped
 
     # -- flight -------------------------------------------------------------------------
-    def fly(self) -> dict:
+    def _start_simulation(self, takeoff: np.ndarray) -> None:
+        """The PyBullet world with the drone at rest over ``takeoff`` (3,), the renderer, the
+        controller and the wind."""
         from vpsim.sim.render import Renderer
         from vpsim.sim.world import SimWorld
 
+        s = self.settings
+        world = SimWorld(self.params, s.physics_hz, start_position=takeoff + [0, 0, 0.05])
+        try:
+            renderer = Renderer(world.client, self.plan.scene, seed=s.seed)
+        except BaseException:
+            world.close()
+            raise
+        self.world, self.renderer = world, renderer
+        self.controller = CascadedController(self.params, 1.0 / s.control_hz)
+        self.wind = Wind(s.wind_mps, s.wind_direction_deg, s.gust_mps, s.gust_time_s, s.seed)
+        self.steps_per_control = s.physics_hz // s.control_hz
+        self.rotors = np.zeros(4)
+
+    def fly(self) -> dict:
         s = self.settings
         flyable, route, skipped = self._route()
         artifacts.write_json(self.out_dir / "route.json", route.to_json())
@@ -189,13 +220,8 @@ class Mission:
                      self.out_dir / "route.png")
         missed = [{"viewpoint_id": flyable[int(i)].id, "reason": "unreachable: no free path"}
                   for i in route.unreachable]
-        world = SimWorld(self.params, s.physics_hz, start_position=route.takeoff + [0, 0, 0.05])
-        renderer = Renderer(world.client, self.plan.scene, seed=s.seed)
-        self.world, self.renderer = world, renderer
-        self.controller = CascadedController(self.params, 1.0 / s.control_hz)
-        self.wind = Wind(s.wind_mps, s.wind_direction_deg, s.gust_mps, s.gust_time_s, s.seed)
-        self.steps_per_control = s.physics_hz // s.control_hz
-        self.rotors = np.zeros(4)
+        self._start_simulation(route.takeoff)
+        world, renderer = self.world, self.renderer
         captures = []
         flight_start = time.perf_counter()
         try:
@@ -251,6 +277,8 @@ class Mission:
             self.rotors = self.controller.update(state, body_target, yaw, s.cruise_speed_mps,
                                                  velocity, acceleration)
             self._log(state, leg)
+            if self.on_step is not None and self.on_step(self.world.time_s, state):
+                return False
             for _ in range(self.steps_per_control):
                 self.world.step(self.rotors, gimbal_target, self.wind.velocity(self.world.time_s))
             if t >= profile.duration_s:
