@@ -95,6 +95,15 @@ def test_disturbed_flight_keeps_true_and_telemetry_poses_apart(tmp_path, capsys,
                for c in record["captures"]]
     assert 0.1 < np.median(offsets) < 2.5  # 0.5 m per axis
     assert record["settings"]["wind_mps"] == 4.0
+    # the same flight again is up to date ... unless one of its images has gone
+    again = ["--wind", "4", "--gnss-noise", "0.5", "--attitude-noise", "1"]
+    before = (out / "captures.json").stat().st_mtime_ns
+    assert fly(capsys, plan_dir / "plan.json", out, *again)[0] == 0
+    assert (out / "captures.json").stat().st_mtime_ns == before
+    (out / record["captures"][0]["image"]).unlink()
+    assert fly(capsys, plan_dir / "plan.json", out, *again)[0] == 0
+    assert (out / "captures.json").stat().st_mtime_ns != before
+    assert (out / record["captures"][0]["image"]).is_file()
 
 
 def test_bad_viewpoints_are_skipped_and_the_flight_goes_on(tmp_path, capsys, plan_dir):

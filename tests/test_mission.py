@@ -109,7 +109,7 @@ def test_export_follows_the_flown_route(exported, box_plan):
     assert sorted(mission.viewpoint_ids) == sorted(views)
     # the very route vpsim fly flies
     loaded = load_plan(box_plan / "plan.json")
-    flyable, route, _ = Mission(loaded, box_plan, FlySettings(), _params())._route()
+    flyable, route, _ = Mission(loaded, box_plan, FlySettings(), _params()).route()
     assert mission.viewpoint_ids == [flyable[int(i)].id for i in route.order]
     nav = [it for it in items if it.command in (ms.CMD_NAV_TAKEOFF, ms.CMD_NAV_WAYPOINT,
                                                  ms.CMD_NAV_LAND)]
@@ -182,7 +182,7 @@ def test_detoured_leg_becomes_intermediate_waypoints(box_plan, tmp_path):
     assert len(nav) > 1 + 2 + 2  # take-off, 2 views, climb point, land: plus a detour
     loaded = load_plan(tmp_path / "plan.json")
     flight = Mission(loaded, tmp_path, FlySettings(), _params())
-    _, route, _ = flight._route()
+    _, route, _ = flight.route()
     assert not all(route.straight)
     points = ms.geodetic_to_enu(np.array([[it.x, it.y, it.z] for it in nav]), HOME)
     obstacle = _obstacle(flight, loaded)

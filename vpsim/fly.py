@@ -107,7 +107,8 @@ def run_flight(plan_path: Path, out_dir: Path, settings: FlySettings,
                params: QuadParams | None = None) -> Path:
     """Fly the plan; write the flight folder into ``out_dir``; return captures.json's path.
 
-    Skipped when captures.json exists for the same plan and settings. Images are written one
+    Skipped when captures.json exists for the same plan and settings and its images and masks
+    are all there. Images are written one
     by one (atomically), captures.json last, so a killed flight leaves no captures.json.
     """
     settings.validate()
@@ -117,7 +118,10 @@ def run_flight(plan_path: Path, out_dir: Path, settings: FlySettings,
     captures_path = out_dir / "captures.json"
     input_hash = artifacts.settings_hash(plan.path, dataclasses.asdict(settings),
                                          dataclasses.asdict(params), FLY_ALGORITHM_VERSION)
-    if artifacts.current_record(captures_path, CAPTURES_SCHEMA, input_hash):
+    record = artifacts.current_record(captures_path, CAPTURES_SCHEMA, input_hash)
+    if record is not None and all(
+            (out_dir / c[key]).is_file() for c in record.get("captures", [])
+            for key in ("image", "mask") if c.get(key)):
         log.info("flight is up to date: %s", captures_path)
         return captures_path
     wall_start = time.perf_counter()
@@ -169,7 +173,9 @@ class Mission:
         box[0, 2] = 0.0
         return ObstacleMap(target, box, self.margin, self.min_altitude), box
 
-    def _route(self):
+    def route(self):
+        """The tour ``vpsim fly`` flies: (flyable views, route.Route over them, skipped views
+        with their reasons). ``vpsim mission export`` writes the same tour."""
         views = self.plan.views
         target = self.plan.scene.target
         positions = np.array([v.position for v in views]).reshape(-1, 3)
@@ -212,7 +218,7 @@ class Mission:
 
     def fly(self) -> dict:
         s = self.settings
-        flyable, route, skipped = self._route()
+        flyable, route, skipped = self.route()
         artifacts.write_json(self.out_dir / "route.json", route.to_json())
         route_figure(route, self.plan.scene.target,
                      np.array([v.position for v in flyable]).reshape(-1, 3),

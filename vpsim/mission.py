@@ -417,7 +417,7 @@ def plan_to_mission(plan_path: Path, home: Home, gimbal: str = "manager", hold_s
     params = QuadParams()
     flight = Mission(plan, plan.path.parent, fly_settings, params)
     try:
-        flyable, route, skipped = flight._route()  # the very route `vpsim fly` flies
+        flyable, route, skipped = flight.route()  # the very route `vpsim fly` flies
     except ValueError as exc:
         raise InputError(f"no route: {exc}", plan.path) from exc
     unreachable = [flyable[int(i)].id for i in route.unreachable]
