@@ -98,6 +98,20 @@ def relative_path(path: Path, start: Path) -> str:
     return Path(os.path.relpath(Path(path).resolve(), Path(start).resolve())).as_posix()
 
 
+def read_input(path: Path, what: str) -> bytes:
+    """The bytes of an input file; a missing or unreadable one raises InputError naming it
+    (``what`` says what the file should have been, e.g. "the mission file")."""
+    from vpsim.errors import InputError
+
+    path = Path(path)
+    try:
+        return path.read_bytes()
+    except FileNotFoundError as exc:
+        raise InputError("no such file", path) from exc
+    except OSError as exc:
+        raise InputError(f"cannot read {what} ({exc.strerror})", path) from exc
+
+
 def read_record(path: Path, schema: str | None = None, missing: str = "no such file") -> dict:
     """A stage's JSON record (a JSON object, of ``schema`` when given); anything else raises
     InputError naming the file: ``missing`` when it does not exist."""

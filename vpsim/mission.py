@@ -750,12 +750,7 @@ def read_mission_file(path: Path) -> MissionFile:
     """:func:`read_mission` with the format, the reader's notes (ComplexItems skipped) and the
     .plan's firmware type."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError as exc:
-        raise InputError("no such file", path) from exc
-    except OSError as exc:
-        raise InputError(f"cannot read the mission file ({exc.strerror})", path) from exc
+    raw = artifacts.read_input(path, "the mission file")
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:

@@ -185,12 +185,7 @@ def read_signing_key(path: str | Path) -> bytes:
     newline (the raw key); else a passphrase (the text without its trailing newline) hashed
     with SHA-256, as MAVProxy's ``signing setup`` does. Bad files raise InputError."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError as exc:
-        raise InputError("no such file", path) from exc
-    except OSError as exc:
-        raise InputError(f"cannot read the signing key ({exc.strerror})", path) from exc
+    data = artifacts.read_input(path, "the signing key")
     stripped = data.strip()
     if len(stripped) == 64:
         try:
