@@ -888,7 +888,10 @@ class SitlVehicle:
     def _send_sys_status(self) -> None:
         errors = sum(self.stats[k] for k in ("bad_crc", "bad_prefix", "bad_data", "truncated",
                                              "parse_errors", "bad_signature"))
-        self._send(self.mav.sys_status_encode(_SENSORS, _SENSORS, _SENSORS, 100, 16800, -1, 100,
+        # health also carries GEOFENCE (no fence, so never breached): ArduPilot does the
+        # same, and MAVProxy announces a "fence breach" when that bit is clear
+        health = _SENSORS | mavlink.MAV_SYS_STATUS_GEOFENCE
+        self._send(self.mav.sys_status_encode(_SENSORS, _SENSORS, health, 100, 16800, -1, 100,
                                               0, min(errors, 65535), 0, 0, 0, 0))
 
     def _send_extended_state(self) -> None:
