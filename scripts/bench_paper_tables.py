@@ -70,7 +70,8 @@ def main() -> int:
             for method in METHODS:
                 seeds = range(args.seeds) if method == "sampling" else [0]
                 for seed in seeds:
-                    settings = base.__class__(**{**base.__dict__, "method": method,
+                    # the paper's algorithm: plain gamma count, greedy alone, no view graph
+                    settings = base.__class__(**{**base.__dict__, **PAPER, "method": method,
                                                  "seed": seed})
                     out = work / scene_name / variant / f"{method}-{seed}"
                     start = time.perf_counter()
@@ -85,6 +86,9 @@ def main() -> int:
     if args.json:
         args.json.write_text(json.dumps(results, indent=2, default=str) + "\n")
     return 0
+
+
+PAPER = {"triangulation_angle_deg": None, "view_graph_min_shared": None, "improve": False}
 
 
 def headline(out: Path) -> dict:

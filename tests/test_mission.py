@@ -318,7 +318,8 @@ def test_qgc_style_plan_with_complex_item_and_jump(box_plan, tmp_path):
     assert any("ComplexItem" in w for w in plan["warnings"])
     counts = np.array(plan["patch_counts"])
     assert plan["coverage"] == pytest.approx(np.mean(counts >= plan["gamma"]))
-    assert counts.max() <= 3 and counts.sum() > 0
+    views = np.array(plan["patch_views"])  # patch_counts: paired views (triangulation rule)
+    assert views.max() <= 3 and views.sum() > 0 and np.all(counts <= views)
 
 
 def test_mission_planner_wpl_relative_frame(box_plan, tmp_path):
@@ -336,7 +337,13 @@ def test_mission_planner_wpl_relative_frame(box_plan, tmp_path):
     for vp, (position, yaw) in zip(plan["viewpoints"], expected, strict=True):
         assert np.linalg.norm(np.subtract(vp["position"], position)) < 0.002
         assert angle_deg(vp["direction"], ms.pitch_yaw_to_direction(-15.0, yaw)) < 0.05
-    assert plan["coverage"] > 0.0  # three views of the box from 2.6 m see something twice
+    # three views of the box 90 degrees apart: patches seen twice, but never by a pair within
+    # the default 5-40 degree triangulation angle; with the rule off they count
+    assert plan["coverage"] == 0.0 and max(plan["patch_views"]) >= 2
+    plain = ms.import_mission(DATA / "mission_planner.waypoints", box_plan / "scene",
+                              tmp_path / "plain",
+                              settings=ms.PlanSettings(triangulation_angle_deg=None))
+    assert json.loads(plain.read_text())["coverage"] > 0.0
 
 
 def test_import_for_target_builds_the_scene(box_plan, tmp_path):

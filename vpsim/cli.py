@@ -77,6 +77,31 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--iterations", type=int, metavar="N")
     group.add_argument("--candidates", type=int, metavar="N", help="candidates per iteration")
 
+    def angle_range(text: str) -> tuple[float, float] | bool:  # False: off
+        return False if text.lower() in ("off", "none") else _float_pair(text)
+
+    def shared_k(text: str) -> int | bool:  # False: off
+        if text.lower() in ("off", "none"):
+            return False
+        try:
+            return int(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"not an integer or 'off': {text!r}") from exc
+
+    group.add_argument("--solver", choices=("greedy", "ilp"),
+                       help="set multi-cover at the final selection: greedy (default) or an "
+                            "exact integer program (HiGHS), warm-started with the greedy")
+    group.add_argument("--ilp-time-limit", type=float, metavar="S",
+                       help="time limit of the ILP (default 60 s)")
+    group.add_argument("--no-improve", action="store_false", dest="improve", default=None,
+                       help="no local search after the greedy")
+    group.add_argument("--triangulation-angle", type=angle_range, metavar="MIN,MAX",
+                       help="gamma >= 2: a view counts only paired with another whose ray "
+                            "to the patch differs by MIN..MAX degrees (default 5,40; 'off')")
+    group.add_argument("--view-graph-k", type=shared_k, metavar="K",
+                       help="gamma >= 2: add views until views sharing >= K patches form one "
+                            "connected graph (default 10; 'off')")
+
 
 def _add_fly_options(parser: argparse.ArgumentParser) -> None:
     """Flight options (``vpsim fly`` and ``vpsim run``)."""
@@ -336,6 +361,12 @@ def settings_from_args(args: argparse.Namespace, scene_file: SceneFile
                             "candidates_per_iteration": args.candidates})
     if args.fod is not None:
         plan = _override(plan, {"fod_min_m": args.fod[0], "fod_max_m": args.fod[1]})
+    plan = _override(plan, {  # False (given as 'off') becomes None in PlanSettings
+        "solver": getattr(args, "solver", None),
+        "ilp_time_limit_s": getattr(args, "ilp_time_limit", None),
+        "improve": getattr(args, "improve", None),
+        "triangulation_angle_deg": getattr(args, "triangulation_angle", None),
+        "view_graph_min_shared": getattr(args, "view_graph_k", None)})
     for obj in (scene, camera, plan):
         obj.validate()
     return scene, camera, plan
@@ -366,9 +397,11 @@ def cmd_plan(args: argparse.Namespace) -> int:
 def _summarise_plan(plan_json: Path) -> None:
     plan = json.loads(plan_json.read_text())
     t = plan["timings_s"]
+    angle = ((plan.get("details") or {}).get("cover") or {}).get("triangulation_angle_deg")
+    rule = f" (pairs at {angle[0]:g}-{angle[1]:g} deg)" if angle else ""
     print(f"{plan['method']} plan: {plan['n_viewpoints']} viewpoints from "
           f"{plan['n_candidates']} candidates; coverage {100 * plan['coverage']:.1f} % of "
-          f"{plan['scene']['n_patches']} patches seen >= {plan['gamma']} times "
+          f"{plan['scene']['n_patches']} patches seen >= {plan['gamma']} times{rule} "
           f"(coverable {100 * plan['coverable']:.1f} %); {t['total']:.1f} s")
     for warning in plan.get("warnings", []):
         print(f"warning: {warning}", file=sys.stderr)

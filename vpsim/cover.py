@@ -1,28 +1,79 @@
 """Set multi-cover (Section III-C.2, Eq. 6, Algorithm 3): choose viewpoints so that every
-coverable patch is seen by at least gamma of them."""
+coverable patch is seen by at least gamma of them.
+
+Beyond the paper's greedy (Algorithm 3, :func:`greedy_multicover`):
+
+* :func:`improve_cover`: a deterministic, time-bounded local search after the greedy: drop
+  redundant views, then replace two views by one wherever one candidate can stand in for both.
+* :func:`ilp_multicover`: the multi-cover as an exact integer program solved by HiGHS
+  (highspy), warm-started with the greedy (+ improved) cover, with its LP-relaxation bound.
+* :class:`PairRule`: the triangulation-angle requirement of structure from motion. With it (and
+  gamma >= 2) a view counts for a patch only if it is *paired* there: another selected view of
+  the patch sees it along a ray (patch centroid -> camera centre) at an angle within
+  [lo, hi] of its own. A patch meets the requirement when at least gamma of the selected
+  views that see it are paired (:data:`TRIANGULATION_REQUIREMENT`); for gamma = 2 that is
+  exactly "the selected views of the patch hold a valid pair". Both solvers honour it.
+
+Arrays: the visibility matrix A (M, N) is boolean CSR, M candidate viewpoints by N patches.
+"Entries" are A's nonzeros in CSC order (patch by patch, views ascending), shape (nnz,).
+A *requirement count* (N,) is what a patch's requirement is judged on: the number of selected
+views that see it, or with the pair rule the number of those that are paired.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
 
+log = logging.getLogger(__name__)
+
+VIEWS_REQUIREMENT = "at least gamma selected viewpoints see the patch"
+TRIANGULATION_REQUIREMENT = (
+    "at least gamma of the selected viewpoints that see the patch are paired: each has another "
+    "selected viewpoint of the patch whose ray (patch centroid -> camera centre) makes an angle "
+    "within [lo, hi] with its own (gamma = 2: the patch has a valid pair)")
+COVERABLE_DEFINITION = ("patches whose requirement all of the plan's candidates together meet "
+                        "(seen by >= gamma candidates; with the triangulation rule, >= gamma "
+                        "paired candidates)")
+START_CREDIT = 0.5  # greedy with the pair rule: a view that can start a pair is half a view
+GAIN_EPS = 1e-6  # gains are sums of halves; below this a float sum is zero
+PAIR_CHUNK = 4_000_000  # entry pairs handled at once (memory: ~100 bytes each)
+ILP_PAIR_BUDGET = 500_000  # pair rule: sum_p n_p^2 of the ILP's pool (statue: ~60 views,
+#                            solved in ~10 s; 90 views did not close in 60 s)
+
 
 @dataclass(frozen=True)
 class CoverResult:
-    """Outcome of a cover: selected viewpoint rows in selection order, per-patch counts (N,)
-    among the selected viewpoints, and which patches were coverable (N,) at all."""
+    """Outcome of a cover: selected viewpoint rows in selection order, per-patch requirement
+    counts (N,) among the selected viewpoints, and which patches were coverable (N,) at all.
+
+    ``requirement`` is "views" (counts are views seeing the patch) or "triangulation" (counts
+    are paired views, :data:`TRIANGULATION_REQUIREMENT`); ``views`` (N,) the plain view counts
+    when they differ from ``counts`` (None: same as counts).
+    """
 
     selected: np.ndarray
     counts: np.ndarray
     coverable: np.ndarray
     gamma: int
+    requirement: str = "views"
+    views: np.ndarray | None = None
 
     @property
     def coverage(self) -> float:
-        """delta: the share of all patches seen by at least gamma selected viewpoints."""
+        """delta: the share of all patches meeting the requirement (count >= gamma)."""
         return float(np.mean(self.counts >= self.gamma)) if len(self.counts) else 0.0
+
+    @property
+    def view_counts(self) -> np.ndarray:
+        """(N,) how many selected viewpoints see each patch."""
+        return self.counts if self.views is None else self.views
 
 
 def patch_counts(visibility: sp.csr_matrix, rows: np.ndarray | None = None) -> np.ndarray:
@@ -31,7 +82,8 @@ def patch_counts(visibility: sp.csr_matrix, rows: np.ndarray | None = None) -> n
     return np.asarray(matrix.sum(axis=0)).ravel().astype(np.int64)
 
 
-def greedy_multicover(visibility: sp.csr_matrix, gamma: int) -> CoverResult:
+def greedy_multicover(visibility: sp.csr_matrix, gamma: int,
+                      rule: PairRule | None = None) -> CoverResult:
     """Algorithm 3 on the boolean visibility matrix A (M, N).
 
     Patches that fewer than ``gamma`` candidates see can never be covered and are dropped first
@@ -39,7 +91,12 @@ def greedy_multicover(visibility: sp.csr_matrix, gamma: int) -> CoverResult:
     until every remaining patch is seen ``gamma`` times (the paper's ``> gamma`` reads as
     ``>= gamma``: a patch needs exactly gamma views). Ties go to the lowest row. Gains are
     updated incrementally, so the whole cover costs O(nnz(A) + n_res M).
+
+    With a triangulation ``rule`` (and gamma >= 2) the same greedy runs on paired views
+    (:func:`greedy_cover`).
     """
+    if rule is not None and gamma >= 2:
+        return greedy_cover(CoverProblem(visibility, gamma, rule))
     csr = sp.csr_matrix(visibility, dtype=bool)
     csc = csr.tocsc()
     m, n = csr.shape
@@ -64,3 +121,990 @@ def greedy_multicover(visibility: sp.csr_matrix, gamma: int) -> CoverResult:
             gain[viewers] -= 1
         gain[taken] = 0
     return CoverResult(np.array(selected, dtype=np.int64), counts, coverable, gamma)
+
+
+# -- the triangulation rule -------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PairRule:
+    """The triangulation-angle rule for one visibility matrix A (M, N).
+
+    ``rays`` (nnz, 3) float32: unit ray from the patch centroid to the camera centre for every
+    entry of A (CSC order); two views of a patch form a valid pair when their rays make an
+    angle within [``lo_rad``, ``hi_rad``].
+    """
+
+    rays: np.ndarray
+    lo_rad: float
+    hi_rad: float
+
+    @classmethod
+    def from_geometry(cls, visibility: sp.spmatrix, positions: np.ndarray,
+                      centroids: np.ndarray, angle_deg: tuple[float, float]) -> PairRule:
+        """The rule for camera ``positions`` (M, 3) m, patch ``centroids`` (N, 3) m and the
+        angle range ``angle_deg`` (lo, hi) in degrees."""
+        csc = sp.csc_matrix(visibility, dtype=bool)
+        csc.sort_indices()
+        patch = np.repeat(np.arange(csc.shape[1]), np.diff(csc.indptr))
+        rays = (np.asarray(positions, dtype=np.float64)[csc.indices]
+                - np.asarray(centroids, dtype=np.float64)[patch])
+        length = np.linalg.norm(rays, axis=1, keepdims=True)
+        rays = (rays / np.where(length > 0, length, 1.0)).astype(np.float32)
+        lo, hi = (float(np.radians(a)) for a in angle_deg)
+        return cls(rays, lo, hi)
+
+    @property
+    def cos_range(self) -> tuple[float, float]:
+        """(cos hi, cos lo): a pair is valid when the rays' dot product lies within."""
+        return float(np.cos(self.hi_rad)), float(np.cos(self.lo_rad))
+
+    def valid(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Whether entries ``a`` (K,) and ``b`` (K,) (same patch) form a valid pair, (K,)."""
+        lo, hi = self.cos_range
+        dot = np.einsum("ij,ij->i", self.rays[a], self.rays[b])
+        return (dot >= lo) & (dot <= hi)
+
+
+class CoverProblem:
+    """One multi-cover instance: visibility A (M, N), gamma, and an optional pair rule.
+
+    The rule applies to the requirement only for gamma >= 2 (``paired``); it is kept either
+    way, so that the view graph can use its angles. Attributes (entries in CSC order):
+    ``entry_view`` (nnz,) and ``entry_patch`` (nnz,) the row and column of each entry;
+    ``row_entries`` (nnz,) the entries of each row in CSR order (row r: ``csr.indptr[r]`` ..);
+    ``capacity`` (N,) the requirement count with every candidate selected; ``coverable`` (N,)
+    capacity >= gamma; ``need`` (N,) gamma where coverable, else 0; ``has_partner`` (nnz,)
+    (pair rule only) whether the entry has a valid partner among all candidates.
+    """
+
+    def __init__(self, visibility: sp.spmatrix, gamma: int, rule: PairRule | None = None
+                 ) -> None:
+        self.csr = sp.csr_matrix(visibility, dtype=bool)
+        self.csr.sort_indices()
+        self.csc = self.csr.tocsc()
+        self.csc.sort_indices()
+        self.gamma = int(gamma)
+        self.rule = rule
+        self.paired = rule is not None and self.gamma >= 2
+        m, n = self.csr.shape
+        self.shape = (m, n)
+        self.entry_view = self.csc.indices.astype(np.int64)
+        self.entry_patch = np.repeat(np.arange(n), np.diff(self.csc.indptr))
+        position = sp.csc_matrix((np.arange(self.csc.nnz, dtype=np.int64) + 1,
+                                  self.csc.indices, self.csc.indptr), shape=(m, n)).tocsr()
+        position.sort_indices()
+        self.row_entries = position.data - 1
+        if rule is not None and len(rule.rays) != self.csc.nnz:
+            raise ValueError(f"pair rule has {len(rule.rays)} rays for {self.csc.nnz} entries")
+        if self.paired:
+            self.has_partner = self._all_partners()
+            self.capacity = np.bincount(self.entry_patch[self.has_partner], minlength=n)
+        else:
+            self.has_partner = None
+            self.capacity = np.diff(self.csc.indptr).astype(np.int64)
+        self.coverable = self.capacity >= self.gamma
+        self.need = np.where(self.coverable, self.gamma, 0).astype(np.int64)
+
+    @property
+    def requirement(self) -> str:
+        return "triangulation" if self.paired else "views"
+
+    def row_patches(self, row: int) -> np.ndarray:
+        return self.csr.indices[self.csr.indptr[row]:self.csr.indptr[row + 1]]
+
+    def patch_entries(self, patches: np.ndarray) -> np.ndarray:
+        """The entries (CSC positions) of ``patches`` (K,), grouped by patch in that order."""
+        patches = np.asarray(patches, dtype=np.int64)
+        return _ranges(self.csc.indptr[patches], self.csc.indptr[patches + 1])
+
+    def _all_partners(self) -> np.ndarray:
+        """(nnz,) whether each entry has a valid partner among all candidates seeing its patch.
+
+        Per patch, the rays are first tested against about 64 of them spread over the patch's
+        views (most find a partner there), and only the rest against all.
+        """
+        assert self.rule is not None
+        lo, hi = self.rule.cos_range
+        out = np.zeros(self.csc.nnz, dtype=bool)
+        rays = self.rule.rays
+        indptr = self.csc.indptr
+        for p in np.flatnonzero(np.diff(indptr) >= 2):
+            a, b = indptr[p], indptr[p + 1]
+            block = rays[a:b]
+            probe = block[:: max(1, (b - a) // 64)]
+            gram = block @ probe.T
+            found = np.any((gram >= lo) & (gram <= hi), axis=1)
+            rest = np.flatnonzero(~found)
+            for s in range(0, len(rest), 256):
+                part = rest[s:s + 256]
+                gram = block[part] @ block.T
+                found[part] = np.any((gram >= lo) & (gram <= hi), axis=1)
+            out[a:b] = found
+        return out
+
+    # -- requirement counts ---------------------------------------------------------------
+    def selected_entries(self, mask: np.ndarray, patches: np.ndarray | None = None
+                         ) -> np.ndarray:
+        """The entries (sorted, so grouped by patch) of the rows selected in ``mask`` (M,)
+        bool, only at ``patches`` (K,) when given. Costs the selected rows' lengths."""
+        rows = np.flatnonzero(mask)
+        indptr = self.csr.indptr
+        entries = self.row_entries[_ranges(indptr[rows], indptr[rows + 1])]
+        if patches is not None:
+            keep = np.zeros(self.shape[1], dtype=bool)
+            keep[patches] = True
+            entries = entries[keep[self.entry_patch[entries]]]
+        return np.sort(entries)
+
+    def counts(self, rows: np.ndarray) -> np.ndarray:
+        """(N,) requirement counts of the selection ``rows``."""
+        mask = np.zeros(self.shape[0], dtype=bool)
+        mask[np.asarray(rows, dtype=np.int64)] = True
+        return self._counts_of(self.selected_entries(mask), self.shape[1])
+
+    def view_counts(self, rows: np.ndarray) -> np.ndarray:
+        """(N,) how many of ``rows`` see each patch."""
+        return patch_counts(self.csr, rows)
+
+    def counts_at(self, mask: np.ndarray, patches: np.ndarray) -> np.ndarray:
+        """Requirement counts (K,) at ``patches`` (K,) of the selection ``mask`` (M,) bool."""
+        patches = np.asarray(patches, dtype=np.int64)
+        entries = self.selected_entries(mask, patches)
+        return self._counts_of(entries, self.shape[1])[patches]
+
+    def _counts_of(self, entries: np.ndarray, n: int) -> np.ndarray:
+        if not self.paired:
+            return np.bincount(self.entry_patch[entries], minlength=n).astype(np.int64)
+        flags = self.paired_flags(entries)
+        return np.bincount(self.entry_patch[entries[flags]], minlength=n).astype(np.int64)
+
+    def paired_flags(self, entries: np.ndarray) -> np.ndarray:
+        """For selected ``entries`` (E,) grouped by patch: whether each has a valid partner
+        among the entries of its own patch, (E,) bool."""
+        assert self.rule is not None
+        flags = np.zeros(len(entries), dtype=bool)
+        for a, b in _group_pairs(self.entry_patch[entries]):
+            ok = self.rule.valid(entries[a], entries[b])
+            flags[a[ok]] = True
+        return flags
+
+    def feasible(self, rows: np.ndarray) -> bool:
+        """Whether the selection ``rows`` meets every coverable patch's requirement."""
+        return bool(np.all(self.counts(rows) >= self.need))
+
+    def result(self, rows: np.ndarray) -> CoverResult:
+        """The CoverResult of the selection ``rows`` (kept in the given order)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        counts = self.counts(rows)
+        views = self.view_counts(rows) if self.paired else None
+        return CoverResult(rows, counts, self.coverable, self.gamma, self.requirement, views)
+
+
+def _ranges(starts: np.ndarray, stops: np.ndarray) -> np.ndarray:
+    """Concatenation of ``arange(start, stop)`` for each pair, (sum of lengths,) int64."""
+    starts = np.asarray(starts, dtype=np.int64)
+    lengths = np.asarray(stops, dtype=np.int64) - starts
+    total = int(lengths.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    offsets = np.repeat(starts - (np.cumsum(lengths) - lengths), lengths)
+    return offsets + np.arange(total, dtype=np.int64)
+
+
+def _group_pairs(groups: np.ndarray, other_groups: np.ndarray | None = None,
+                 chunk: int = PAIR_CHUNK):
+    """Yield index arrays (a, b) of all pairs a != b with ``groups[a] == groups[b]`` (or, with
+    ``other_groups``, all (a, b) with ``groups[a] == other_groups[b]``, a into the first
+    array, b into the second); both arrays grouped (equal values adjacent, same group order
+    in both). Chunked so that at most about ``chunk`` pairs are held at once."""
+    same = other_groups is None
+    other = groups if same else other_groups
+    if len(groups) == 0 or len(other) == 0:
+        return
+    keys, first = np.unique(groups, return_index=True)
+    order = np.argsort(first)
+    keys = keys[order]
+    starts = first[order]
+    sizes = np.diff(np.r_[starts, len(groups)])
+    o_keys, o_first, o_sizes = np.unique(other, return_index=True, return_counts=True)
+    where = np.searchsorted(o_keys, keys)
+    where = np.clip(where, 0, len(o_keys) - 1)
+    present = o_keys[where] == keys
+    o_start = np.where(present, o_first[where], 0)
+    o_size = np.where(present, o_sizes[where], 0)
+    per_member = np.repeat(o_size, sizes)  # partners of each member of ``groups``
+    member_other_start = np.repeat(o_start, sizes)
+    bounds = np.searchsorted(np.cumsum(per_member), np.arange(chunk, int(per_member.sum())
+                                                              + chunk, chunk), side="right")
+    lo = 0
+    for hi in np.unique(np.r_[bounds, len(groups)]):
+        hi = int(min(hi, len(groups)))
+        if hi <= lo:
+            continue
+        count = per_member[lo:hi]
+        a = np.repeat(np.arange(lo, hi), count)
+        within = np.arange(len(a)) - np.repeat(np.cumsum(count) - count, count)
+        b = np.repeat(member_other_start[lo:hi], count) + within
+        if same:
+            keep = a != b
+            a, b = a[keep], b[keep]
+        yield a, b
+        lo = hi
+
+
+# -- greedy with the pair rule, and greedy completion ----------------------------------------
+
+def greedy_cover(problem: CoverProblem) -> CoverResult:
+    """Greedy multi-cover of ``problem`` (Algorithm 3, generalised to the pair rule).
+
+    Without the rule this is :func:`greedy_multicover`. With it, the gain of a view is the
+    number of paired views it adds where patches still need them (capped at gamma): it counts
+    a patch when it completes a valid pair (2: itself and its partner) or joins a patch that
+    already holds a selected partner of it (1). A view that pairs with nothing selected at an
+    open patch, but could pair with some candidate there, earns ``START_CREDIT`` (half a
+    view), so that the first view of a pair is chosen for what it can start. Ties go to the
+    lowest row; gains are updated only on the patches the chosen view sees (pairs with it,
+    and with the views it pairs up).
+    """
+    if not problem.paired:
+        return greedy_multicover(problem.csr, problem.gamma)
+    taken = np.zeros(problem.shape[0], dtype=bool)
+    added = complete_cover(problem, taken, np.flatnonzero(problem.need > 0))
+    return problem.result(np.array(added, dtype=np.int64))
+
+
+def complete_cover(problem: CoverProblem, taken: np.ndarray, patches: np.ndarray,
+                   forbid: np.ndarray | None = None, noise: np.ndarray | None = None
+                   ) -> list[int]:
+    """Greedily add rows to the selection ``taken`` (M,) bool (changed in place) until every
+    patch of ``patches`` (K,) sorted meets its requirement; returns the rows added in order.
+
+    Gains as in :func:`greedy_cover` (plain: open patches seen). ``forbid`` (M,) bool rows may
+    not be added; ``noise`` (M,) in [0, 0.5) breaks ties (None: lowest row). Patches that the
+    rows allowed cannot complete are left open.
+    """
+    m = problem.shape[0]
+    need = problem.need
+    patches = np.asarray(patches, dtype=np.int64)
+    patches = patches[need[patches] > 0]
+    banned = taken.copy() if forbid is None else taken | forbid
+    extra = np.zeros(m) if noise is None else noise
+    if not problem.paired:
+        return _complete_plain(problem, taken, patches, banned, extra)
+    return _complete_paired(problem, taken, patches, banned, extra)
+
+
+def _complete_plain(problem: CoverProblem, taken: np.ndarray, patches: np.ndarray,
+                    banned: np.ndarray, extra: np.ndarray) -> list[int]:
+    """:func:`complete_cover` without the pair rule: gains are open patches seen, lowered
+    only when a patch closes (as in :func:`greedy_multicover`)."""
+    m = problem.shape[0]
+    short = np.zeros(problem.shape[1], dtype=np.int64)
+    short[patches] = np.maximum(problem.need[patches] - problem.counts_at(taken, patches), 0)
+    viewers = problem.csc.indices[problem.patch_entries(patches[short[patches] > 0])]
+    gain = np.bincount(viewers, minlength=m).astype(np.float64)
+    added: list[int] = []
+    while True:
+        score = np.where(banned | (gain < GAIN_EPS), -1.0, gain + extra)
+        best = int(np.argmax(score)) if m else 0
+        if m == 0 or score[best] < GAIN_EPS:
+            return added
+        added.append(best)
+        taken[best] = True
+        banned[best] = True
+        seen = problem.row_patches(best)
+        seen = seen[short[seen] > 0]
+        short[seen] -= 1
+        done = seen[short[seen] == 0]
+        if len(done):
+            gain -= np.bincount(problem.csc.indices[problem.patch_entries(done)], minlength=m)
+
+
+def _complete_paired(problem: CoverProblem, taken: np.ndarray, patches: np.ndarray,
+                     banned: np.ndarray, extra: np.ndarray) -> list[int]:
+    """:func:`complete_cover` with the pair rule. State per entry of the open patches:
+    ``partners`` (selected valid partners), ``q`` (unpaired selected partners), and per patch
+    ``c`` (paired selected views); a pick updates them with the pairs it makes only."""
+    assert problem.rule is not None and problem.has_partner is not None
+    rule = problem.rule
+    m = problem.shape[0]
+    patches = patches[problem.counts_at(taken, patches) < problem.need[patches]]
+    if len(patches) == 0:
+        return []
+    entries = problem.patch_entries(patches)
+    n_entries = len(entries)
+    sizes = np.diff(problem.csc.indptr)[patches]
+    block = np.r_[0, np.cumsum(sizes)][:-1]  # offset of each patch's entries in ``entries``
+    local = np.repeat(np.arange(len(patches)), sizes)  # (E,) local patch of each entry
+    view = problem.entry_view[entries]
+    sel = taken[view]
+    need = problem.need[patches][local]
+    has = problem.has_partner[entries]
+    partners = np.zeros(n_entries, dtype=np.int64)
+    q = np.zeros(n_entries, dtype=np.int64)
+    chosen = np.flatnonzero(sel)
+    found: list[tuple[np.ndarray, np.ndarray]] = []
+    for a, b in _group_pairs(local, local[chosen]):
+        b = chosen[b]
+        ok = (a != b) & rule.valid(entries[a], entries[b])
+        found.append((a[ok], b[ok]))
+        partners += np.bincount(a[ok], minlength=n_entries)
+    paired = sel & (partners > 0)
+    for a, b in found:
+        q += np.bincount(a[~paired[b]], minlength=n_entries)
+    c = np.bincount(local[paired], minlength=len(patches))
+    delta = _pair_delta(need, c[local], partners, q, has, sel)
+    gain = np.bincount(view, weights=delta, minlength=m)
+    slot = np.full(problem.shape[1], -1, dtype=np.int64)
+    slot[patches] = np.arange(len(patches))
+    indptr = problem.csr.indptr
+    added: list[int] = []
+    while True:
+        score = np.where(banned | (gain < GAIN_EPS), -1.0, gain + extra)
+        best = int(np.argmax(score)) if m else 0
+        if m == 0 or score[best] < GAIN_EPS:
+            return added
+        added.append(best)
+        taken[best] = True
+        banned[best] = True
+        seen = problem.row_patches(best)
+        lp = slot[seen]
+        inside = lp >= 0
+        if not inside.any():
+            continue
+        lp = lp[inside]
+        pos = problem.row_entries[indptr[best]:indptr[best + 1]][inside]
+        s = pos - problem.csc.indptr[seen[inside]] + block[lp]  # best's entry in each block
+        a = _ranges(block[lp], block[lp] + sizes[lp])
+        b = np.repeat(s, sizes[lp])
+        v = (a != b) & rule.valid(entries[a], entries[b])
+        newly = a[sel[a] & (partners[a] == 0) & v]  # selected views that best pairs up
+        partners[a] += v
+        s_paired = partners[s] > 0
+        q[a] += v & np.repeat(~s_paired, sizes[lp])
+        if len(newly):
+            at = _ranges(block[local[newly]], block[local[newly]] + sizes[local[newly]])
+            bt = np.repeat(newly, sizes[local[newly]])
+            vt = (at != bt) & rule.valid(entries[at], entries[bt])
+            np.subtract.at(q, at[vt], 1)
+            np.add.at(c, local[newly], 1)
+        c[lp] += s_paired
+        sel[s] = True
+        new = _pair_delta(need[a], c[local[a]], partners[a], q[a], has[a], sel[a])
+        gain += np.bincount(view[a], weights=new - delta[a], minlength=m)
+        delta[a] = new
+
+
+def _pair_delta(need: np.ndarray, c: np.ndarray, partners: np.ndarray, q: np.ndarray,
+                has: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """Greedy gain of each entry (E,): paired views it adds where its patch needs them (its
+    own, if it has a selected partner, plus the unpaired selected partners it pairs up),
+    else START_CREDIT where the patch still needs paired views and the entry could pair
+    with some candidate; 0 for selected entries. All arguments (E,).
+
+    While a coverable patch is open some unselected view that can pair there is left (else
+    every such view would be selected and the patch met), so its gain is > 0 and the greedy
+    never stops early."""
+    after = c + (partners > 0) + q
+    out = (np.minimum(need, after) - np.minimum(need, c)).astype(np.float64)
+    out[(out == 0) & (c < need) & has] = START_CREDIT
+    out[sel] = 0.0
+    return out
+
+
+class _SelectedPairs:
+    """The selected entries of a selection ``mask`` (M,) and the valid pairs among them, to
+    ask cheaply what the requirement counts become when rows leave (and one joins)."""
+
+    def __init__(self, problem: CoverProblem, mask: np.ndarray) -> None:
+        assert problem.rule is not None
+        self.problem = problem
+        self.entries = problem.selected_entries(mask)
+        self.patch = problem.entry_patch[self.entries]
+        self.view = problem.entry_view[self.entries]
+        pa: list[np.ndarray] = []
+        pb: list[np.ndarray] = []
+        for a, b in _group_pairs(self.patch):
+            ok = problem.rule.valid(self.entries[a], self.entries[b])
+            pa.append(a[ok])
+            pb.append(b[ok])
+        self.a = np.concatenate(pa) if pa else np.zeros(0, dtype=np.int64)
+        self.b = np.concatenate(pb) if pb else np.zeros(0, dtype=np.int64)
+        self.partners = np.bincount(self.a, minlength=len(self.entries))
+
+    def _paired(self, removed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        gone = np.isin(self.view, removed)
+        lost = np.bincount(self.a[gone[self.b]], minlength=len(self.entries))
+        return ~gone, ~gone & (self.partners - lost > 0)
+
+    def counts(self, removed: np.ndarray, patches: np.ndarray) -> np.ndarray:
+        """Requirement counts (K,) at ``patches`` without the rows ``removed``."""
+        _, paired = self._paired(removed)
+        n = self.problem.shape[1]
+        return np.bincount(self.patch[paired], minlength=n)[patches]
+
+    def counts_adding(self, removed: np.ndarray, row: int, patches: np.ndarray
+                      ) -> np.ndarray:
+        """Requirement counts (K,) at ``patches`` without ``removed`` and with ``row``."""
+        problem = self.problem
+        assert problem.rule is not None
+        n = problem.shape[1]
+        kept, paired = self._paired(removed)
+        where = np.full(n, -1, dtype=np.int64)  # row's entry at each patch it sees
+        indptr = problem.csr.indptr
+        where[problem.row_patches(row)] = problem.row_entries[indptr[row]:indptr[row + 1]]
+        want = np.zeros(n, dtype=bool)
+        want[patches] = True
+        idx = np.flatnonzero(kept & want[self.patch] & (where[self.patch] >= 0))
+        v = problem.rule.valid(self.entries[idx], where[self.patch[idx]])
+        counts = np.bincount(self.patch[paired], minlength=n)
+        counts += np.bincount(self.patch[idx[v & ~paired[idx]]], minlength=n)
+        counts += np.bincount(self.patch[idx[v]], minlength=n) > 0  # the row itself
+        return counts[patches]
+
+
+# -- improvement: redundant views, two-for-one swaps, destroy and repair -----------------------
+
+@dataclass
+class ImproveStats:
+    """What :func:`improve_cover` did: counts before/after, moves made, time, why it stopped."""
+
+    before: int
+    after: int = 0
+    removed_redundant: int = 0
+    two_for_one: int = 0
+    rounds: int = 0
+    rounds_improving: int = 0
+    time_s: float = 0.0
+    stopped: str = "converged"
+    visited: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    # ^ rows that were in some accepted selection (the ILP's pool prefers them); not saved
+
+    def to_json(self) -> dict:
+        return {"before": self.before, "after": self.after,
+                "removed_redundant": self.removed_redundant, "two_for_one": self.two_for_one,
+                "repair_rounds": self.rounds, "repair_rounds_improving": self.rounds_improving,
+                "time_s": round(self.time_s, 4), "stopped": self.stopped}
+
+
+def improve_cover(problem: CoverProblem, selected: np.ndarray, rounds: int = 300,
+                  time_limit_s: float = 30.0, seed: int = 0
+                  ) -> tuple[np.ndarray, ImproveStats]:
+    """Shrink a feasible cover ``selected`` (K,) rows; every requirement stays met.
+
+    1. Remove redundant views (a view whose removal keeps every patch's requirement), the one
+       seeing the fewest patches first (ties: lowest row). One pass is maximal: removals only
+       lower counts, so a view that could not go cannot go later.
+    2. Two-for-one swaps: for each pair of selected views (a, b) look for an unselected c such
+       that the selection minus a and b plus c meets every requirement (the lowest such c);
+       after each swap, step 1 again, until a sweep over all pairs finds none. This includes
+       every "one-for-one swap that frees another view".
+    3. ``rounds`` rounds of destroy and repair (a swap of 1-3 views for the greedy's choice):
+       remove a random selected view and its 0-2 nearest neighbours (most patches shared),
+       complete the cover greedily without the first (random tie-breaks), then step 1. A
+       round is kept when the count does not grow (so equal-count moves walk the plateau);
+       the best cover seen is returned, then step 2 runs on it.
+
+    Random choices come from ``seed``: the same input gives the same cover, unless
+    ``time_limit_s`` cuts it short (checked between moves; then ``stopped`` says so).
+    Returns the new selection (the kept views in their old order, then the added ones).
+    """
+    start = time.perf_counter()
+    deadline = start + time_limit_s
+    rng = np.random.default_rng(seed)
+    m = problem.shape[0]
+    mask = np.zeros(m, dtype=bool)
+    selected = np.asarray(selected, dtype=np.int64)
+    mask[selected] = True
+    order = list(selected.tolist())
+    stats = ImproveStats(before=len(selected))
+    per_row = np.diff(problem.csr.indptr)
+
+    def timed_out() -> bool:
+        if time.perf_counter() > deadline:
+            stats.stopped = "time limit"
+            return True
+        return False
+
+    stats.removed_redundant += _remove_redundant(problem, mask, per_row)
+    stats.two_for_one += _two_for_one(problem, mask, order, per_row, stats, timed_out)
+    best_mask, best_order = mask.copy(), list(order)
+    visited = mask.copy()
+    for _ in range(rounds):
+        if timed_out():
+            break
+        stats.rounds += 1
+        trial = mask.copy()
+        rows = np.flatnonzero(trial)
+        if len(rows) == 0:
+            break
+        seed_row = int(rows[rng.integers(len(rows))])
+        shared = (problem.csr[rows].astype(np.int32)
+                  @ problem.csr[seed_row].T.astype(np.int32)).toarray().ravel()
+        shared[rows == seed_row] = -1
+        k = int(rng.integers(0, 3))
+        near = np.argsort(-shared, kind="stable")[:k]
+        out = np.r_[seed_row, rows[near[shared[near] > 0]]].astype(np.int64)
+        trial[out] = False
+        region = np.unique(problem.csr.indices[_ranges(problem.csr.indptr[out],
+                                                       problem.csr.indptr[out + 1])])
+        forbid = np.zeros(m, dtype=bool)
+        forbid[seed_row] = True
+        added = complete_cover(problem, trial, region, forbid, 0.49 * rng.random(m))
+        if np.any(problem.counts_at(trial, region) < problem.need[region]):
+            continue  # the region cannot be completed without the seed view
+        _remove_redundant(problem, trial, per_row, rng.permutation(m))
+        if trial.sum() <= mask.sum():
+            mask = trial
+            visited |= mask
+            order = [r for r in dict.fromkeys(order + added) if mask[r]]
+            if mask.sum() < best_mask.sum():
+                best_mask, best_order = mask.copy(), list(order)
+                stats.rounds_improving += 1
+    mask, order = best_mask, best_order
+    if stats.rounds and not timed_out():
+        stats.two_for_one += _two_for_one(problem, mask, order, per_row, stats, timed_out)
+    result = np.array([r for r in dict.fromkeys(order) if mask[r]], dtype=np.int64)
+    stats.after = len(result)
+    stats.visited = np.flatnonzero(visited | mask)
+    stats.time_s = time.perf_counter() - start
+    return result, stats
+
+
+def _remove_redundant(problem: CoverProblem, mask: np.ndarray, per_row: np.ndarray,
+                      tiebreak: np.ndarray | None = None) -> int:
+    """Drop redundant rows from ``mask`` (in place), fewest patches seen first (ties:
+    ``tiebreak`` (M,) ascending, else lowest row); returns how many went."""
+    need = problem.need
+    rows = np.flatnonzero(mask)
+    second = rows if tiebreak is None else tiebreak[rows]
+    removed = 0
+    counts = None if problem.paired else problem.counts(rows)
+    pairs = _SelectedPairs(problem, mask) if problem.paired else None
+    gone = np.zeros(0, dtype=np.int64)
+    for v in rows[np.lexsort((second, per_row[rows]))]:
+        patches = problem.row_patches(v)
+        patches = patches[need[patches] > 0]
+        if counts is not None:  # plain: one count less everywhere it looks
+            if np.all(counts[patches] > need[patches]):
+                mask[v] = False
+                counts[problem.row_patches(v)] -= 1
+                removed += 1
+            continue
+        assert pairs is not None
+        trial = np.r_[gone, v].astype(np.int64)
+        if len(patches) == 0 or np.all(pairs.counts(trial, patches) >= need[patches]):
+            mask[v] = False
+            gone = trial
+            removed += 1
+    return removed
+
+
+def _two_for_one(problem: CoverProblem, mask: np.ndarray, order: list[int],
+                 per_row: np.ndarray, stats: ImproveStats, timed_out) -> int:
+    """Step 2 of :func:`improve_cover` on ``mask`` and ``order`` (both changed in place)."""
+    swaps = 0
+    improved = True
+    while improved:
+        improved = False
+        current = [r for r in dict.fromkeys(order) if mask[r]]
+        pairs = _SelectedPairs(problem, mask) if problem.paired else None
+        for i, a in enumerate(current):
+            if timed_out():
+                return swaps
+            for b in current[i + 1:]:
+                c = _stand_in(problem, mask, a, b, pairs)
+                if c is None:
+                    continue
+                mask[a] = mask[b] = False
+                mask[c] = True
+                order.append(c)
+                swaps += 1
+                stats.removed_redundant += _remove_redundant(problem, mask, per_row)
+                improved = True
+                break
+            if improved:
+                break
+    return swaps
+
+
+def _stand_in(problem: CoverProblem, mask: np.ndarray, a: int, b: int,
+              pairs: _SelectedPairs | None = None) -> int | None:
+    """The lowest unselected row c such that ``mask`` - {a, b} + {c} meets every requirement,
+    or None. ``pairs``: the selection's pairs (pair rule)."""
+    need = problem.need
+    patches = np.union1d(problem.row_patches(a), problem.row_patches(b))
+    patches = patches[need[patches] > 0]
+    out = np.array([a, b], dtype=np.int64)
+    mask[out] = False
+    try:
+        if pairs is not None:
+            short = need[patches] - pairs.counts(out, patches)
+        else:
+            short = need[patches] - problem.counts_at(mask, patches)
+        deficit = patches[short > 0]
+        if len(deficit) == 0:
+            return None  # both redundant: remove_redundant handles it
+        if pairs is None and short.max() > 1:
+            return None  # one view adds one count (paired: it may pair several at once)
+        # c must see every deficit patch: start from the patch with the fewest viewers
+        sizes = np.diff(problem.csc.indptr)[deficit]
+        first = deficit[np.argmin(sizes)]
+        cands = problem.csc.indices[problem.csc.indptr[first]:problem.csc.indptr[first + 1]]
+        cands = cands[~mask[cands] & (cands != a) & (cands != b)]
+        if len(cands) == 0:
+            return None
+        sees = np.asarray(problem.csr[cands][:, deficit].sum(axis=1)).ravel()
+        for c in np.sort(cands[sees == len(deficit)]):
+            if pairs is not None:
+                ok = np.all(pairs.counts_adding(out, int(c), deficit) >= need[deficit])
+            else:
+                mask[c] = True
+                ok = np.all(problem.counts_at(mask, deficit) >= need[deficit])
+                mask[c] = False
+            if ok:
+                return int(c)
+        return None
+    finally:
+        mask[out] = True
+
+
+# -- exact: the integer program ---------------------------------------------------------------
+
+@dataclass
+class IlpResult:
+    """What :func:`ilp_multicover` found: the selection (K,) rows and the solver's record."""
+
+    selected: np.ndarray
+    status: str
+    count: int
+    mip_gap: float | None
+    lp_bound: float | None
+    dual_bound: float | None
+    time_s: float
+    model: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {"status": self.status, "count": self.count, "mip_gap": _num(self.mip_gap),
+                "lp_bound": _num(self.lp_bound), "dual_bound": _num(self.dual_bound),
+                "time_s": round(self.time_s, 3), "model": self.model}
+
+
+def _num(x: float | None) -> float | None:
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def ilp_multicover(problem: CoverProblem, warm: np.ndarray, time_limit_s: float = 60.0,
+                   seed: int = 0, pool_size: int | None = None,
+                   threads: int | None = None, prefer: np.ndarray | None = None) -> IlpResult:
+    """The set multi-cover as an integer program, solved with HiGHS, warm-started with the
+    feasible cover ``warm`` (K,) rows.
+
+    Without the pair rule: binary x_v per candidate, for each coverable patch p
+    sum_{v sees p} x_v >= gamma (patches fewer than gamma candidates see are dropped, as the
+    greedy drops them), minimise sum x. With the rule (gamma >= 2), for each coverable patch p
+    and each candidate i seeing p that has a valid partner there, a continuous z_pi in [0, 1]
+    with z_pi <= x_i and z_pi <= sum_{j in partners_p(i)} x_j, and sum_i z_pi >= gamma. For
+    binary x, z_pi > 0 forces x_i = 1 and a selected partner, so at least gamma views of p
+    are paired; conversely setting z_pi = 1 for the paired views of a feasible cover
+    satisfies the rows: the model is exact. Its size is sum_p |partners| nonzeros, quadratic
+    in the views per patch (about 10^8 on the statue), so with the rule the model is built on
+    a candidate *pool*: the warm start plus the candidates with the largest LP-relaxation
+    values of the plain model, ``pool_size`` in all (None: every candidate). The LP
+    relaxation of the plain model over all candidates stays a valid lower bound (the rule
+    only adds rows); with the rule its rows count only views that can pair at the patch
+    (a view without a valid partner there never counts), which tightens it.
+    The pool is the warm start, then the rows of ``prefer`` (e.g. every view the local search
+    held), then the rest by plain LP value; ``pool_size`` None sizes it so that the pairs
+    it can hold (sum over patches of views squared) stay within ``ILP_PAIR_BUDGET``.
+
+    ``time_limit_s`` bounds the whole call (LP relaxations included). Returns the best cover
+    found (the warm start when HiGHS finds nothing better or returns an infeasible one).
+    """
+    import highspy
+
+    start = time.perf_counter()
+    deadline = start + time_limit_s
+    warm = np.asarray(warm, dtype=np.int64)
+    cover_rows = np.flatnonzero(problem.coverable)
+    m = problem.shape[0]
+    model: dict = {"requirement": problem.requirement}
+    if len(cover_rows) == 0:
+        return IlpResult(np.zeros(0, dtype=np.int64), "optimal", 0, 0.0, 0.0, 0.0,
+                         time.perf_counter() - start, model)
+    plain = problem.csc[:, cover_rows].T.tocsc().astype(np.float64)  # patches x views
+    if problem.paired:  # only views that can pair at a patch can count there: still a
+        assert problem.has_partner is not None  # relaxation, and a tighter one
+        pairable = sp.csc_matrix((problem.has_partner.astype(np.float64),
+                                  problem.csc.indices, problem.csc.indptr), problem.shape)
+        pairable.eliminate_zeros()
+        plain = pairable[:, cover_rows].T.tocsc()
+    plain_lp, x_lp = _solve(highspy, _plain_model(highspy, plain, problem.need[cover_rows]),
+                            None, deadline - time.perf_counter(), seed, threads, integer=False)
+    lp_all = plain_lp.get("objective")
+    model["plain_lp_bound"] = _num(lp_all)
+    if not problem.paired:
+        lp = _plain_model(highspy, plain, problem.need[cover_rows], integer=True)
+        x0 = np.zeros(m)
+        x0[warm] = 1.0
+        model.update(n_vars=m, n_rows=len(cover_rows), nnz=int(plain.nnz), pool=None,
+                     scope="all candidates")
+        info, x = _solve(highspy, lp, x0, deadline - time.perf_counter(), seed, threads,
+                         integer=True)
+        chosen = np.flatnonzero(x > 0.5) if x is not None else warm
+        lp_bound = lp_all
+    else:
+        pool = _pool(problem, warm, x_lp, pool_size, prefer)
+        lp, x0, sizes = _pair_model(highspy, problem, pool, warm)
+        model.update(pool=len(pool), scope=f"a pool of {len(pool)} candidates", **sizes)
+        relaxed = _copy_lp(highspy, lp, integer=False)
+        relax_info, _ = _solve(highspy, relaxed, None, deadline - time.perf_counter(), seed,
+                               threads, integer=False)
+        lp_bound = relax_info.get("objective")
+        model["pool_lp_bound"] = _num(lp_bound)
+        info, x = _solve(highspy, lp, x0, deadline - time.perf_counter(), seed, threads,
+                         integer=True)
+        chosen = pool[np.flatnonzero(x[:len(pool)] > 0.5)] if x is not None else warm
+    if not problem.feasible(chosen) or len(chosen) > len(warm):
+        if not problem.feasible(chosen):
+            log.warning("the ILP returned an infeasible cover; keeping the warm start")
+        chosen = warm
+    chosen = np.sort(chosen)
+    status = info.get("status", "not solved")
+    dual = info.get("dual_bound")
+    gap = (len(chosen) - dual) / len(chosen) if dual is not None and len(chosen) else None
+    if status == "optimal" and gap is not None and gap > 1e-6 and len(chosen) > round(dual):
+        status = "time limit"  # the warm start was kept: HiGHS's optimum was not read back
+    return IlpResult(chosen, status, len(chosen), gap if gap is None else max(gap, 0.0),
+                     lp_bound, dual, time.perf_counter() - start, model)
+
+
+def _plain_model(highspy, plain: sp.csc_matrix, need: np.ndarray, integer: bool = False):
+    """Rows: sum_{v sees p} x_v >= need_p for the coverable patches; ``plain`` (P, M)."""
+    rows, cols = plain.shape
+    lp = highspy.HighsLp()
+    lp.num_col_, lp.num_row_ = cols, rows
+    lp.col_cost_ = np.ones(cols)
+    lp.col_lower_ = np.zeros(cols)
+    lp.col_upper_ = np.ones(cols)
+    lp.row_lower_ = need.astype(np.float64)
+    lp.row_upper_ = np.full(rows, highspy.kHighsInf)
+    _set_matrix(highspy, lp, plain)
+    if integer:
+        lp.integrality_ = [highspy.HighsVarType.kInteger] * cols
+    return lp
+
+
+def _set_matrix(highspy, lp, matrix: sp.csc_matrix) -> None:
+    matrix = sp.csc_matrix(matrix)
+    matrix.sort_indices()
+    lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+    lp.a_matrix_.num_col_, lp.a_matrix_.num_row_ = matrix.shape[1], matrix.shape[0]
+    lp.a_matrix_.start_ = matrix.indptr.astype(np.int32)
+    lp.a_matrix_.index_ = matrix.indices.astype(np.int32)
+    lp.a_matrix_.value_ = matrix.data.astype(np.float64)
+
+
+def _copy_lp(highspy, lp, integer: bool):
+    out = highspy.HighsLp()
+    out.num_col_, out.num_row_ = lp.num_col_, lp.num_row_
+    out.col_cost_, out.col_lower_, out.col_upper_ = lp.col_cost_, lp.col_lower_, lp.col_upper_
+    out.row_lower_, out.row_upper_ = lp.row_lower_, lp.row_upper_
+    out.a_matrix_ = lp.a_matrix_
+    if integer:
+        out.integrality_ = lp.integrality_
+    return out
+
+
+def _pool(problem: CoverProblem, warm: np.ndarray, x_lp: np.ndarray | None,
+          pool_size: int | None, prefer: np.ndarray | None = None) -> np.ndarray:
+    """The ILP's candidates with the pair rule (sorted rows): the warm start, then ``prefer``
+    and then the other rows, each by descending plain LP value, then patches seen (ties:
+    lowest row); ``pool_size`` of them, or (None) as many as keep sum_p n_p^2 (n_p: pool
+    views seeing patch p) within ``ILP_PAIR_BUDGET``, and never fewer than the warm start."""
+    m = problem.shape[0]
+    value = np.zeros(m) if x_lp is None else np.asarray(x_lp, dtype=np.float64)
+    seen = np.diff(problem.csr.indptr)
+    favoured = np.zeros(m, dtype=bool)
+    if prefer is not None:
+        favoured[np.asarray(prefer, dtype=np.int64)] = True
+    rank = np.lexsort((np.arange(m), -seen, -value, ~favoured))
+    ranked = list(dict.fromkeys([*np.asarray(warm).tolist(), *rank.tolist()]))
+    if pool_size is not None:
+        return np.sort(np.array(ranked[:max(pool_size, len(warm))], dtype=np.int64))
+    n_p = np.zeros(problem.shape[1], dtype=np.int64)
+    total = 0
+    chosen: list[int] = []
+    for i, row in enumerate(ranked):
+        patches = problem.row_patches(row)
+        grow = int((2 * n_p[patches] + 1).sum())
+        if i >= len(warm) and total + grow > ILP_PAIR_BUDGET:
+            break
+        n_p[patches] += 1
+        total += grow
+        chosen.append(row)
+    return np.sort(np.array(chosen, dtype=np.int64))
+
+
+def _pair_model(highspy, problem: CoverProblem, pool: np.ndarray, warm: np.ndarray):
+    """The pair-rule model on the candidate rows ``pool`` (P,). Columns: x (P) then z (Z);
+    rows: sum_i z_pi >= need_p (coverable patches), z_pi - x_i <= 0, z_pi - sum x_j <= 0."""
+    assert problem.rule is not None
+    m, n = problem.shape
+    in_pool = np.zeros(m, dtype=bool)
+    in_pool[pool] = True
+    column = np.full(m, -1, dtype=np.int64)
+    column[pool] = np.arange(len(pool))
+    entries = np.flatnonzero(in_pool[problem.entry_view] & (problem.need[problem.entry_patch] > 0))
+    patch = problem.entry_patch[entries]
+    pa: list[np.ndarray] = []
+    pb: list[np.ndarray] = []
+    for a, b in _group_pairs(patch):
+        ok = problem.rule.valid(entries[a], entries[b])
+        pa.append(a[ok])
+        pb.append(b[ok])
+    a = np.concatenate(pa) if pa else np.zeros(0, dtype=np.int64)
+    b = np.concatenate(pb) if pb else np.zeros(0, dtype=np.int64)
+    with_partner = np.unique(a)
+    z_of = np.full(len(entries), -1, dtype=np.int64)
+    z_of[with_partner] = np.arange(len(with_partner))
+    nz = len(with_partner)
+    keep = z_of[a] >= 0
+    a, b = a[keep], b[keep]
+    cover_patches = np.flatnonzero(problem.need > 0)
+    row_of_patch = np.full(n, -1, dtype=np.int64)
+    row_of_patch[cover_patches] = np.arange(len(cover_patches))
+    n_cover = len(cover_patches)
+    z_cols = len(pool) + np.arange(nz)
+    z_entries = entries[with_partner]
+    # rows: [0, n_cover) patch rows; then nz rows z - x_i; then nz rows z - sum partners
+    r1 = np.concatenate([row_of_patch[problem.entry_patch[z_entries]],
+                         n_cover + np.arange(nz), n_cover + np.arange(nz),
+                         n_cover + nz + np.arange(nz),
+                         n_cover + nz + z_of[a]])
+    c1 = np.concatenate([z_cols, z_cols, column[problem.entry_view[z_entries]], z_cols,
+                         column[problem.entry_view[entries[b]]]])
+    v1 = np.concatenate([np.ones(nz), np.ones(nz), -np.ones(nz), np.ones(nz),
+                         -np.ones(len(b))])
+    rows = n_cover + 2 * nz
+    cols = len(pool) + nz
+    matrix = sp.csc_matrix((v1, (r1, c1)), shape=(rows, cols))
+    matrix.sum_duplicates()
+    lp = highspy.HighsLp()
+    lp.num_col_, lp.num_row_ = cols, rows
+    lp.col_cost_ = np.r_[np.ones(len(pool)), np.zeros(nz)]
+    lp.col_lower_ = np.zeros(cols)
+    lp.col_upper_ = np.ones(cols)
+    lp.row_lower_ = np.r_[problem.need[cover_patches].astype(np.float64),
+                          np.full(2 * nz, -highspy.kHighsInf)]
+    lp.row_upper_ = np.r_[np.full(n_cover, highspy.kHighsInf), np.zeros(2 * nz)]
+    _set_matrix(highspy, lp, matrix)
+    lp.integrality_ = ([highspy.HighsVarType.kInteger] * len(pool)
+                       + [highspy.HighsVarType.kContinuous] * nz)
+    x0 = np.zeros(cols)
+    x0[column[warm]] = 1.0
+    warm_mask = np.zeros(m, dtype=bool)
+    warm_mask[warm] = True
+    sel = np.flatnonzero(warm_mask[problem.entry_view[entries]])
+    flags = problem.paired_flags(entries[sel])
+    paired_entries = sel[flags]
+    x0[len(pool) + z_of[paired_entries[z_of[paired_entries] >= 0]]] = 1.0
+    sizes = {"n_vars": int(cols), "n_binary": int(len(pool)), "n_rows": int(rows),
+             "nnz": int(matrix.nnz), "pairs": int(len(b))}
+    return lp, x0, sizes
+
+
+_HIGHS_BANNER_SHOWN = False
+
+
+def _new_highs(highspy):
+    """A Highs instance; the first one of the process is made with the C-level stdout shut, so
+    that HiGHS's start-up banner does not land on the CLI's output (only the CLI prints)."""
+    global _HIGHS_BANNER_SHOWN
+    if _HIGHS_BANNER_SHOWN:
+        return highspy.Highs()
+    _HIGHS_BANNER_SHOWN = True
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError, AttributeError):
+        return highspy.Highs()
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            return highspy.Highs()
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _solve(highspy, lp, x0: np.ndarray | None, time_limit_s: float, seed: int,
+           threads: int | None, integer: bool) -> tuple[dict, np.ndarray | None]:
+    """Run HiGHS on ``lp``; returns (status, objective, dual bound, gap) and the column values
+    (None when no solution)."""
+    h = _new_highs(highspy)
+    h.setOptionValue("output_flag", False)
+    h.setOptionValue("time_limit", float(max(time_limit_s, 1.0)))
+    h.setOptionValue("random_seed", int(seed) % 2**31)
+    if threads is not None:
+        h.setOptionValue("threads", int(threads))
+    if integer:
+        h.setOptionValue("mip_rel_gap", 1e-6)
+    h.passModel(lp)
+    if x0 is not None:
+        solution = highspy.HighsSolution()
+        solution.col_value = list(np.asarray(x0, dtype=np.float64))
+        solution.value_valid = True
+        h.setSolution(solution)
+    h.run()
+    status = h.getModelStatus()
+    info = h.getInfo()
+    names = {highspy.HighsModelStatus.kOptimal: "optimal",
+             highspy.HighsModelStatus.kTimeLimit: "time limit"}
+    text = names.get(status, h.modelStatusToString(status).lower())
+    out: dict = {"status": text}
+    solution = h.getSolution()
+    values = np.asarray(solution.col_value, dtype=np.float64) if solution.value_valid else None
+    if integer:
+        out["objective"] = info.objective_function_value if values is not None else None
+        out["dual_bound"] = info.mip_dual_bound
+        out["gap"] = info.mip_gap
+    elif status == highspy.HighsModelStatus.kOptimal:
+        out["objective"] = info.objective_function_value
+    return out, values
+
+
+def cover_record(solver: str, problem: CoverProblem, greedy_count: int, final: np.ndarray,
+                 improve: ImproveStats | None, ilp: IlpResult | None,
+                 angle_deg: tuple[float, float] | None, times: dict[str, float]) -> dict:
+    """The "cover" block of plan.json.
+
+    ``count`` is the cover found (before any view-graph repair), ``greedy_count`` the greedy's
+    on the same candidates. With the ILP: ``status`` ("optimal" / "time limit"), ``mip_gap``
+    and ``dual_bound`` of the model HiGHS solved (``scope``: all candidates, or with the
+    triangulation rule a pool of them), and ``lp_bound`` the LP relaxation of the plain
+    multi-cover over all candidates, a lower bound on any cover of them (equal to the
+    model's own LP relaxation without the rule). Without the ILP status is "heuristic".
+    """
+    record: dict = {
+        "solver": solver,
+        "requirement": problem.requirement,
+        "requirement_definition": (TRIANGULATION_REQUIREMENT if problem.paired
+                                   else VIEWS_REQUIREMENT),
+        "triangulation_angle_deg": list(angle_deg) if problem.paired and angle_deg else None,
+        "count": int(len(final)),
+        "greedy_count": int(greedy_count),
+        "status": "heuristic",
+        "mip_gap": None,
+        "lp_bound": None,
+        "dual_bound": None,
+        "scope": None,
+        "improve": improve.to_json() if improve is not None else None,
+        "ilp": ilp.to_json() if ilp is not None else None,
+        "times_s": {k: round(v, 4) for k, v in times.items()},
+    }
+    if ilp is not None:
+        record.update(status=ilp.status, mip_gap=_num(ilp.mip_gap),
+                      lp_bound=ilp.model.get("plain_lp_bound"),
+                      dual_bound=_num(ilp.dual_bound), scope=ilp.model.get("scope"))
+    return record

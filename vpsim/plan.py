@@ -4,6 +4,13 @@ Three ways to generate candidates share one visibility model and one cover (Sect
 ``sampling`` (the paper's method: Algorithm 1 positions, Eq. 3-4 directions, iterated as in
 Section III-D), ``offset`` (one viewpoint along each patch normal, looking back at it) and
 ``sphere`` (viewpoints on a sphere enclosing the target, looking at its centre).
+
+Beyond the paper (:meth:`Planner.final_cover`, vpsim.cover and vpsim.viewgraph): with
+gamma >= 2 a view counts for a patch only paired with another at a usable triangulation
+angle (``triangulation_angle_deg``); the final greedy cover is improved by local search
+(``improve``) and optionally replaced by an exact ILP (``solver = "ilp"``, run once at the
+final selection); views are then added until the view graph is connected
+(``view_graph_min_shared``). plan.json records it all under details.cover and view_graph.
 """
 
 from __future__ import annotations
@@ -19,9 +26,21 @@ import numpy as np
 import scipy.sparse as sp
 import trimesh
 
-from vpsim import artifacts
+from vpsim import artifacts, viewgraph
 from vpsim.camera import Intrinsics, poses
-from vpsim.cover import CoverResult, greedy_multicover, patch_counts
+from vpsim.cover import (
+    COVERABLE_DEFINITION,
+    TRIANGULATION_REQUIREMENT,
+    VIEWS_REQUIREMENT,
+    CoverProblem,
+    CoverResult,
+    PairRule,
+    cover_record,
+    greedy_cover,
+    ilp_multicover,
+    improve_cover,
+    patch_counts,
+)
 from vpsim.directions import potential_directions
 from vpsim.progress import progress
 from vpsim.remesh import decimate
@@ -38,7 +57,7 @@ from vpsim.visibility import Constraints, PatchArrays, RayCaster, may_see, visib
 log = logging.getLogger(__name__)
 
 PLAN_SCHEMA = artifacts.PLAN_SCHEMA
-PLAN_ALGORITHM_VERSION = 1  # bump when the planner's output for the same inputs changes
+PLAN_ALGORITHM_VERSION = 2  # bump when the planner's output for the same inputs changes
 SOLID_PROXY_FACES = 8_000
 
 
@@ -75,6 +94,7 @@ class PlanResult:
     history: list[dict] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     details: dict = field(default_factory=dict)
+    view_graph: dict | None = None  # plan.json's "view_graph" (None: computed when written)
 
 
 class Planner:
@@ -123,11 +143,82 @@ class Planner:
         self.timings["visibility"] += time.perf_counter() - start
         return matrix
 
-    def cover(self, matrix: sp.csr_matrix) -> CoverResult:
+    def problem(self, matrix: sp.csr_matrix, positions: np.ndarray | None) -> CoverProblem:
+        """The cover problem of ``matrix`` (M, N) for candidates at ``positions`` (M, 3), with
+        the triangulation rule when the settings ask for one (None positions: without)."""
+        angle = self.settings.triangulation_angle_deg
+        rule = None
+        if angle is not None and positions is not None:
+            rule = PairRule.from_geometry(matrix, positions, self.patches.centroids, angle)
+        return CoverProblem(matrix, self.settings.gamma, rule)
+
+    def cover(self, matrix: sp.csr_matrix, positions: np.ndarray | None = None) -> CoverResult:
+        """The greedy cover (Algorithm 3; with the triangulation rule when ``positions`` (M, 3)
+        are given and the settings have one)."""
         start = time.perf_counter()
-        result = greedy_multicover(matrix, self.settings.gamma)
+        result = greedy_cover(self.problem(matrix, positions))
         self.timings["cover"] += time.perf_counter() - start
         return result
+
+    def final_cover(self, matrix: sp.csr_matrix, positions: np.ndarray,
+                    greedy: CoverResult | None = None
+                    ) -> tuple[CoverResult, dict, dict | None, list[str]]:
+        """The final selection: greedy (``greedy`` if already made on this matrix), then the
+        improvement, then the ILP (``solver = "ilp"``), then the view-graph repair (gamma >= 2).
+
+        The ILP runs here only, once, on all candidates: the sampling iterations attract
+        patches by how many *candidates* see them, so their covers are only logged and the
+        greedy is enough there. Returns the cover, plan.json's "cover" record, its
+        "view_graph" block and warnings.
+        """
+        s = self.settings
+        start = time.perf_counter()
+        times: dict[str, float] = {}
+        problem = self.problem(matrix, positions)
+        times["problem"] = time.perf_counter() - start
+        if greedy is None:
+            t = time.perf_counter()
+            greedy = greedy_cover(problem)
+            times["greedy"] = time.perf_counter() - t
+        rows = greedy.selected
+        improve = None
+        if s.improve and len(rows):
+            t = time.perf_counter()
+            rows, improve = improve_cover(problem, rows, s.improve_rounds,
+                                          s.improve_time_limit_s, s.seed)
+            times["improve"] = time.perf_counter() - t
+            log.info("improvement: %d -> %d viewpoints (%s)", improve.before, improve.after,
+                     improve.stopped)
+        ilp = None
+        if s.solver == "ilp":
+            t = time.perf_counter()
+            ilp = ilp_multicover(problem, rows, s.ilp_time_limit_s, s.seed, s.ilp_pool_size,
+                                 prefer=improve.visited if improve is not None else None)
+            times["ilp"] = time.perf_counter() - t
+            log.info("ILP: %d viewpoints (%s, gap %s, LP bound %s)", ilp.count, ilp.status,
+                     ilp.mip_gap, ilp.lp_bound)
+            rows = ilp.selected
+        record = cover_record(s.solver, problem, len(greedy.selected), rows, improve, ilp,
+                              s.triangulation_angle_deg, times)
+        warnings: list[str] = []
+        graph_record = None
+        if s.view_graph_min_shared is not None:
+            t = time.perf_counter()
+            repair = s.gamma >= 2
+            graph = (viewgraph.connect_views(problem, rows, s.view_graph_min_shared) if repair
+                     else viewgraph.view_graph(problem, rows, s.view_graph_min_shared))
+            if not repair:
+                graph.note = "not repaired: gamma = 1 (inspection, no reconstruction)"
+            rows = graph.rows
+            graph_record = graph.to_json(s.triangulation_angle_deg, repair,
+                                         time.perf_counter() - t)
+            if graph.added:
+                log.info("view graph: added %d viewpoints to connect it", len(graph.added))
+            if repair and not graph.connected:
+                warnings.append(f"the view graph is not connected: {graph.note}")
+        record["count_final"] = int(len(rows))
+        self.timings["cover"] += time.perf_counter() - start
+        return problem.result(rows), record, graph_record, warnings
 
     def _timed(self, key: str, start: float) -> None:
         self.timings[key] += time.perf_counter() - start
@@ -149,7 +240,7 @@ class Planner:
         candidates = Candidates.empty()
         matrix = sp.csr_matrix((0, len(self.patches)), dtype=bool)
         history: list[dict] = []
-        result = self.cover(matrix)
+        result = self.cover(matrix, candidates.positions)
         for iteration in range(s.iterations):
             if iteration == 0:
                 attract = np.arange(len(self.patches))
@@ -166,7 +257,7 @@ class Planner:
             self._timed("candidates", start)
             candidates.extend(positions, directions, iteration)
             matrix = sp.vstack([matrix, self.visibility(positions, directions)], format="csr")
-            result = self.cover(matrix)
+            result = self.cover(matrix, candidates.positions)
             history.append({"iteration": iteration + 1, "attracting_patches": len(attract),
                             "n_candidates": len(candidates),
                             "n_selected": len(result.selected),
@@ -237,7 +328,7 @@ class Planner:
         candidates = Candidates.empty()
         candidates.extend(positions, directions, 0)
         matrix = self.visibility(positions, directions)
-        result = self.cover(matrix)
+        result = self.cover(matrix, candidates.positions)
         history = [{"iteration": 1, "n_candidates": len(candidates),
                     "n_selected": len(result.selected),
                     "coverable": float(result.coverable.mean()), "coverage": result.coverage}]
@@ -245,18 +336,21 @@ class Planner:
 
     def _result(self, candidates: Candidates, matrix: sp.csr_matrix, result: CoverResult,
                 history: list[dict], extra: dict) -> PlanResult:
-        warnings = []
+        result, record, graph, warnings = self.final_cover(matrix, candidates.positions, result)
+        extra = {**extra, "cover": record}
         if matrix.nnz == 0:
-            warnings.append("no candidate viewpoint sees any patch: the target cannot be "
-                            "covered under these constraints (coverage 0)")
+            warnings.insert(0, "no candidate viewpoint sees any patch: the target cannot be "
+                               "covered under these constraints (coverage 0)")
         elif result.coverage < 1.0:
             missing = int((result.counts < self.settings.gamma).sum())
-            warnings.append(f"{missing} of {len(self.patches)} patches are seen by fewer than "
-                            f"gamma = {self.settings.gamma} candidate viewpoints")
+            paired = " with a valid triangulation pair" if result.requirement != "views" else ""
+            warnings.insert(0, f"{missing} of {len(self.patches)} patches are seen by fewer "
+                               f"than gamma = {self.settings.gamma} candidate viewpoints"
+                               f"{paired}")
         for text in warnings:
             log.warning(text)
         return PlanResult(candidates, matrix, result, dict(self.timings), history, warnings,
-                          extra)
+                          extra, graph)
 
 
 def fibonacci_sphere(count: int) -> np.ndarray:
@@ -305,7 +399,8 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
     """Write the plan's three artifacts (npz files first, plan.json last)."""
     out_dir = Path(out_dir)
     cands = result.candidates
-    selected = result.cover.selected
+    cover, graph = _reported_cover(scene, settings, result)
+    selected = cover.selected
     artifacts.write_npz(out_dir / "candidates.npz", positions=cands.positions,
                         directions=cands.directions, iteration=cands.iteration,
                         selected=np.isin(np.arange(len(cands)), selected))
@@ -353,12 +448,24 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
         },
         "n_candidates": len(cands),
         "n_viewpoints": len(selected),
-        "coverage": result.cover.coverage,
-        "coverable": float(result.cover.coverable.mean()) if csr.shape[1] else 0.0,
-        "coverable_definition": "patches seen by >= gamma of this plan's candidates",
-        "patch_counts": result.cover.counts,
+        "coverage": cover.coverage,
+        "coverable": float(cover.coverable.mean()) if csr.shape[1] else 0.0,
+        "coverable_definition": "patches seen by >= gamma of this plan's candidates"
+        if cover.requirement == "views" else COVERABLE_DEFINITION,
+        "requirement": {
+            "kind": cover.requirement,
+            "definition": VIEWS_REQUIREMENT if cover.requirement == "views"
+            else TRIANGULATION_REQUIREMENT,
+            "triangulation_angle_deg": list(settings.triangulation_angle_deg)
+            if cover.requirement != "views" and settings.triangulation_angle_deg else None,
+            "patch_counts": "selected viewpoints seeing the patch" if cover.requirement ==
+            "views" else "paired selected viewpoints (the count the requirement is on)",
+        },
+        "patch_counts": cover.counts,
+        "patch_views": cover.view_counts,
         "iterations": result.history,
         "details": result.details,
+        "view_graph": graph,
         "timings_s": timings,
         "visibility_pairs": pairs,
         "visibility_pairs_per_s": pairs / result.timings_s["visibility"]
@@ -368,6 +475,39 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
         "viewpoints": viewpoints,
     }
     return artifacts.write_json(out_dir / "plan.json", plan)
+
+
+def _reported_cover(scene, settings: PlanSettings, result: PlanResult
+                    ) -> tuple[CoverResult, dict | None]:
+    """The cover and view graph as plan.json reports them, under the settings' rule.
+
+    The planner's own result already holds both. A result made elsewhere (an imported
+    mission: plain counts, no graph) is scored here with the triangulation rule and its view
+    graph computed (not repaired), so that every plan.json means the same by its counts.
+    """
+    cover = result.cover
+    angle = settings.triangulation_angle_deg
+    wants_pairs = angle is not None and settings.gamma >= 2
+    rescore = wants_pairs != (cover.requirement == "triangulation")
+    wants_graph = settings.view_graph_min_shared is not None and result.view_graph is None
+    if not (rescore or wants_graph):
+        return cover, result.view_graph
+    start = time.perf_counter()
+    csr = result.visibility.tocsr()
+    rule = None
+    if angle is not None and len(result.candidates) == csr.shape[0]:
+        rule = PairRule.from_geometry(csr, result.candidates.positions, scene.patch_centroids,
+                                      angle)
+    problem = CoverProblem(csr, settings.gamma, rule)
+    if rescore:
+        cover = problem.result(cover.selected)
+    graph = result.view_graph
+    if wants_graph:
+        assert settings.view_graph_min_shared is not None
+        g = viewgraph.view_graph(problem, cover.selected, settings.view_graph_min_shared)
+        g.note = "not repaired: this plan was not made by the planner"
+        graph = g.to_json(angle, False, time.perf_counter() - start)
+    return cover, graph
 
 
 def load_visibility(path: Path) -> sp.csr_matrix:

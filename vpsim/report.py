@@ -23,6 +23,7 @@ from matplotlib import colors as mcolors  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection  # noqa: E402
 
 from vpsim import artifacts  # noqa: E402
+from vpsim.errors import InputError  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +55,7 @@ class ReportData:
     flight_dir: Path | None
     captures: dict | None
     rows: list[dict]
+    view_graph: dict | None = None  # plan.json's "view_graph"; None: read from the plan file
 
 
 # -- formatting -------------------------------------------------------------------------------
@@ -213,6 +215,54 @@ def route_figure(data: ReportData) -> str | None:
     fig.suptitle(f"{len(vps)} viewpoints" + (f", route {data.route.get('length_m', 0):.1f} m"
                                                if data.route else " (no route recorded)"))
     return _png(fig)
+
+
+def view_graph_figure(data: ReportData) -> str | None:
+    """The plan's view graph: viewpoints coloured by component, joined views linked (line
+    width by shared patches), views added to connect it ringed. None without a graph."""
+    graph = data.view_graph
+    vps = data.viewpoints or []
+    if not graph or not vps or len(graph.get("components") or []) != len(vps):
+        return None
+    positions = np.array([v["position"] for v in vps], float)
+    labels = np.asarray(graph["components"], int)
+    edges = np.asarray(graph.get("edges") or np.zeros((0, 3)), float).reshape(-1, 3)
+    palette = plt.get_cmap("tab10")
+    fig = plt.figure(figsize=(6.5, 4.8))
+    ax = fig.add_subplot(1, 1, 1, projection="3d")
+    corners = data.patch_corners
+    grey = np.tile([0.8, 0.8, 0.82, 0.35], (len(corners), 1))
+    ax.add_collection3d(Poly3DCollection(corners, facecolors=grey, edgecolors="none"))
+    if len(edges):
+        ij = edges[:, :2].astype(int)
+        width = 0.4 + 2.0 * edges[:, 2] / max(edges[:, 2].max(), 1.0)
+        ax.add_collection3d(Line3DCollection(positions[ij], colors="#555555",
+                                             linewidths=width, alpha=0.6))
+    colours = [palette(int(c) % 10) for c in labels]
+    ax.scatter(*positions.T, c=colours, s=22, depthshade=False)
+    added = [i for i in graph.get("added_views") or [] if 0 <= i < len(vps)]
+    if added:
+        ax.scatter(*positions[added].T, s=90, facecolors="none", edgecolors="k",
+                   depthshade=False, label="added to connect")
+        ax.legend(loc="upper left", fontsize=8)
+    _setup_axes(ax, corners, -60.0, positions)
+    ax.view_init(elev=28, azim=-60.0)
+    fig.suptitle(view_graph_caption(graph, len(vps)), fontsize=10)
+    return _png(fig)
+
+
+def view_graph_caption(graph: dict, n_views: int) -> str:
+    """One line: threshold, angle, edges, components and added views of a view graph."""
+    angle = graph.get("angle_deg")
+    at = f" at {angle[0]:g}-{angle[1]:g} deg" if angle else ""
+    sizes = graph.get("component_sizes") or []
+    parts = [f"k = {graph.get('k')} shared patches{at}: {n_views} views, "
+             f"{len(graph.get('edges') or [])} edges, {graph.get('n_components')} "
+             f"component{'s' if graph.get('n_components') != 1 else ''}"
+             + (f" (sizes {', '.join(str(x) for x in sizes[:8])})" if len(sizes) > 1 else "")]
+    if graph.get("added_views"):
+        parts.append(f"{len(graph['added_views'])} added to connect it")
+    return "; ".join(parts)
 
 
 def histograms(data: ReportData) -> str | None:
@@ -472,6 +522,11 @@ def render_html(data: ReportData) -> str:
     body.append("<h2>Viewpoints and route</h2>")
     route = route_figure(data)
     body.append(_img(route, "viewpoints and route") if route else "<p>No viewpoints.</p>")
+    graph_fig = view_graph_figure(data)
+    if graph_fig:
+        body.append("<h3>View graph</h3><p class=note>Views joined when they share enough "
+                    "patches at a usable triangulation angle; structure from motion needs "
+                    "one connected graph.</p>" + _img(graph_fig, "view graph"))
     body.append("<h2>What failed</h2>" + _failures(data))
     page = (f"<!DOCTYPE html><html lang=en><head><meta charset=utf-8><title>{_e(title)}"
             f"</title><style>{CSS}</style></head><body><main>{''.join(body)}</main></body>"
@@ -480,5 +535,13 @@ def render_html(data: ReportData) -> str:
 
 
 def write_report(path: Path, data: ReportData) -> Path:
-    """Write the report page atomically; return its path."""
-    return artifacts.write_bytes(Path(path), render_html(data).encode("utf-8"))
+    """Write the report page atomically; return its path. A plan view graph not given in
+    ``data`` is read from the plan the metrics name (relative to the report's folder)."""
+    path = Path(path)
+    if data.view_graph is None and data.metrics.get("plan"):
+        try:
+            plan = artifacts.read_record(path.parent / data.metrics["plan"])
+            data.view_graph = plan.get("view_graph") if isinstance(plan, dict) else None
+        except InputError:  # the graph is an extra: a plan that cannot be read has none
+            log.debug("no view graph from %s", data.metrics["plan"], exc_info=True)
+    return artifacts.write_bytes(path, render_html(data).encode("utf-8"))

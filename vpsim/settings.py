@@ -139,6 +139,40 @@ class PlanSettings:
     offset_distance_m: float | None = None  # offset baseline; None: middle of the FOD
     sphere_radius_m: float | None = None  # view-sphere baseline; None: automatic
     sphere_count: int | None = None  # view-sphere baseline; None: same as patches
+    # -- the set multi-cover (vpsim.cover) --
+    solver: str = "greedy"  # "greedy" (Algorithm 3) or "ilp" (exact, HiGHS) at the final
+    #                         selection; the iterations' covers are always greedy
+    improve: bool = True  # local search after the greedy: drop redundant views, swaps
+    improve_rounds: int = 100  # destroy-and-repair rounds of the local search
+    improve_time_limit_s: float = 60.0  # safety cap (a cap that bites breaks determinism)
+    ilp_time_limit_s: float = 60.0  # the whole ILP step, LP relaxations included
+    ilp_pool_size: int | None = None  # with the triangulation rule: candidates in the ILP;
+    #                                   None: as many as keep the model small (see cover.py)
+    # Triangulation angle (gamma >= 2): a view counts for a patch only when another selected
+    # view sees it along a ray (patch centroid -> camera) at an angle within [lo, hi] degrees
+    # of its own. 5 deg: depth error grows like 1 / sin(angle), ~11x the lateral error at
+    # 5 deg (COLMAP drops points under 1.5 deg and wants 16 deg to initialise); 40 deg: SIFT
+    # matching falls apart beyond ~40 deg of viewpoint change (Mikolajczyk et al. 2005,
+    # Morel & Yu 2009: repeatability and matching score collapse at 50-60 deg), so wider
+    # pairs give no matches to triangulate from. None: off (the paper's plain count).
+    triangulation_angle_deg: tuple[float, float] | None = (5.0, 40.0)
+    # View graph (gamma >= 2): selected views sharing >= k patches at a usable angle are
+    # joined; views are added until the graph is connected. 10: COLMAP verifies an image
+    # pair with >= 15 inlier matches; at the default resolution (4096 SIFT features per image
+    # over the ~400-600 patches a view sees) a patch holds ~7 features per view, about half
+    # of which match and survive verification within 40 deg, so ~5 shared patches reach 15
+    # inliers; 10 leaves a factor of 2 for texture-poor patches. None: no view graph.
+    view_graph_min_shared: int | None = 10
+
+    def __post_init__(self) -> None:
+        # TOML and JSON give lists (and TOML has no null: false switches these off)
+        angle = self.triangulation_angle_deg
+        if angle is False:
+            object.__setattr__(self, "triangulation_angle_deg", None)
+        elif isinstance(angle, list):
+            object.__setattr__(self, "triangulation_angle_deg", tuple(angle))
+        if self.view_graph_min_shared is False:
+            object.__setattr__(self, "view_graph_min_shared", None)
 
     def validate(self, source: Path | None = None) -> None:
         if self.method not in METHODS:
@@ -165,6 +199,36 @@ class PlanSettings:
                              f"{self.later_positions!r}", source)
         if self.direction_noise < 0:
             raise InputError("direction noise must be non-negative", source)
+        self._validate_cover(source)
+
+    def _validate_cover(self, source: Path | None) -> None:
+        if self.solver not in ("greedy", "ilp"):
+            raise InputError(f"solver must be greedy or ilp, not {self.solver!r}", source)
+        for name in ("improve_time_limit_s", "ilp_time_limit_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and _finite(value) and value > 0):
+                raise InputError(f"{name} must be a positive number of seconds, not {value}",
+                                 source)
+        if not isinstance(self.improve_rounds, int) or self.improve_rounds < 0:
+            raise InputError(f"improve_rounds must be a non-negative integer, not "
+                             f"{self.improve_rounds}", source)
+        if self.ilp_pool_size is not None and not (isinstance(self.ilp_pool_size, int)
+                                                   and self.ilp_pool_size >= 1):
+            raise InputError(f"ilp_pool_size must be a positive integer, not "
+                             f"{self.ilp_pool_size}", source)
+        angle = self.triangulation_angle_deg
+        if angle is not None:
+            if not (isinstance(angle, tuple) and len(angle) == 2
+                    and all(isinstance(a, (int, float)) and _finite(a) for a in angle)):
+                raise InputError(f"triangulation angle must be MIN,MAX in degrees, not "
+                                 f"{angle!r}", source)
+            if not 0 <= angle[0] < angle[1] <= 180:
+                raise InputError(f"triangulation angle must satisfy 0 <= MIN < MAX <= 180 "
+                                 f"degrees, not {angle[0]:g},{angle[1]:g}", source)
+        k = self.view_graph_min_shared
+        if k is not None and not (isinstance(k, int) and not isinstance(k, bool) and k >= 1):
+            raise InputError(f"view graph k (shared patches) must be a positive integer, not "
+                             f"{k!r}", source)
 
 
 @dataclass(frozen=True)
