@@ -47,8 +47,8 @@ CAPTURES_SCHEMA = artifacts.CAPTURES_SCHEMA
 RECON_ALGORITHM_VERSION = 2
 SPATIAL_NEIGHBOURS = 12  # spatial matching: each image with its k nearest (telemetry) images
 MIN_ALIGNMENT_ERROR_M = 0.05  # Sim3 RANSAC inlier threshold: max(3 x GNSS noise, this)
-MATCH_CHUNKS = 20  # matching runs in about this many calls, for its progress bar ...
-MIN_CHUNK_PAIRS = 25  # ... of at least this many pairs each
+MATCH_CHUNKS = 6  # matching runs in about this many calls, for its progress bar ...
+MIN_CHUNK_PAIRS = 25  # ... of at least this many pairs each (each call costs ~0.7 s)
 EXTRACTED_LINE = r"Processed file \[(\d+)/\d+\]"  # COLMAP's log line per image extracted
 CHUNK_FILE = ".pairs.chunk.txt"  # the pairs of the matching call in progress
 
