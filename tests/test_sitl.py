@@ -5,6 +5,7 @@ out-of-order traffic does not hurt the vehicle; signing is enforced; a port in u
 input. The vehicle runs in a background thread; every wait is bounded."""
 
 import dataclasses
+import json
 import logging
 import math
 import os
@@ -252,7 +253,8 @@ def test_mission_upload_fly_capture_download(tmp_path, box_plan):
             running.finish()
     assert path == tmp_path / "flight" / "captures.json"
     # one CAMERA_IMAGE_CAPTURED per capture item, in order, with the file and the pose
-    assert len(images) == len(shots) == 10
+    n_views = json.loads((box_plan / "plan.json").read_text())["n_viewpoints"]
+    assert len(images) == len(shots) == n_views
     assert [m.image_index for m in images] == list(range(len(shots)))
     assert all(m.capture_result == 1 for m in images)
     for msg, shot in zip(images, shots, strict=True):
@@ -264,7 +266,6 @@ def test_mission_upload_fly_capture_download(tmp_path, box_plan):
         assert abs(np.linalg.norm(msg.q) - 1.0) < 1e-5
     assert {s.seq for s in shots} <= reached
     # the flight folder of `vpsim fly`
-    import json
     record = json.loads(path.read_text())
     assert record["schema"] == "vpsim.captures/1"
     assert record["summary"]["n_captured"] == len(record["captures"]) == len(shots)
@@ -347,7 +348,8 @@ def test_bad_traffic_does_not_hurt_and_legacy_protocol(tmp_path, box_plan):
         assert upload(gcs, with_home) == mavutil.mavlink.MAV_MISSION_ACCEPTED
         _, steps, notes = vehicle._checked_mission()
         assert "home" in notes[0] and steps[0].kind == "takeoff" and steps[0].seq == 1
-        assert sum(step.kind == "capture" for step in steps) == 10
+        n_views = json.loads((box_plan / "plan.json").read_text())["n_viewpoints"]
+        assert sum(step.kind == "capture" for step in steps) == n_views
         gcs.mav.mission_clear_all_send(1, 1, 0)
         assert gcs.wait("MISSION_ACK", 3.0).type == mavutil.mavlink.MAV_MISSION_ACCEPTED
         assert download(gcs) == []
@@ -450,7 +452,6 @@ def test_signing_key_files(tmp_path):
 
 
 def test_start_later_and_return_to_launch_midway(tmp_path, box_plan):
-    import json
 
     items = plan_to_items(box_plan, HOME)
     shots, _ = items_to_captures(items, HOME)
@@ -490,7 +491,6 @@ def test_start_later_and_return_to_launch_midway(tmp_path, box_plan):
 
 
 def test_unsafe_leg_is_flown_and_reported(tmp_path, box_plan):
-    import json
 
     port = free_port()
     vehicle = vehicle_for(box_plan, tmp_path / "flight", port)
