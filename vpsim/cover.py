@@ -394,6 +394,16 @@ def complete_cover(problem: CoverProblem, taken: np.ndarray, patches: np.ndarray
     return _complete_paired(problem, taken, patches, banned, extra)
 
 
+def _best_view(gain: np.ndarray, banned: np.ndarray, extra: np.ndarray) -> int | None:
+    """The view (index into gain (M,)) with the largest positive gain + extra among those not
+    banned, or None when no view gains anything."""
+    if len(gain) == 0:
+        return None
+    score = np.where(banned | (gain < GAIN_EPS), -1.0, gain + extra)
+    best = int(np.argmax(score))
+    return best if score[best] >= GAIN_EPS else None
+
+
 def _complete_plain(problem: CoverProblem, taken: np.ndarray, patches: np.ndarray,
                     banned: np.ndarray, extra: np.ndarray) -> list[int]:
     """:func:`complete_cover` without the pair rule: gains are open patches seen, lowered
@@ -404,11 +414,7 @@ def _complete_plain(problem: CoverProblem, taken: np.ndarray, patches: np.ndarra
     viewers = problem.csc.indices[problem.patch_entries(patches[short[patches] > 0])]
     gain = np.bincount(viewers, minlength=m).astype(np.float64)
     added: list[int] = []
-    while True:
-        score = np.where(banned | (gain < GAIN_EPS), -1.0, gain + extra)
-        best = int(np.argmax(score)) if m else 0
-        if m == 0 or score[best] < GAIN_EPS:
-            return added
+    while (best := _best_view(gain, banned, extra)) is not None:
         added.append(best)
         taken[best] = True
         banned[best] = True
@@ -418,6 +424,7 @@ def _complete_plain(problem: CoverProblem, taken: np.ndarray, patches: np.ndarra
         done = seen[short[seen] == 0]
         if len(done):
             gain -= np.bincount(problem.csc.indices[problem.patch_entries(done)], minlength=m)
+    return added
 
 
 def _complete_paired(problem: CoverProblem, taken: np.ndarray, patches: np.ndarray,
@@ -459,11 +466,7 @@ def _complete_paired(problem: CoverProblem, taken: np.ndarray, patches: np.ndarr
     slot[patches] = np.arange(len(patches))
     indptr = problem.csr.indptr
     added: list[int] = []
-    while True:
-        score = np.where(banned | (gain < GAIN_EPS), -1.0, gain + extra)
-        best = int(np.argmax(score)) if m else 0
-        if m == 0 or score[best] < GAIN_EPS:
-            return added
+    while (best := _best_view(gain, banned, extra)) is not None:
         added.append(best)
         taken[best] = True
         banned[best] = True
@@ -493,6 +496,7 @@ def _complete_paired(problem: CoverProblem, taken: np.ndarray, patches: np.ndarr
         new = _pair_delta(need[a], c[local[a]], partners[a], q[a], has[a], sel[a])
         gain += np.bincount(view[a], weights=new - delta[a], minlength=m)
         delta[a] = new
+    return added
 
 
 def _pair_delta(need: np.ndarray, c: np.ndarray, partners: np.ndarray, q: np.ndarray,
