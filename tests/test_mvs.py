@@ -11,7 +11,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from vpsim.cli import main
-from vpsim.mvs import dense_cpu
+from vpsim.mvs import dense_cpu, dense_cuda, points_in_masks
 from vpsim.settings import ReconSettings
 
 
@@ -144,3 +144,21 @@ def test_fewer_than_two_images_gives_none(flight, tmp_path):
     rec = _reconstruction(one, mesh, n_points=200)
     assert rec.num_reg_images() == 1
     assert dense_cpu(rec, work / "flight" / "images", None, tmp_path, ReconSettings()) is None
+
+
+def test_cuda_patch_match_needs_cuda_and_masks_filter_points(flight, tmp_path):
+    """dense_cuda undistorts the views into out/mvs and hands them to COLMAP's PatchMatch,
+    which this CPU build refuses with a clear error (recorded by the reconstruct stage);
+    the mask filter it applies to fused points keeps the target and drops the rest."""
+    work, mesh, captures = flight
+    rec = _reconstruction(captures, mesh)
+    masks = {Path(c["image"]).name: work / "flight" / c["mask"] for c in captures["captures"]}
+    if not pycolmap.has_cuda:
+        with pytest.raises(ValueError, match="CUDA"):
+            dense_cuda(rec, work / "flight" / "images", masks, tmp_path, ReconSettings())
+        undistorted = list((tmp_path / "mvs" / "dense" / "images").glob("*.png"))
+        assert len(undistorted) == rec.num_reg_images()
+    on_target = np.asarray(trimesh.sample.sample_surface(mesh, 500, seed=0)[0])
+    far = on_target + np.array([0.0, 0.0, 25.0])  # 25 m above: in no view's mask
+    keep = points_in_masks(rec, np.vstack([on_target, far]), masks)
+    assert keep[:500].mean() > 0.95 and not keep[500:].any()

@@ -141,7 +141,8 @@ def _run_stages(config: SceneFile, out_dir: Path, force: str | None) -> RunResul
 
 def dense_backend(settings: ReconSettings) -> tuple[ReconSettings, object]:
     """Resolve ``dense``: the settings with the method actually used, and the dense stereo
-    function (CPU multi-view stereo on OpenCV) or None for off."""
+    function (COLMAP's CUDA PatchMatch when pycolmap has CUDA, else the CPU multi-view stereo
+    on OpenCV) or None for off."""
     choice = settings.dense
     if choice == "off":
         return settings, None
@@ -151,7 +152,9 @@ def dense_backend(settings: ReconSettings) -> tuple[ReconSettings, object]:
         raise InputError("dense = cuda: this pycolmap was built without CUDA (install "
                          "pycolmap-cuda12 on a machine with an NVIDIA GPU), use dense = cpu")
     if choice == "cuda" or (choice == "auto" and pycolmap.has_cuda):
-        log.warning("CUDA patch-match stereo is not wired in yet; using the CPU stereo")
+        from vpsim.mvs import dense_cuda
+
+        return dataclasses.replace(settings, dense="cuda"), dense_cuda
     from vpsim.mvs import dense_cpu
 
     return dataclasses.replace(settings, dense="cpu"), dense_cpu
