@@ -47,8 +47,11 @@ def flight(tmp_path_factory):
     """A 10-view flight of the statue: the plan's views within the narrowest azimuth window
     (so that they overlap), flown without wind, with 1 cm telemetry noise."""
     work = tmp_path_factory.mktemp("recon")
+    # the paper's plain cover: this fixture tests the reconstruction of a fixed set of views,
+    # so it must not move with the planner's defaults
     assert main(["-q", "plan", "statue", "-o", str(work / "plan"), "--candidates", "300",
-                 "--iterations", "1"]) == 0
+                 "--iterations", "1", "--triangulation-angle", "off", "--view-graph-k", "off",
+                 "--no-improve"]) == 0
     plan = json.loads((work / "plan" / "plan.json").read_text())
     views = plan["viewpoints"]
     azimuth = np.array([np.arctan2(v["position"][1], v["position"][0]) for v in views])
