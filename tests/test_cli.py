@@ -174,3 +174,42 @@ def test_evaluate_without_a_plan(tmp_path, capsys):
     (tmp_path / "recon").mkdir()
     expect_bad_input(capsys, ["evaluate", str(tmp_path / "missing.json"), str(tmp_path / "recon"),
                               "-o", str(tmp_path / "e")], "missing.json")
+
+
+def test_scenes_lists_the_builtin_scenes_with_their_descriptions(capsys):
+    from vpsim.cli import builtin_scenes
+    from vpsim.settings import load_scene_file
+
+    code, out, err = run(capsys, "scenes")
+    assert code == 0, err
+    listed = dict(line.split(None, 1) for line in out.splitlines())
+    assert list(listed) == sorted(listed) and {"statue", "statue-field", "tower"} <= set(listed)
+    for name, path in builtin_scenes().items():
+        description = load_scene_file(path).description
+        assert description and listed[name] == description
+
+
+def test_a_target_is_an_existing_file_first_then_a_builtin_scene(tmp_path, monkeypatch,
+                                                                 box_obj):
+    from vpsim.cli import builtin_scenes, resolve_target
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "statue").mkdir()  # a folder (a run folder, say) is not a target
+    assert resolve_target("statue").path == builtin_scenes()["statue"]
+    assert resolve_target("statue").name == "statue"
+    (tmp_path / "tower").write_bytes(box_obj.read_bytes())
+    assert resolve_target("tower").mesh == (tmp_path / "tower").resolve()  # not the built-in
+
+
+def test_unknown_target_names_the_builtin_scenes(tmp_path, capsys):
+    expect_bad_input(capsys, ["plan", "no-such-scene", "-o", str(tmp_path / "o")],
+                     "no-such-scene", "no such file", "statue", "vpsim scenes")
+    (tmp_path / "folder").mkdir()
+    expect_bad_input(capsys, ["plan", str(tmp_path / "folder"), "-o", str(tmp_path / "o")],
+                     "folder", "not a scene file")
+
+
+def test_a_scene_description_is_one_line_of_text(tmp_path, capsys, box_obj):
+    path = write(tmp_path / "d.toml", f'description = 3\n[scene]\nmesh = "{box_obj}"\n')
+    expect_bad_input(capsys, ["plan", str(path), "-o", str(tmp_path / "o")], "d.toml",
+                     "description")

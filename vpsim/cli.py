@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import atexit
+import contextlib
 import dataclasses
+import functools
 import json
 import logging
 import sys
+from importlib import resources
 from pathlib import Path
 
 from vpsim import __version__
@@ -28,8 +32,29 @@ from vpsim.settings import (
 
 log = logging.getLogger("vpsim")
 
-SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
 DEFAULT_SCENE = "statue"
+_RESOURCES = contextlib.ExitStack()  # keeps extracted package data alive until exit
+atexit.register(_RESOURCES.close)
+
+
+@functools.cache
+def builtin_scenes_dir() -> Path:
+    """The folder of the built-in scenes (the package ``vpsim.scenes``, installed from the
+    checkout's scenes/ folder) as a real path: a scene file names its mesh beside it."""
+    try:
+        root = resources.files("vpsim.scenes")
+    except ModuleNotFoundError:
+        # a source tree on sys.path without an install, or an editable install made before
+        # scenes/ became the package vpsim.scenes (pip install -e . again)
+        root = Path(__file__).resolve().parent.parent / "scenes"
+        if not (root / "__init__.py").is_file():
+            raise
+    return _RESOURCES.enter_context(resources.as_file(root))
+
+
+def builtin_scenes() -> dict[str, Path]:
+    """The built-in scene files by name (the file name without .toml), sorted by name."""
+    return dict(sorted((path.stem, path) for path in builtin_scenes_dir().glob("*.toml")))
 
 
 class _Parser(argparse.ArgumentParser):
@@ -215,6 +240,8 @@ def build_parser() -> argparse.ArgumentParser:
     imp.add_argument("--home", metavar="LAT,LON,ALT",
                      help="local origin (default: the file's home position)")
 
+    sub.add_parser("scenes", help="list the built-in scenes (a TARGET can name one)")
+
     sitl = sub.add_parser("sitl", help="a simulated MAVLink 2 vehicle that ground-control "
                                        "software can fly (a dry run)")
     sitl.add_argument("target", help="plan.json, a plan folder or a vpsim run folder (its "
@@ -330,14 +357,20 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
 
 def resolve_target(target: str) -> SceneFile:
-    """A scene file, a built-in scene name, or a bare mesh with default settings."""
+    """A scene file or a bare mesh (with default settings) when ``target`` is an existing
+    file, else a built-in scene of that name."""
     path = Path(target)
-    if not path.exists() and (SCENES_DIR / f"{target}.toml").is_file():
-        path = SCENES_DIR / f"{target}.toml"
+    if not path.is_file():
+        builtin = builtin_scenes()
+        if target in builtin:
+            path = builtin[target]
+        elif path.is_dir():
+            raise InputError("a folder, not a scene file or a mesh", path)
+        else:
+            raise InputError(f"no such file, nor a built-in scene (built-in: "
+                             f"{', '.join(builtin) or 'none'}; vpsim scenes lists them)", path)
     if path.suffix.lower() == ".toml":
         return load_scene_file(path)
-    if not path.exists():
-        raise InputError("no such file", path)
     return SceneFile(path=path, mesh=path.resolve(), name=path.stem, scene=SceneSettings(),
                      camera=CameraSettings(), plan=PlanSettings())
 
@@ -491,8 +524,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 1 if result.failure else 0
 
 
+def cmd_scenes(args: argparse.Namespace) -> int:
+    scenes = {name: load_scene_file(path).description for name, path in builtin_scenes().items()}
+    width = max(map(len, scenes), default=0)
+    for name, description in scenes.items():
+        print(f"{name:<{width}}  {description}".rstrip())
+    return 0
+
+
 COMMANDS = {"run": cmd_run, "plan": cmd_plan, "fly": cmd_fly, "reconstruct": cmd_reconstruct,
-            "evaluate": cmd_evaluate, "mission": cmd_mission, "sitl": cmd_sitl}
+            "evaluate": cmd_evaluate, "mission": cmd_mission, "sitl": cmd_sitl,
+            "scenes": cmd_scenes}
 
 
 def main(argv: list[str] | None = None) -> int:

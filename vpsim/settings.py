@@ -330,6 +330,7 @@ class SceneFile:
     fly: FlySettings = field(default_factory=FlySettings)
     reconstruct: ReconSettings = field(default_factory=ReconSettings)
     evaluate: EvalSettings = field(default_factory=EvalSettings)
+    description: str = ""  # the scene file's one-line description (``vpsim scenes``)
 
     def to_json(self, relative_to: Path) -> dict[str, Any]:
         """The resolved settings of every stage (config.json); the mesh path is relative to
@@ -396,6 +397,9 @@ def load_scene_file(path: Path) -> SceneFile:
     mesh = scene_table.pop("mesh", None)
     if not mesh:
         raise InputError("[scene] has no mesh = \"...\" entry", path)
+    description = data.get("description", "")
+    if not isinstance(description, str) or "\n" in description.strip():
+        raise InputError("description must be one line of text", path)
     variants = data.get("variants", {})
     for name, table in variants.items():
         bad = sorted(set(table) - {f.name for f in dataclasses.fields(PlanSettings)}
@@ -410,6 +414,7 @@ def load_scene_file(path: Path) -> SceneFile:
         camera=camera_from_table(data.get("camera", {}), path),
         plan=plan_from_table(data.get("plan", {}), path),
         variants=dict(variants),
+        description=description.strip(),
         **_stage_tables(data, path),
     )
 
