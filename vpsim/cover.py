@@ -22,6 +22,7 @@ views that see it, or with the pair rule the number of those that are paired.
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import sys
@@ -159,9 +160,11 @@ class PairRule:
         return float(np.cos(self.hi_rad)), float(np.cos(self.lo_rad))
 
     def valid(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Whether entries ``a`` (K,) and ``b`` (K,) (same patch) form a valid pair, (K,)."""
+        """Whether entries ``a`` (K,) and ``b`` (K,) (same patch) form a valid pair, (K,).
+        Symmetric to the last bit: the rays are taken in entry order."""
         lo, hi = self.cos_range
-        dot = np.einsum("ij,ij->i", self.rays[a], self.rays[b])
+        first, second = np.minimum(a, b), np.maximum(a, b)
+        dot = np.einsum("ij,ij->i", self.rays[first], self.rays[second])
         return (dot >= lo) & (dot <= hi)
 
 
@@ -210,7 +213,27 @@ class CoverProblem:
         return "triangulation" if self.paired else "views"
 
     def row_patches(self, row: int) -> np.ndarray:
+        """The patches (K,) that ``row`` sees, ascending."""
         return self.csr.indices[self.csr.indptr[row]:self.csr.indptr[row + 1]]
+
+    def own_entries(self, row: int) -> np.ndarray:
+        """The entries (K,) of ``row``, in the order of :meth:`row_patches`."""
+        return self.row_entries[self.csr.indptr[row]:self.csr.indptr[row + 1]]
+
+    def entry_at(self, patches: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """The entries (K,) of A[rows[k], patches[k]] (each must be a nonzero)."""
+        key = np.asarray(patches, dtype=np.int64) * self.shape[0] + rows
+        return np.searchsorted(self._entry_key, key)
+
+    @functools.cached_property
+    def _entry_key(self) -> np.ndarray:
+        """(nnz,) patch * M + view of each entry: ascending in CSC order."""
+        return self.entry_patch * self.shape[0] + self.entry_view
+
+    @functools.cached_property
+    def csr_counts(self) -> sp.csr_matrix:
+        """A (M, N) as int32, for products that count."""
+        return self.csr.astype(np.int32)
 
     def patch_entries(self, patches: np.ndarray) -> np.ndarray:
         """The entries (CSC positions) of ``patches`` (K,), grouped by patch in that order."""
@@ -352,6 +375,186 @@ def _group_pairs(groups: np.ndarray, other_groups: np.ndarray | None = None,
         lo = hi
 
 
+# -- the selection state: requirement counts kept incrementally ------------------------------
+
+class Tally:
+    """Requirement counts of a selection of rows of one :class:`CoverProblem`, kept exactly as
+    rows join (:meth:`add`) and leave (:meth:`remove`): each costs the pairs the row makes
+    with the selected views of its patches, not a recount.
+
+    ``mask`` (M,) bool the selection; ``count`` (N,) int64 its requirement counts at the
+    coverable patches (0 elsewhere). With the pair rule, ``table`` (N, W) holds each coverable
+    patch's selected entries in its first ``fill`` (N,) slots (-1 after), and for the
+    selected entries (nnz,) ``partners`` (int32) counts their selected valid partners and
+    ``partner_sum`` (int64) sums those partners' rows (the partner's row where ``partners``
+    is 1); both are 0 at unselected entries.
+    """
+
+    def __init__(self, problem: CoverProblem, rows: np.ndarray | None = None) -> None:
+        self.problem = problem
+        m, n = problem.shape
+        nnz = problem.csc.nnz
+        self.mask = np.zeros(m, dtype=bool)
+        self.count = np.zeros(n, dtype=np.int64)
+        paired = nnz if problem.paired else 0
+        self.table = np.full((n if problem.paired else 0, 8), -1, dtype=np.int64)
+        self.fill = np.zeros(n, dtype=np.int64)
+        self.partners = np.zeros(paired, dtype=np.int32)
+        self.partner_sum = np.zeros(paired, dtype=np.int64)
+        self._scratch = np.zeros(paired, dtype=np.int64)  # zero between calls
+        self.gain_parts = np.zeros(nnz)  # per-entry gains while complete_cover runs
+        for row in [] if rows is None else np.asarray(rows, dtype=np.int64).tolist():
+            self.add(row)
+
+    @property
+    def size(self) -> int:
+        return int(self.mask.sum())
+
+    def _row(self, row: int) -> tuple[np.ndarray, np.ndarray]:
+        """The coverable patches (K,) ``row`` sees and its entries there (K,)."""
+        p = self.problem
+        patches, own = p.row_patches(row), p.own_entries(row)
+        keep = p.need[patches] > 0
+        return patches[keep], own[keep]
+
+    def _selected_at(self, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The selected entries at each of ``patches`` (K,): (position in patches, entry),
+        both (S,)."""
+        fill = self.fill[patches]
+        where = np.repeat(np.arange(len(patches)), fill)
+        slot = np.arange(len(where)) - np.repeat(np.cumsum(fill) - fill, fill)
+        return where, self.table[patches[where], slot]
+
+    def _pairs_with(self, entries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The valid pairs of ``entries`` (E,) (unselected, or being added or removed) with
+        the selected entries at their patches: (position in entries, selected entry)."""
+        p = self.problem
+        assert p.rule is not None
+        where, other = self._selected_at(p.entry_patch[entries])
+        mine = entries[where]
+        ok = (mine != other) & p.rule.valid(mine, other)
+        return where[ok], other[ok]
+
+    def add(self, row: int) -> None:
+        """Select ``row`` (not selected yet)."""
+        p = self.problem
+        self.mask[row] = True
+        patches, own = self._row(row)
+        if not p.paired:
+            self.count[patches] += 1
+            return
+        where, other = self._pairs_with(own)
+        newly = other[self.partners[other] == 0]  # selected views the row pairs up
+        self.partners[other] += 1
+        self.partner_sum[other] += row
+        np.add.at(self.count, p.entry_patch[newly], 1)
+        self.partners[own] = np.bincount(where, minlength=len(own))
+        np.add.at(self.partner_sum, own[where], p.entry_view[other])
+        self.count[patches] += self.partners[own] > 0
+        slot = self.fill[patches]
+        if len(slot) and slot.max() >= self.table.shape[1]:
+            grown = np.full((len(self.table), 2 * self.table.shape[1]), -1, dtype=np.int64)
+            grown[:, :self.table.shape[1]] = self.table
+            self.table = grown
+        self.table[patches, slot] = own
+        self.fill[patches] += 1
+
+    def remove(self, row: int) -> None:
+        """Deselect ``row`` (selected)."""
+        p = self.problem
+        self.mask[row] = False
+        patches, own = self._row(row)
+        if not p.paired:
+            self.count[patches] -= 1
+            return
+        width = int(self.fill[patches].max(initial=0))
+        slots = self.table[patches, :width]
+        slot = np.argmax(slots == own[:, None], axis=1)
+        last = self.fill[patches] - 1
+        self.table[patches, slot] = self.table[patches, last]
+        self.table[patches, last] = -1
+        self.fill[patches] -= 1
+        self.count[patches] -= self.partners[own] > 0
+        self.partners[own] = 0
+        self.partner_sum[own] = 0
+        _, other = self._pairs_with(own)
+        self.partners[other] -= 1
+        self.partner_sum[other] -= row
+        lost = other[self.partners[other] == 0]  # selected views left without a partner
+        np.subtract.at(self.count, p.entry_patch[lost], 1)
+
+    def open_patches(self, patches: np.ndarray) -> np.ndarray:
+        """The coverable ones of ``patches`` (K,) whose requirement is not met yet."""
+        need = self.problem.need[patches]
+        return patches[(need > 0) & (self.count[patches] < need)]
+
+    def removal_shortfall(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Where each selected row, removed alone, would leave a requirement unmet: the rows
+        (K,) ascending, and the patches (D,) with the position in rows (D,) of the row whose
+        removal leaves them short."""
+        p = self.problem
+        rows = np.flatnonzero(self.mask)
+        indptr = p.csr.indptr
+        entries = p.row_entries[_ranges(indptr[rows], indptr[rows + 1])]
+        owner = np.repeat(np.arange(len(rows)), np.diff(indptr)[rows])
+        patch = p.entry_patch[entries]
+        if p.paired:
+            partners = self.partners[entries]
+            loss = (partners > 0).astype(np.int64)  # the row's own paired view
+            sole = entries[partners == 1]  # views paired only by one other: lost with it
+            partner = p.entry_at(p.entry_patch[sole], self.partner_sum[sole])
+            np.add.at(self._scratch, partner, 1)
+            loss += self._scratch[entries]
+            self._scratch[partner] = 0
+        else:
+            loss = 1
+        need = p.need[patch]
+        short = (need > 0) & (self.count[patch] - loss < need)
+        return rows, patch[short], owner[short]
+
+    def redundant(self) -> tuple[np.ndarray, np.ndarray]:
+        """The selection's rows (K,) ascending and whether each could leave it alone with
+        every requirement still met (K,) bool."""
+        rows, _, owner = self.removal_shortfall()
+        return rows, np.bincount(owner, minlength=len(rows)) == 0
+
+    def counts_adding(self, entries: np.ndarray) -> np.ndarray:
+        """For entries (E,) of unselected rows: the requirement count of each entry's patch
+        were its row added (E,) int64 (with the rule: the row itself when it has a selected
+        partner, plus the unpaired selected views it pairs up)."""
+        p = self.problem
+        count = self.count[p.entry_patch[entries]]
+        if not p.paired:
+            return count + 1
+        where, other = self._pairs_with(entries)
+        partners = np.bincount(where, minlength=len(entries))
+        unpaired = np.bincount(where[self.partners[other] == 0], minlength=len(entries))
+        return count + (partners > 0) + unpaired
+
+
+def _pair_gains(tally: Tally, entries: np.ndarray) -> np.ndarray:
+    """Greedy gain of each entry (E,) (entries of open patches): the requirement count it
+    adds at its patch, up to the need; with the rule, else START_CREDIT where the patch is
+    open and the entry could pair with some candidate; 0 for selected rows.
+
+    While a coverable patch is open some unselected view that can pair there is left (else
+    every such view would be selected and the patch met), so its gain is > 0 and the greedy
+    never stops early."""
+    p = tally.problem
+    out = np.zeros(len(entries))
+    free = np.flatnonzero(~tally.mask[p.entry_view[entries]])
+    entries = entries[free]
+    patch = p.entry_patch[entries]
+    need = p.need[patch]
+    count = tally.count[patch]
+    gain = np.minimum(need, tally.counts_adding(entries)) - np.minimum(need, count)
+    out[free] = gain
+    if p.paired:
+        assert p.has_partner is not None
+        out[free[(gain == 0) & (count < need) & p.has_partner[entries]]] = START_CREDIT
+    return out
+
+
 # -- greedy with the pair rule, and greedy completion ----------------------------------------
 
 def greedy_cover(problem: CoverProblem) -> CoverResult:
@@ -363,35 +566,53 @@ def greedy_cover(problem: CoverProblem) -> CoverResult:
     already holds a selected partner of it (1). A view that pairs with nothing selected at an
     open patch, but could pair with some candidate there, earns ``START_CREDIT`` (half a
     view), so that the first view of a pair is chosen for what it can start. Ties go to the
-    lowest row; gains are updated only on the patches the chosen view sees (pairs with it,
-    and with the views it pairs up).
+    lowest row; gains are updated only on the open patches the chosen view sees.
     """
     if not problem.paired:
         return greedy_multicover(problem.csr, problem.gamma)
-    taken = np.zeros(problem.shape[0], dtype=bool)
-    added = complete_cover(problem, taken, np.flatnonzero(problem.need > 0))
+    tally = Tally(problem)
+    added = complete_cover(tally, np.flatnonzero(problem.need > 0), tally.mask.copy())
     return problem.result(np.array(added, dtype=np.int64))
 
 
-def complete_cover(problem: CoverProblem, taken: np.ndarray, patches: np.ndarray,
-                   forbid: np.ndarray | None = None, noise: np.ndarray | None = None
-                   ) -> list[int]:
-    """Greedily add rows to the selection ``taken`` (M,) bool (changed in place) until every
-    patch of ``patches`` (K,) sorted meets its requirement; returns the rows added in order.
+def complete_cover(tally: Tally, patches: np.ndarray, banned: np.ndarray,
+                   noise: np.ndarray | None = None) -> list[int]:
+    """Greedily add rows to the selection of ``tally`` until every patch of ``patches`` (K,)
+    meets its requirement; returns the rows added in order.
 
-    Gains as in :func:`greedy_cover` (plain: open patches seen). ``forbid`` (M,) bool rows may
-    not be added; ``noise`` (M,) in [0, 0.5) breaks ties (None: lowest row). Patches that the
-    rows allowed cannot complete are left open.
+    Gains as in :func:`greedy_cover` (plain: open patches seen). ``banned`` (M,) bool rows
+    may not be added (it must include the selection; changed in place: added rows join
+    it); ``noise`` (M,) in [0, 0.5) breaks ties (None: lowest row). Patches that the rows
+    allowed cannot complete are left open.
     """
-    m = problem.shape[0]
-    need = problem.need
-    patches = np.asarray(patches, dtype=np.int64)
-    patches = patches[need[patches] > 0]
-    banned = taken.copy() if forbid is None else taken | forbid
+    p = tally.problem
+    m = p.shape[0]
     extra = np.zeros(m) if noise is None else noise
-    if not problem.paired:
-        return _complete_plain(problem, taken, patches, banned, extra)
-    return _complete_paired(problem, taken, patches, banned, extra)
+    is_open = np.zeros(p.shape[1], dtype=bool)
+    is_open[tally.open_patches(np.asarray(patches, dtype=np.int64))] = True
+    entries = p.patch_entries(np.flatnonzero(is_open))
+    parts = tally.gain_parts
+    parts[entries] = _pair_gains(tally, entries)
+    gain = np.bincount(p.entry_view[entries], weights=parts[entries], minlength=m)
+    added: list[int] = []
+    while (best := _best_view(gain, banned, extra)) is not None:
+        added.append(best)
+        banned[best] = True
+        tally.add(best)
+        seen = p.row_patches(best)
+        seen = seen[is_open[seen]]
+        met = tally.count[seen] >= p.need[seen]
+        closed = p.patch_entries(seen[met])  # their gains drop to 0
+        gain -= np.bincount(p.entry_view[closed], weights=parts[closed], minlength=m)
+        parts[closed] = 0.0
+        touched = p.patch_entries(seen[~met])
+        new = _pair_gains(tally, touched)
+        gain += np.bincount(p.entry_view[touched], weights=new - parts[touched],
+                            minlength=m)
+        parts[touched] = new
+        is_open[seen[met]] = False
+    parts[entries] = 0.0
+    return added
 
 
 def _best_view(gain: np.ndarray, banned: np.ndarray, extra: np.ndarray) -> int | None:
@@ -402,169 +623,6 @@ def _best_view(gain: np.ndarray, banned: np.ndarray, extra: np.ndarray) -> int |
     score = np.where(banned | (gain < GAIN_EPS), -1.0, gain + extra)
     best = int(np.argmax(score))
     return best if score[best] >= GAIN_EPS else None
-
-
-def _complete_plain(problem: CoverProblem, taken: np.ndarray, patches: np.ndarray,
-                    banned: np.ndarray, extra: np.ndarray) -> list[int]:
-    """:func:`complete_cover` without the pair rule: gains are open patches seen, lowered
-    only when a patch closes (as in :func:`greedy_multicover`)."""
-    m = problem.shape[0]
-    short = np.zeros(problem.shape[1], dtype=np.int64)
-    short[patches] = np.maximum(problem.need[patches] - problem.counts_at(taken, patches), 0)
-    viewers = problem.csc.indices[problem.patch_entries(patches[short[patches] > 0])]
-    gain = np.bincount(viewers, minlength=m).astype(np.float64)
-    added: list[int] = []
-    while (best := _best_view(gain, banned, extra)) is not None:
-        added.append(best)
-        taken[best] = True
-        banned[best] = True
-        seen = problem.row_patches(best)
-        seen = seen[short[seen] > 0]
-        short[seen] -= 1
-        done = seen[short[seen] == 0]
-        if len(done):
-            gain -= np.bincount(problem.csc.indices[problem.patch_entries(done)], minlength=m)
-    return added
-
-
-def _complete_paired(problem: CoverProblem, taken: np.ndarray, patches: np.ndarray,
-                     banned: np.ndarray, extra: np.ndarray) -> list[int]:
-    """:func:`complete_cover` with the pair rule. State per entry of the open patches:
-    ``partners`` (selected valid partners), ``q`` (unpaired selected partners), and per patch
-    ``c`` (paired selected views); a pick updates them with the pairs it makes only."""
-    assert problem.rule is not None and problem.has_partner is not None
-    rule = problem.rule
-    m = problem.shape[0]
-    patches = patches[problem.counts_at(taken, patches) < problem.need[patches]]
-    if len(patches) == 0:
-        return []
-    entries = problem.patch_entries(patches)
-    n_entries = len(entries)
-    sizes = np.diff(problem.csc.indptr)[patches]
-    block = np.r_[0, np.cumsum(sizes)][:-1]  # offset of each patch's entries in ``entries``
-    local = np.repeat(np.arange(len(patches)), sizes)  # (E,) local patch of each entry
-    view = problem.entry_view[entries]
-    sel = taken[view]
-    need = problem.need[patches][local]
-    has = problem.has_partner[entries]
-    partners = np.zeros(n_entries, dtype=np.int64)
-    q = np.zeros(n_entries, dtype=np.int64)
-    chosen = np.flatnonzero(sel)
-    found: list[tuple[np.ndarray, np.ndarray]] = []
-    for a, b in _group_pairs(local, local[chosen]):
-        b = chosen[b]
-        ok = (a != b) & rule.valid(entries[a], entries[b])
-        found.append((a[ok], b[ok]))
-        partners += np.bincount(a[ok], minlength=n_entries)
-    paired = sel & (partners > 0)
-    for a, b in found:
-        q += np.bincount(a[~paired[b]], minlength=n_entries)
-    c = np.bincount(local[paired], minlength=len(patches))
-    delta = _pair_delta(need, c[local], partners, q, has, sel)
-    gain = np.bincount(view, weights=delta, minlength=m)
-    slot = np.full(problem.shape[1], -1, dtype=np.int64)
-    slot[patches] = np.arange(len(patches))
-    indptr = problem.csr.indptr
-    added: list[int] = []
-    while (best := _best_view(gain, banned, extra)) is not None:
-        added.append(best)
-        taken[best] = True
-        banned[best] = True
-        seen = problem.row_patches(best)
-        lp = slot[seen]
-        inside = lp >= 0
-        if not inside.any():
-            continue
-        lp = lp[inside]
-        pos = problem.row_entries[indptr[best]:indptr[best + 1]][inside]
-        s = pos - problem.csc.indptr[seen[inside]] + block[lp]  # best's entry in each block
-        a = _ranges(block[lp], block[lp] + sizes[lp])
-        b = np.repeat(s, sizes[lp])
-        v = (a != b) & rule.valid(entries[a], entries[b])
-        newly = a[sel[a] & (partners[a] == 0) & v]  # selected views that best pairs up
-        partners[a] += v
-        s_paired = partners[s] > 0
-        q[a] += v & np.repeat(~s_paired, sizes[lp])
-        if len(newly):
-            at = _ranges(block[local[newly]], block[local[newly]] + sizes[local[newly]])
-            bt = np.repeat(newly, sizes[local[newly]])
-            vt = (at != bt) & rule.valid(entries[at], entries[bt])
-            np.subtract.at(q, at[vt], 1)
-            np.add.at(c, local[newly], 1)
-        c[lp] += s_paired
-        sel[s] = True
-        new = _pair_delta(need[a], c[local[a]], partners[a], q[a], has[a], sel[a])
-        gain += np.bincount(view[a], weights=new - delta[a], minlength=m)
-        delta[a] = new
-    return added
-
-
-def _pair_delta(need: np.ndarray, c: np.ndarray, partners: np.ndarray, q: np.ndarray,
-                has: np.ndarray, sel: np.ndarray) -> np.ndarray:
-    """Greedy gain of each entry (E,): paired views it adds where its patch needs them (its
-    own, if it has a selected partner, plus the unpaired selected partners it pairs up),
-    else START_CREDIT where the patch still needs paired views and the entry could pair
-    with some candidate; 0 for selected entries. All arguments (E,).
-
-    While a coverable patch is open some unselected view that can pair there is left (else
-    every such view would be selected and the patch met), so its gain is > 0 and the greedy
-    never stops early."""
-    after = c + (partners > 0) + q
-    out = (np.minimum(need, after) - np.minimum(need, c)).astype(np.float64)
-    out[(out == 0) & (c < need) & has] = START_CREDIT
-    out[sel] = 0.0
-    return out
-
-
-class _SelectedPairs:
-    """The selected entries of a selection ``mask`` (M,) and the valid pairs among them, to
-    ask cheaply what the requirement counts become when rows leave (and one joins)."""
-
-    def __init__(self, problem: CoverProblem, mask: np.ndarray) -> None:
-        assert problem.rule is not None
-        self.problem = problem
-        self.entries = problem.selected_entries(mask)
-        self.patch = problem.entry_patch[self.entries]
-        self.view = problem.entry_view[self.entries]
-        pa: list[np.ndarray] = []
-        pb: list[np.ndarray] = []
-        for a, b in _group_pairs(self.patch):
-            ok = problem.rule.valid(self.entries[a], self.entries[b])
-            pa.append(a[ok])
-            pb.append(b[ok])
-        self.a = np.concatenate(pa) if pa else np.zeros(0, dtype=np.int64)
-        self.b = np.concatenate(pb) if pb else np.zeros(0, dtype=np.int64)
-        self.partners = np.bincount(self.a, minlength=len(self.entries))
-
-    def _paired(self, removed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        gone = np.isin(self.view, removed)
-        lost = np.bincount(self.a[gone[self.b]], minlength=len(self.entries))
-        return ~gone, ~gone & (self.partners - lost > 0)
-
-    def counts(self, removed: np.ndarray, patches: np.ndarray) -> np.ndarray:
-        """Requirement counts (K,) at ``patches`` without the rows ``removed``."""
-        _, paired = self._paired(removed)
-        n = self.problem.shape[1]
-        return np.bincount(self.patch[paired], minlength=n)[patches]
-
-    def counts_adding(self, removed: np.ndarray, row: int, patches: np.ndarray
-                      ) -> np.ndarray:
-        """Requirement counts (K,) at ``patches`` without ``removed`` and with ``row``."""
-        problem = self.problem
-        assert problem.rule is not None
-        n = problem.shape[1]
-        kept, paired = self._paired(removed)
-        where = np.full(n, -1, dtype=np.int64)  # row's entry at each patch it sees
-        indptr = problem.csr.indptr
-        where[problem.row_patches(row)] = problem.row_entries[indptr[row]:indptr[row + 1]]
-        want = np.zeros(n, dtype=bool)
-        want[patches] = True
-        idx = np.flatnonzero(kept & want[self.patch] & (where[self.patch] >= 0))
-        v = problem.rule.valid(self.entries[idx], where[self.patch[idx]])
-        counts = np.bincount(self.patch[paired], minlength=n)
-        counts += np.bincount(self.patch[idx[v & ~paired[idx]]], minlength=n)
-        counts += np.bincount(self.patch[idx[v]], minlength=n) > 0  # the row itself
-        return counts[patches]
 
 
 # -- improvement: redundant views, two-for-one swaps, destroy and repair -----------------------
@@ -609,17 +667,18 @@ def improve_cover(problem: CoverProblem, selected: np.ndarray, rounds: int = 300
        round is kept when the count does not grow (so equal-count moves walk the plateau);
        the best cover seen is returned, then step 2 runs on it.
 
-    Random choices come from ``seed``: the same input gives the same cover, unless
-    ``time_limit_s`` cuts it short (checked between moves; then ``stopped`` says so).
-    Returns the new selection (the kept views in their old order, then the added ones).
+    The selection's counts live in one :class:`Tally`, changed by the moves and undone
+    exactly when a round is not kept. Random choices come from ``seed``: the same input gives
+    the same cover, unless ``time_limit_s`` cuts it short (checked between moves; then
+    ``stopped`` says so). Returns the new selection (the kept views in their old order, then
+    the added ones).
     """
     start = time.perf_counter()
     deadline = start + time_limit_s
     rng = np.random.default_rng(seed)
     m = problem.shape[0]
-    mask = np.zeros(m, dtype=bool)
     selected = np.asarray(selected, dtype=np.int64)
-    mask[selected] = True
+    tally = Tally(problem, selected)
     order = list(selected.tolist())
     stats = ImproveStats(before=len(selected))
     per_row = np.diff(problem.csr.indptr)
@@ -630,18 +689,18 @@ def improve_cover(problem: CoverProblem, selected: np.ndarray, rounds: int = 300
             return True
         return False
 
-    stats.removed_redundant += _remove_redundant(problem, mask, per_row)
-    stats.two_for_one += _two_for_one(problem, mask, order, per_row, stats, timed_out)
-    best_mask, best_order = mask.copy(), list(order)
-    visited = mask.copy()
+    stats.removed_redundant += len(_remove_redundant(tally, per_row))
+    stats.two_for_one += _two_for_one(tally, order, per_row, stats, timed_out)
+    best_mask, best_order = tally.mask.copy(), list(order)
+    visited = tally.mask.copy()
     for _ in range(rounds):
         if timed_out():
             break
         stats.rounds += 1
-        trial = mask.copy()
-        rows = np.flatnonzero(trial)
+        rows = np.flatnonzero(tally.mask)
         if len(rows) == 0:
             break
+        kept = tally.mask.copy()
         seed_row = int(rows[rng.integers(len(rows))])
         shared = (problem.csr[rows].astype(np.int32)
                   @ problem.csr[seed_row].T.astype(np.int32)).toarray().ravel()
@@ -649,128 +708,137 @@ def improve_cover(problem: CoverProblem, selected: np.ndarray, rounds: int = 300
         k = int(rng.integers(0, 3))
         near = np.argsort(-shared, kind="stable")[:k]
         out = np.r_[seed_row, rows[near[shared[near] > 0]]].astype(np.int64)
-        trial[out] = False
+        for row in out:
+            tally.remove(int(row))
         region = np.unique(problem.csr.indices[_ranges(problem.csr.indptr[out],
                                                        problem.csr.indptr[out + 1])])
-        forbid = np.zeros(m, dtype=bool)
-        forbid[seed_row] = True
-        added = complete_cover(problem, trial, region, forbid, 0.49 * rng.random(m))
-        if np.any(problem.counts_at(trial, region) < problem.need[region]):
-            continue  # the region cannot be completed without the seed view
-        _remove_redundant(problem, trial, per_row, rng.permutation(m))
-        if trial.sum() <= mask.sum():
-            mask = trial
-            visited |= mask
-            order = [r for r in dict.fromkeys(order + added) if mask[r]]
-            if mask.sum() < best_mask.sum():
-                best_mask, best_order = mask.copy(), list(order)
-                stats.rounds_improving += 1
-    mask, order = best_mask, best_order
+        banned = tally.mask.copy()
+        banned[seed_row] = True
+        added = complete_cover(tally, region, banned, 0.49 * rng.random(m))
+        if len(tally.open_patches(region)):  # the region cannot be completed without the seed
+            _restore(tally, kept)
+            continue
+        _remove_redundant(tally, per_row, rng.permutation(m))
+        if tally.size > len(rows):
+            _restore(tally, kept)
+            continue
+        visited |= tally.mask
+        order = [r for r in dict.fromkeys(order + added) if tally.mask[r]]
+        if tally.size < best_mask.sum():
+            best_mask, best_order = tally.mask.copy(), list(order)
+            stats.rounds_improving += 1
+    if not np.array_equal(best_mask, tally.mask):
+        tally = Tally(problem, np.flatnonzero(best_mask))
+    order = best_order
     if stats.rounds and not timed_out():
-        stats.two_for_one += _two_for_one(problem, mask, order, per_row, stats, timed_out)
-    result = np.array([r for r in dict.fromkeys(order) if mask[r]], dtype=np.int64)
+        stats.two_for_one += _two_for_one(tally, order, per_row, stats, timed_out)
+    result = np.array([r for r in dict.fromkeys(order) if tally.mask[r]], dtype=np.int64)
     stats.after = len(result)
-    stats.visited = np.flatnonzero(visited | mask)
+    stats.visited = np.flatnonzero(visited | tally.mask)
     stats.time_s = time.perf_counter() - start
     return result, stats
 
 
-def _remove_redundant(problem: CoverProblem, mask: np.ndarray, per_row: np.ndarray,
-                      tiebreak: np.ndarray | None = None) -> int:
-    """Drop redundant rows from ``mask`` (in place), fewest patches seen first (ties:
-    ``tiebreak`` (M,) ascending, else lowest row); returns how many went."""
-    need = problem.need
-    rows = np.flatnonzero(mask)
+def _restore(tally: Tally, mask: np.ndarray) -> None:
+    """Take a rejected move back: make the selection ``mask`` (M,) bool again."""
+    for row in np.flatnonzero(tally.mask & ~mask):
+        tally.remove(int(row))
+    for row in np.flatnonzero(mask & ~tally.mask):
+        tally.add(int(row))
+
+
+def _remove_redundant(tally: Tally, per_row: np.ndarray, tiebreak: np.ndarray | None = None
+                      ) -> list[int]:
+    """Drop redundant rows from the selection, fewest patches seen (``per_row`` (M,)) first
+    (ties: ``tiebreak`` (M,) ascending, else lowest row); returns the rows dropped.
+
+    The first redundant row in that order goes, then the next: the same as one pass in that
+    order, since a row that cannot go cannot go later (removals only lower counts)."""
+    rows = np.flatnonzero(tally.mask)
     second = rows if tiebreak is None else tiebreak[rows]
-    removed = 0
-    counts = None if problem.paired else problem.counts(rows)
-    pairs = _SelectedPairs(problem, mask) if problem.paired else None
-    gone = np.zeros(0, dtype=np.int64)
-    for v in rows[np.lexsort((second, per_row[rows]))]:
-        patches = problem.row_patches(v)
-        patches = patches[need[patches] > 0]
-        if counts is not None:  # plain: one count less everywhere it looks
-            if np.all(counts[patches] > need[patches]):
-                mask[v] = False
-                counts[problem.row_patches(v)] -= 1
-                removed += 1
-            continue
-        assert pairs is not None
-        trial = np.r_[gone, v].astype(np.int64)
-        if len(patches) == 0 or np.all(pairs.counts(trial, patches) >= need[patches]):
-            mask[v] = False
-            gone = trial
-            removed += 1
-    return removed
+    rank = np.zeros(tally.problem.shape[0], dtype=np.int64)
+    rank[rows[np.lexsort((second, per_row[rows]))]] = np.arange(len(rows))
+    dropped: list[int] = []
+    while True:
+        rows, redundant = tally.redundant()
+        if not redundant.any():
+            return dropped
+        goes = rows[redundant]
+        row = int(goes[np.argmin(rank[goes])])
+        tally.remove(row)
+        dropped.append(row)
 
 
-def _two_for_one(problem: CoverProblem, mask: np.ndarray, order: list[int],
-                 per_row: np.ndarray, stats: ImproveStats, timed_out) -> int:
-    """Step 2 of :func:`improve_cover` on ``mask`` and ``order`` (both changed in place)."""
+def _two_for_one(tally: Tally, order: list[int], per_row: np.ndarray, stats: ImproveStats,
+                 timed_out) -> int:
+    """Step 2 of :func:`improve_cover` on ``tally`` and ``order`` (both changed in place)."""
     swaps = 0
-    improved = True
-    while improved:
-        improved = False
-        current = [r for r in dict.fromkeys(order) if mask[r]]
-        pairs = _SelectedPairs(problem, mask) if problem.paired else None
-        for i, a in enumerate(current):
-            if timed_out():
-                return swaps
-            for b in current[i + 1:]:
-                c = _stand_in(problem, mask, a, b, pairs)
-                if c is None:
-                    continue
-                mask[a] = mask[b] = False
-                mask[c] = True
-                order.append(c)
-                swaps += 1
-                stats.removed_redundant += _remove_redundant(problem, mask, per_row)
-                improved = True
-                break
-            if improved:
-                break
+    while (swap := _first_swap(tally, order, timed_out)) is not None:
+        a, b, c = swap
+        tally.remove(a)
+        tally.remove(b)
+        tally.add(c)
+        order.append(c)
+        swaps += 1
+        stats.removed_redundant += len(_remove_redundant(tally, per_row))
     return swaps
 
 
-def _stand_in(problem: CoverProblem, mask: np.ndarray, a: int, b: int,
-              pairs: _SelectedPairs | None = None) -> int | None:
-    """The lowest unselected row c such that ``mask`` - {a, b} + {c} meets every requirement,
-    or None. ``pairs``: the selection's pairs (pair rule)."""
-    need = problem.need
-    patches = np.union1d(problem.row_patches(a), problem.row_patches(b))
-    patches = patches[need[patches] > 0]
-    out = np.array([a, b], dtype=np.int64)
-    mask[out] = False
+def _first_swap(tally: Tally, order: list[int], timed_out) -> tuple[int, int, int] | None:
+    """The first pair (a, b) of selected rows, in ``order`` (a before b), with a stand-in c
+    (the lowest unselected row such that the selection - {a, b} + {c} meets every
+    requirement), as (a, b, c); None when there is none or time ran out.
+
+    Screen: when a alone leaves the patches D_a short, any stand-in for a pair with a must
+    see all of D_a (removing b too only lowers counts, and a row helps only where it looks),
+    so only pairs with a common such candidate are tried, exactly (:func:`_stand_in`)."""
+    p = tally.problem
+    m = p.shape[0]
+    rows, patch, owner = tally.removal_shortfall()
+    k = len(rows)
+    if k < 2:
+        return None
+    short = sp.csc_matrix((np.ones(len(patch), dtype=np.int32), (patch, owner)),
+                          shape=(p.shape[1], k))
+    hits = (p.csr_counts @ short).toarray()  # (M, K) short patches of each row seen
+    able = (hits == np.bincount(owner, minlength=k)[None, :]) & ~tally.mask[:, None]
+    common = able.T.astype(np.int32) @ able.astype(np.int32)  # (K, K)
+    where = np.full(m, -1, dtype=np.int64)
+    where[rows] = np.arange(k)
+    current = np.array([r for r in dict.fromkeys(order) if tally.mask[r]], dtype=np.int64)
+    position = where[current]
+    for i, a in enumerate(current):
+        if timed_out():
+            return None
+        later = np.flatnonzero(common[position[i], position[i + 1:]] > 0)
+        for j in later:
+            b = int(current[i + 1 + j])
+            c = _stand_in(tally, int(a), b, able[:, position[i]] & able[:, where[b]])
+            if c is not None:
+                return int(a), b, c
+    return None
+
+
+def _stand_in(tally: Tally, a: int, b: int, allowed: np.ndarray) -> int | None:
+    """The lowest row of ``allowed`` (M,) bool (unselected rows) such that the selection -
+    {a, b} + {c} meets every requirement, or None. Exact: with a and b out, a row fits when
+    it sees every patch left short and its arrival meets the requirement at each."""
+    p = tally.problem
+    tally.remove(a)
+    tally.remove(b)
     try:
-        if pairs is not None:
-            short = need[patches] - pairs.counts(out, patches)
-        else:
-            short = need[patches] - problem.counts_at(mask, patches)
-        deficit = patches[short > 0]
+        deficit = tally.open_patches(np.union1d(p.row_patches(a), p.row_patches(b)))
         if len(deficit) == 0:
             return None  # both redundant: remove_redundant handles it
-        if pairs is None and short.max() > 1:
-            return None  # one view adds one count (paired: it may pair several at once)
-        # c must see every deficit patch: start from the patch with the fewest viewers
-        sizes = np.diff(problem.csc.indptr)[deficit]
-        first = deficit[np.argmin(sizes)]
-        cands = problem.csc.indices[problem.csc.indptr[first]:problem.csc.indptr[first + 1]]
-        cands = cands[~mask[cands] & (cands != a) & (cands != b)]
-        if len(cands) == 0:
-            return None
-        sees = np.asarray(problem.csr[cands][:, deficit].sum(axis=1)).ravel()
-        for c in np.sort(cands[sees == len(deficit)]):
-            if pairs is not None:
-                ok = np.all(pairs.counts_adding(out, int(c), deficit) >= need[deficit])
-            else:
-                mask[c] = True
-                ok = np.all(problem.counts_at(mask, deficit) >= need[deficit])
-                mask[c] = False
-            if ok:
-                return int(c)
-        return None
+        entries = p.patch_entries(deficit)
+        entries = entries[allowed[p.entry_view[entries]]]
+        fits = tally.counts_adding(entries) >= p.need[p.entry_patch[entries]]
+        good = np.bincount(p.entry_view[entries[fits]], minlength=p.shape[0]) == len(deficit)
+        found = np.flatnonzero(good)
+        return int(found[0]) if len(found) else None
     finally:
-        mask[out] = True
+        tally.add(a)
+        tally.add(b)
 
 
 # -- exact: the integer program ---------------------------------------------------------------
