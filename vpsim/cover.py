@@ -45,6 +45,8 @@ COVERABLE_DEFINITION = ("patches whose requirement all of the plan's candidates 
 START_CREDIT = 0.5  # greedy with the pair rule: a view that can start a pair is half a view
 GAIN_EPS = 1e-6  # gains are sums of halves; below this a float sum is zero
 PAIR_CHUNK = 4_000_000  # entry pairs handled at once (memory: ~100 bytes each)
+PROBES = 64  # rays each ray is first screened against for a partner
+SCREEN_MARGIN = 1e-6  # of a cosine: far above a float32 product's rounding of unit rays
 ILP_PAIR_BUDGET = 500_000  # pair rule: sum_p n_p^2 of the ILP's pool (statue: ~60 views,
 #                            solved in ~10 s; 90 views did not close in 60 s)
 
@@ -147,9 +149,9 @@ class PairRule:
         csc = sp.csc_matrix(visibility, dtype=bool)
         csc.sort_indices()
         patch = np.repeat(np.arange(csc.shape[1]), np.diff(csc.indptr))
-        rays = (np.asarray(positions, dtype=np.float64)[csc.indices]
-                - np.asarray(centroids, dtype=np.float64)[patch])
-        length = np.linalg.norm(rays, axis=1, keepdims=True)
+        rays = (np.asarray(positions, dtype=np.float64).take(csc.indices, axis=0)
+                - np.asarray(centroids, dtype=np.float64).take(patch, axis=0))
+        length = np.sqrt(np.einsum("ij,ij->i", rays, rays))[:, None]
         rays = (rays / np.where(length > 0, length, 1.0)).astype(np.float32)
         lo, hi = (float(np.radians(a)) for a in angle_deg)
         return cls(rays, lo, hi)
@@ -161,10 +163,10 @@ class PairRule:
 
     def valid(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Whether entries ``a`` (K,) and ``b`` (K,) (same patch) form a valid pair, (K,).
-        Symmetric to the last bit: the rays are taken in entry order."""
+        Symmetric to the last bit (products commute; the sum runs over x, y, z in order), so
+        a pair tested from either side gets the same answer."""
         lo, hi = self.cos_range
-        first, second = np.minimum(a, b), np.maximum(a, b)
-        dot = np.einsum("ij,ij->i", self.rays[first], self.rays[second])
+        dot = np.einsum("ij,ij->i", self.rays.take(a, axis=0), self.rays.take(b, axis=0))
         return (dot >= lo) & (dot <= hi)
 
 
@@ -220,16 +222,6 @@ class CoverProblem:
         """The entries (K,) of ``row``, in the order of :meth:`row_patches`."""
         return self.row_entries[self.csr.indptr[row]:self.csr.indptr[row + 1]]
 
-    def entry_at(self, patches: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """The entries (K,) of A[rows[k], patches[k]] (each must be a nonzero)."""
-        key = np.asarray(patches, dtype=np.int64) * self.shape[0] + rows
-        return np.searchsorted(self._entry_key, key)
-
-    @functools.cached_property
-    def _entry_key(self) -> np.ndarray:
-        """(nnz,) patch * M + view of each entry: ascending in CSC order."""
-        return self.entry_patch * self.shape[0] + self.entry_view
-
     @functools.cached_property
     def csr_counts(self) -> sp.csr_matrix:
         """A (M, N) as int32, for products that count."""
@@ -243,26 +235,30 @@ class CoverProblem:
     def _all_partners(self) -> np.ndarray:
         """(nnz,) whether each entry has a valid partner among all candidates seeing its patch.
 
-        Per patch, the rays are first tested against about 64 of them spread over the patch's
-        views (most find a partner there), and only the rest against all.
+        Per patch, the rays are first screened against up to ``PROBES`` of them spread over
+        the patch's views, by a product whose rounding cannot decide (a find must lie inside
+        the range by a margin); most find a partner there, and only the rest are tested
+        against all views of their patch with :meth:`PairRule.valid`.
         """
-        assert self.rule is not None
-        lo, hi = self.rule.cos_range
-        out = np.zeros(self.csc.nnz, dtype=bool)
-        rays = self.rule.rays
+        rule = self.rule
+        assert rule is not None
+        lo, hi = rule.cos_range
+        lo, hi = lo + SCREEN_MARGIN, hi - SCREEN_MARGIN
         indptr = self.csc.indptr
-        for p in np.flatnonzero(np.diff(indptr) >= 2):
+        sizes = np.diff(indptr)
+        out = np.zeros(self.csc.nnz, dtype=bool)
+        for p in np.flatnonzero(sizes >= 2):
             a, b = indptr[p], indptr[p + 1]
-            block = rays[a:b]
-            probe = block[:: max(1, (b - a) // 64)]
-            gram = block @ probe.T
-            found = np.any((gram >= lo) & (gram <= hi), axis=1)
-            rest = np.flatnonzero(~found)
-            for s in range(0, len(rest), 256):
-                part = rest[s:s + 256]
-                gram = block[part] @ block.T
-                found[part] = np.any((gram >= lo) & (gram <= hi), axis=1)
-            out[a:b] = found
+            block = rule.rays[a:b]
+            probe = np.arange(0, b - a, max(1, (b - a) // PROBES))
+            gram = block @ block[probe].T
+            gram[probe, np.arange(len(probe))] = np.nan  # not itself
+            out[a:b] = np.any((gram >= lo) & (gram <= hi), axis=1)
+        rest = np.flatnonzero(~out & (sizes[self.entry_patch] >= 2))
+        for a, b in _group_pairs(self.entry_patch[rest], self.entry_patch):
+            ea = rest[a]
+            ok = (ea != b) & rule.valid(ea, b)
+            out[ea[ok]] = True
         return out
 
     # -- requirement counts ---------------------------------------------------------------
@@ -380,14 +376,15 @@ def _group_pairs(groups: np.ndarray, other_groups: np.ndarray | None = None,
 class Tally:
     """Requirement counts of a selection of rows of one :class:`CoverProblem`, kept exactly as
     rows join (:meth:`add`) and leave (:meth:`remove`): each costs the pairs the row makes
-    with the selected views of its patches, not a recount.
+    with the selected views of its patches, not a recount. Between :meth:`checkpoint` and
+    :meth:`rollback` the moves are logged with their pairs and undone exactly (last first).
 
     ``mask`` (M,) bool the selection; ``count`` (N,) int64 its requirement counts at the
     coverable patches (0 elsewhere). With the pair rule, ``table`` (N, W) holds each coverable
     patch's selected entries in its first ``fill`` (N,) slots (-1 after), and for the
     selected entries (nnz,) ``partners`` (int32) counts their selected valid partners and
-    ``partner_sum`` (int64) sums those partners' rows (the partner's row where ``partners``
-    is 1); both are 0 at unselected entries.
+    ``partner_sum`` (int64) sums those partners' entries (the partner's entry where
+    ``partners`` is 1); both are 0 at unselected entries.
     """
 
     def __init__(self, problem: CoverProblem, rows: np.ndarray | None = None) -> None:
@@ -401,14 +398,34 @@ class Tally:
         self.fill = np.zeros(n, dtype=np.int64)
         self.partners = np.zeros(paired, dtype=np.int32)
         self.partner_sum = np.zeros(paired, dtype=np.int64)
-        self._scratch = np.zeros(paired, dtype=np.int64)  # zero between calls
         self.gain_parts = np.zeros(nnz)  # per-entry gains while complete_cover runs
+        self._position = np.zeros(paired, dtype=np.int64)  # scratch of removal_shortfall
+        self._log: list[tuple[int, bool, tuple | None]] | None = None
         for row in [] if rows is None else np.asarray(rows, dtype=np.int64).tolist():
             self.add(row)
 
     @property
     def size(self) -> int:
         return int(self.mask.sum())
+
+    def checkpoint(self) -> None:
+        """Start logging moves, to :meth:`rollback` them (or :meth:`commit`)."""
+        assert self._log is None, "checkpoints do not nest"
+        self._log = []
+
+    def commit(self) -> None:
+        """Keep the moves since the checkpoint."""
+        self._log = None
+
+    def rollback(self) -> None:
+        """Undo the moves since the checkpoint, last first, with the pairs they made."""
+        log, self._log = self._log, None
+        assert log is not None
+        for row, added, pairs in reversed(log):
+            if added:
+                self.remove(row, pairs)
+            else:
+                self.add(row, pairs)
 
     def _row(self, row: int) -> tuple[np.ndarray, np.ndarray]:
         """The coverable patches (K,) ``row`` sees and its entries there (K,)."""
@@ -417,71 +434,76 @@ class Tally:
         keep = p.need[patches] > 0
         return patches[keep], own[keep]
 
-    def _selected_at(self, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The selected entries at each of ``patches`` (K,): (position in patches, entry),
-        both (S,)."""
-        fill = self.fill[patches]
-        where = np.repeat(np.arange(len(patches)), fill)
-        slot = np.arange(len(where)) - np.repeat(np.cumsum(fill) - fill, fill)
-        return where, self.table[patches[where], slot]
-
-    def _pairs_with(self, entries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The valid pairs of ``entries`` (E,) (unselected, or being added or removed) with
-        the selected entries at their patches: (position in entries, selected entry)."""
+    def _pairs_with(self, entries: np.ndarray, patch: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """The valid pairs of ``entries`` (E,) (not in the table; at patches ``patch`` (E,)
+        when known) with the selected entries at their patches: (position in entries,
+        selected entry), both (P,)."""
         p = self.problem
         assert p.rule is not None
-        where, other = self._selected_at(p.entry_patch[entries])
-        mine = entries[where]
-        ok = (mine != other) & p.rule.valid(mine, other)
+        patch = p.entry_patch[entries] if patch is None else patch
+        fill = self.fill[patch]
+        total = int(fill.sum())
+        if total == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        first = np.repeat(patch * self.table.shape[1] - (np.cumsum(fill) - fill), fill)
+        other = self.table.take(first + np.arange(total))
+        ok = p.rule.valid(np.repeat(entries, fill), other)
+        where = np.repeat(np.arange(len(entries)), fill)
         return where[ok], other[ok]
 
-    def add(self, row: int) -> None:
-        """Select ``row`` (not selected yet)."""
+    def add(self, row: int, pairs: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Select ``row`` (not selected yet); ``pairs``: its :meth:`_pairs_with` when known."""
         p = self.problem
         self.mask[row] = True
         patches, own = self._row(row)
         if not p.paired:
             self.count[patches] += 1
-            return
-        where, other = self._pairs_with(own)
-        newly = other[self.partners[other] == 0]  # selected views the row pairs up
-        self.partners[other] += 1
-        self.partner_sum[other] += row
-        np.add.at(self.count, p.entry_patch[newly], 1)
-        self.partners[own] = np.bincount(where, minlength=len(own))
-        np.add.at(self.partner_sum, own[where], p.entry_view[other])
-        self.count[patches] += self.partners[own] > 0
-        slot = self.fill[patches]
-        if len(slot) and slot.max() >= self.table.shape[1]:
-            grown = np.full((len(self.table), 2 * self.table.shape[1]), -1, dtype=np.int64)
-            grown[:, :self.table.shape[1]] = self.table
-            self.table = grown
-        self.table[patches, slot] = own
-        self.fill[patches] += 1
+        else:
+            where, other = self._pairs_with(own) if pairs is None else pairs
+            pairs = (where, other)
+            newly = other[self.partners[other] == 0]  # selected views the row pairs up
+            self.partners[other] += 1
+            self.partner_sum[other] += own[where]
+            np.add.at(self.count, p.entry_patch[newly], 1)
+            self.partners[own] = np.bincount(where, minlength=len(own))
+            np.add.at(self.partner_sum, own[where], other)
+            self.count[patches] += self.partners[own] > 0
+            slot = self.fill[patches]
+            if len(slot) and slot.max() >= self.table.shape[1]:
+                grown = np.full((len(self.table), 2 * self.table.shape[1]), -1, dtype=np.int64)
+                grown[:, :self.table.shape[1]] = self.table
+                self.table = grown
+            self.table[patches, slot] = own
+            self.fill[patches] += 1
+        if self._log is not None:
+            self._log.append((row, True, pairs))
 
-    def remove(self, row: int) -> None:
-        """Deselect ``row`` (selected)."""
+    def remove(self, row: int, pairs: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Deselect ``row`` (selected); ``pairs``: as for :meth:`add`."""
         p = self.problem
         self.mask[row] = False
         patches, own = self._row(row)
         if not p.paired:
             self.count[patches] -= 1
-            return
-        width = int(self.fill[patches].max(initial=0))
-        slots = self.table[patches, :width]
-        slot = np.argmax(slots == own[:, None], axis=1)
-        last = self.fill[patches] - 1
-        self.table[patches, slot] = self.table[patches, last]
-        self.table[patches, last] = -1
-        self.fill[patches] -= 1
-        self.count[patches] -= self.partners[own] > 0
-        self.partners[own] = 0
-        self.partner_sum[own] = 0
-        _, other = self._pairs_with(own)
-        self.partners[other] -= 1
-        self.partner_sum[other] -= row
-        lost = other[self.partners[other] == 0]  # selected views left without a partner
-        np.subtract.at(self.count, p.entry_patch[lost], 1)
+        else:
+            width = int(self.fill[patches].max(initial=0))
+            slot = np.argmax(self.table[patches, :width] == own[:, None], axis=1)
+            last = self.fill[patches] - 1
+            self.table[patches, slot] = self.table[patches, last]
+            self.table[patches, last] = -1
+            self.fill[patches] -= 1
+            self.count[patches] -= self.partners[own] > 0
+            self.partners[own] = 0
+            self.partner_sum[own] = 0
+            pairs = self._pairs_with(own) if pairs is None else pairs
+            where, other = pairs
+            self.partners[other] -= 1
+            self.partner_sum[other] -= own[where]
+            lost = other[self.partners[other] == 0]  # selected views left without a partner
+            np.subtract.at(self.count, p.entry_patch[lost], 1)
+        if self._log is not None:
+            self._log.append((row, False, pairs))
 
     def open_patches(self, patches: np.ndarray) -> np.ndarray:
         """The coverable ones of ``patches`` (K,) whose requirement is not met yet."""
@@ -502,10 +524,8 @@ class Tally:
             partners = self.partners[entries]
             loss = (partners > 0).astype(np.int64)  # the row's own paired view
             sole = entries[partners == 1]  # views paired only by one other: lost with it
-            partner = p.entry_at(p.entry_patch[sole], self.partner_sum[sole])
-            np.add.at(self._scratch, partner, 1)
-            loss += self._scratch[entries]
-            self._scratch[partner] = 0
+            self._position[entries] = np.arange(len(entries))
+            loss += np.bincount(self._position[self.partner_sum[sole]], minlength=len(entries))
         else:
             loss = 1
         need = p.need[patch]
@@ -518,15 +538,18 @@ class Tally:
         rows, _, owner = self.removal_shortfall()
         return rows, np.bincount(owner, minlength=len(rows)) == 0
 
-    def counts_adding(self, entries: np.ndarray) -> np.ndarray:
-        """For entries (E,) of unselected rows: the requirement count of each entry's patch
-        were its row added (E,) int64 (with the rule: the row itself when it has a selected
-        partner, plus the unpaired selected views it pairs up)."""
+    def counts_adding(self, entries: np.ndarray, patch: np.ndarray | None = None
+                      ) -> np.ndarray:
+        """For entries (E,) of unselected rows (at patches ``patch`` (E,) when known): the
+        requirement count of each entry's patch were its row added (E,) int64 (with the
+        rule: the row itself when it has a selected partner, plus the unpaired selected
+        views it pairs up)."""
         p = self.problem
-        count = self.count[p.entry_patch[entries]]
+        patch = p.entry_patch[entries] if patch is None else patch
+        count = self.count[patch]
         if not p.paired:
             return count + 1
-        where, other = self._pairs_with(entries)
+        where, other = self._pairs_with(entries, patch)
         partners = np.bincount(where, minlength=len(entries))
         unpaired = np.bincount(where[self.partners[other] == 0], minlength=len(entries))
         return count + (partners > 0) + unpaired
@@ -547,7 +570,7 @@ def _pair_gains(tally: Tally, entries: np.ndarray) -> np.ndarray:
     patch = p.entry_patch[entries]
     need = p.need[patch]
     count = tally.count[patch]
-    gain = np.minimum(need, tally.counts_adding(entries)) - np.minimum(need, count)
+    gain = np.minimum(need, tally.counts_adding(entries, patch)) - np.minimum(need, count)
     out[free] = gain
     if p.paired:
         assert p.has_partner is not None
@@ -700,14 +723,13 @@ def improve_cover(problem: CoverProblem, selected: np.ndarray, rounds: int = 300
         rows = np.flatnonzero(tally.mask)
         if len(rows) == 0:
             break
-        kept = tally.mask.copy()
         seed_row = int(rows[rng.integers(len(rows))])
-        shared = (problem.csr[rows].astype(np.int32)
-                  @ problem.csr[seed_row].T.astype(np.int32)).toarray().ravel()
+        shared = _shared_patches(problem, rows, seed_row)
         shared[rows == seed_row] = -1
         k = int(rng.integers(0, 3))
         near = np.argsort(-shared, kind="stable")[:k]
         out = np.r_[seed_row, rows[near[shared[near] > 0]]].astype(np.int64)
+        tally.checkpoint()
         for row in out:
             tally.remove(int(row))
         region = np.unique(problem.csr.indices[_ranges(problem.csr.indptr[out],
@@ -716,12 +738,13 @@ def improve_cover(problem: CoverProblem, selected: np.ndarray, rounds: int = 300
         banned[seed_row] = True
         added = complete_cover(tally, region, banned, 0.49 * rng.random(m))
         if len(tally.open_patches(region)):  # the region cannot be completed without the seed
-            _restore(tally, kept)
+            tally.rollback()
             continue
         _remove_redundant(tally, per_row, rng.permutation(m))
         if tally.size > len(rows):
-            _restore(tally, kept)
+            tally.rollback()
             continue
+        tally.commit()
         visited |= tally.mask
         order = [r for r in dict.fromkeys(order + added) if tally.mask[r]]
         if tally.size < best_mask.sum():
@@ -739,12 +762,14 @@ def improve_cover(problem: CoverProblem, selected: np.ndarray, rounds: int = 300
     return result, stats
 
 
-def _restore(tally: Tally, mask: np.ndarray) -> None:
-    """Take a rejected move back: make the selection ``mask`` (M,) bool again."""
-    for row in np.flatnonzero(tally.mask & ~mask):
-        tally.remove(int(row))
-    for row in np.flatnonzero(mask & ~tally.mask):
-        tally.add(int(row))
+def _shared_patches(problem: CoverProblem, rows: np.ndarray, row: int) -> np.ndarray:
+    """How many patches each of ``rows`` (K,) shares with ``row``, (K,) int64."""
+    indptr = problem.csr.indptr
+    mark = np.zeros(problem.shape[1], dtype=bool)
+    mark[problem.row_patches(row)] = True
+    seen = mark[problem.csr.indices[_ranges(indptr[rows], indptr[rows + 1])]]
+    owner = np.repeat(np.arange(len(rows)), np.diff(indptr)[rows])
+    return np.bincount(owner[seen], minlength=len(rows))
 
 
 def _remove_redundant(tally: Tally, per_row: np.ndarray, tiebreak: np.ndarray | None = None
@@ -824,6 +849,7 @@ def _stand_in(tally: Tally, a: int, b: int, allowed: np.ndarray) -> int | None:
     {a, b} + {c} meets every requirement, or None. Exact: with a and b out, a row fits when
     it sees every patch left short and its arrival meets the requirement at each."""
     p = tally.problem
+    tally.checkpoint()
     tally.remove(a)
     tally.remove(b)
     try:
@@ -837,8 +863,7 @@ def _stand_in(tally: Tally, a: int, b: int, allowed: np.ndarray) -> int | None:
         found = np.flatnonzero(good)
         return int(found[0]) if len(found) else None
     finally:
-        tally.add(a)
-        tally.add(b)
+        tally.rollback()
 
 
 # -- exact: the integer program ---------------------------------------------------------------
