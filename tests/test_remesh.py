@@ -44,7 +44,8 @@ def test_patch_count_and_quality(name: str, n_target: int) -> None:
     assert q["mean_min_angle_deg"] > 40.0
     # total area is kept and the vertices lie on the input surface
     assert result.mesh().area == pytest.approx(mesh.area, rel=0.03)
-    hausdorff, mean = remesh.surface_distance(result.mesh(), mesh)
+    distance = remesh.surface_distance(result.mesh(), mesh)
+    hausdorff, mean = distance["max"], distance["mean"]
     assert hausdorff < 0.5 * result.edge_length
     assert mean <= hausdorff
 
@@ -110,6 +111,7 @@ def test_tower_patches_are_well_shaped() -> None:
     assert q["min_angle_deg"] > 1.0
     assert q["min_angle_p01_deg"] > 15.0
     assert q["mean_min_angle_deg"] > 42.0
-    hausdorff, mean = remesh.surface_distance(result.mesh(), mesh)
+    distance = remesh.surface_distance(result.mesh(), mesh)
+    hausdorff, mean = distance["max"], distance["mean"]
     assert mean < 0.06 * result.edge_length
     assert hausdorff < 0.7 * result.edge_length

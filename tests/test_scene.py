@@ -208,11 +208,16 @@ def test_scene_folder_contents_and_round_trip(tmp_path: Path) -> None:
     assert info["render"]["texture_source"] == "procedural"
     assert info["patches"]["requested"] == 300
     assert abs(info["patches"]["n_patches"] - 300) <= 30
-    assert info["patches"]["hausdorff_m"] < 0.05
+    assert info["patches"]["path"] == "direct"
+    distance = info["patches"]["distance_to_target_m"]
+    assert distance["median"] <= distance["p90"] <= distance["max"] < 0.05
+    assert info["hidden"]["n_faces"] == 0
     assert np.allclose(info["bounds"], [[-1, -1, 0], [1, 1, 2]], atol=1e-6)
     assert info["diagonal_m"] == pytest.approx(np.sqrt(12))
     assert np.array(info["transform"]).shape == (4, 4)
-    assert Image.open(out / "texture.png").size == (256, 256)
+    # the 1,280 faces do not fit a 256^2 atlas: it grows to the next size that holds them
+    assert info["render"]["atlas_size"] == 512
+    assert Image.open(out / "texture.png").size == (512, 512)
     scene = load_scene(out)
     again = load_scene(json_path)
     assert np.array_equal(scene.patch_corners, again.patch_corners)

@@ -8,6 +8,7 @@ re-run with a corrected ``L`` until the face count is within a tolerance of the 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import defaultdict
@@ -39,6 +40,14 @@ REPAIR_ROUNDS = 1
 COLLAPSE_BELOW = 0.3
 #: Iterations of the final feature-preserving relaxation pass.
 RELAX_ITERATIONS = 3
+#: What a patch mesh must meet (quality_shortfalls): face count within this fraction of the
+#: request, area CV at most, mean smallest angle at least (deg), and fewer than this share of
+#: faces with an angle below SLIVER_ANGLE_DEG.
+COUNT_TOLERANCE = 0.10
+MAX_AREA_CV = 0.5
+MIN_MEAN_MIN_ANGLE_DEG = 40.0
+SLIVER_ANGLE_DEG = 15.0
+MAX_SLIVER_SHARE = 0.01
 
 
 @dataclass(frozen=True)
@@ -68,7 +77,8 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float
     """Shape statistics of a triangle mesh: vertices (V, 3), faces (N, 3).
 
     Returns area_cv (std/mean of face areas), min_angle_deg, min_angle_p01_deg (1st percentile of
-    each face's smallest angle), mean_min_angle_deg.
+    each face's smallest angle), mean_min_angle_deg, sliver_share (share of faces whose smallest
+    angle is below SLIVER_ANGLE_DEG).
     """
     tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]
     areas = _areas(tri)
@@ -81,7 +91,28 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> dict[str, float
         if len(min_angles)
         else float("nan"),
         "mean_min_angle_deg": float(min_angles.mean()) if len(min_angles) else float("nan"),
+        "sliver_share": float(np.mean(min_angles < SLIVER_ANGLE_DEG))
+        if len(min_angles)
+        else float("nan"),
     }
+
+
+def quality_shortfalls(n_faces: int, n_target: int, quality: dict[str, float]) -> list[str]:
+    """What a patch mesh of ``n_faces`` faces with ``quality`` (see triangle_quality) misses of
+    the patch targets (count within COUNT_TOLERANCE of ``n_target``, area CV, mean smallest
+    angle, sliver share); empty when it meets them all."""
+    misses = []
+    if abs(n_faces - n_target) > COUNT_TOLERANCE * n_target:
+        misses.append(f"{n_faces} patches for {n_target} requested")
+    if not quality.get("area_cv", math.inf) <= MAX_AREA_CV:
+        misses.append(f"area CV {quality.get('area_cv', math.nan):.2f} > {MAX_AREA_CV}")
+    if not quality.get("mean_min_angle_deg", 0.0) >= MIN_MEAN_MIN_ANGLE_DEG:
+        misses.append(f"mean smallest angle {quality.get('mean_min_angle_deg', math.nan):.1f} deg"
+                      f" < {MIN_MEAN_MIN_ANGLE_DEG}")
+    if not quality.get("sliver_share", 1.0) < MAX_SLIVER_SHARE:
+        misses.append(f"{100 * quality.get('sliver_share', math.nan):.1f} % of patches have an "
+                      f"angle below {SLIVER_ANGLE_DEG} deg")
+    return misses
 
 
 def _areas(tri: np.ndarray) -> np.ndarray:
@@ -179,6 +210,16 @@ def remesh_patches(
     )
 
 
+def drop_faces(result: RemeshResult, drop: np.ndarray) -> RemeshResult:
+    """``result`` without the faces ``drop`` (F,) bool (unreferenced vertices removed), its
+    quality measured again."""
+    faces = result.faces[~drop]
+    used, inverse = np.unique(faces, return_inverse=True)
+    vertices, faces = result.vertices[used], inverse.reshape(faces.shape)
+    return dataclasses.replace(result, vertices=vertices, faces=faces,
+                               quality=triangle_quality(vertices, faces))
+
+
 def decimate(vertices: np.ndarray, faces: np.ndarray, n_faces: int
              ) -> tuple[np.ndarray, np.ndarray]:
     """Quadric edge-collapse decimation of (V, 3), (F, 3) to about ``n_faces`` faces, keeping
@@ -193,6 +234,28 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, n_faces: int
         autoclean=True,
     )
     return _arrays(ms)
+
+
+def decimate_to(vertices: np.ndarray, faces: np.ndarray, n_faces: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """At most ``n_faces`` faces from (V, 3), (F, 3), whatever the topology: quadric decimation
+    keeping topology and boundaries first; where that stops short (a soup of small parts
+    cannot be simplified so), quadric decimation free to close holes and remove parts; then
+    vertex clustering on a grid that shrinks until the count fits. float64 / int64 arrays."""
+    v, f = decimate(vertices, faces, n_faces)
+    if len(f) > n_faces:
+        ms = _meshset(v, f)
+        ms.meshing_decimation_quadric_edge_collapse(
+            targetfacenum=int(n_faces), qualitythr=0.3, preserveboundary=False,
+            preservetopology=False, planarquadric=True, autoclean=True)
+        v, f = _arrays(ms)
+    cell = 0.5
+    while len(f) > n_faces:
+        ms = _meshset(v, f)
+        ms.meshing_decimation_clustering(threshold=pymeshlab.PercentageValue(cell))
+        v, f = _arrays(ms)
+        cell *= 1.5
+    return v, f
 
 
 def _meshset(
@@ -369,9 +432,10 @@ def collapse_short_edges(
 
 def surface_distance(
     source: trimesh.Trimesh, target: trimesh.Trimesh, n_samples: int = 20000
-) -> tuple[float, float]:
-    """Largest and mean distance (m) from ``source`` (its vertices, edges and ``n_samples`` face
-    samples) to the surface of ``target``: the one-sided Hausdorff distance, by pymeshlab."""
+) -> dict[str, float]:
+    """Distance (m) from ``source`` (its vertices, edges and ``n_samples`` face samples) to the
+    surface of ``target``, by pymeshlab: median, p90, mean and max (the one-sided Hausdorff
+    distance)."""
     ms = pymeshlab.MeshSet()
     for mesh in (source, target):
         ms.add_mesh(
@@ -384,10 +448,17 @@ def surface_distance(
     result = ms.get_hausdorff_distance(
         sampledmesh=0,
         targetmesh=1,
+        savesample=True,
         samplevert=True,
         sampleedge=True,
         sampleface=True,
         samplenum=int(n_samples),
         maxdist=pymeshlab.PureValue(max(scale, 1e-12)),
     )
-    return float(result["max"]), float(result["mean"])
+    distance = ms.mesh(2).vertex_scalar_array()  # the samples, their distances as quality
+    return {
+        "median": float(np.median(distance)),
+        "p90": float(np.percentile(distance, 90)),
+        "mean": float(result["mean"]),
+        "max": float(result["max"]),
+    }

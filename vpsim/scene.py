@@ -16,9 +16,11 @@ preview.png, scene.json (see ``build_scene``).
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import math
 import time
+import urllib.parse
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -29,7 +31,7 @@ import trimesh
 from scipy import sparse
 from scipy.sparse import csgraph
 
-from vpsim import artifacts, remesh, texture
+from vpsim import artifacts, exterior, remesh, texture
 from vpsim.artifacts import (
     current_record,
     read_record,
@@ -44,10 +46,18 @@ from vpsim.settings import SceneSettings
 log = logging.getLogger(__name__)
 
 SCENE_SCHEMA = artifacts.SCENE_SCHEMA
-SCENE_ALGORITHM_VERSION = 2  # bump when the scene stage's output for the same inputs changes
+SCENE_ALGORITHM_VERSION = 3  # bump when the scene stage's output for the same inputs changes
 GROUND_NORMAL_Z = -0.9  # faces with n_z below this ...
 GROUND_TOLERANCE = 1e-3  # ... and all vertices within this fraction of the diagonal of z = 0
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".gltf", ".glb")
+MAX_CLEAN_PARTS = 8  # a surface of more separate parts is patched through a proxy ...
+MIN_PART_SHARE = 0.02  # ... and so is one with a part smaller than this share of the area
+PROXY_OFFSET = 0.5  # the proxy lies this many patch edges off the surface: thinner walls or
+#                     narrower gaps than a patch cannot be patched with well-shaped triangles
+PROXY_SPACING = 0.25  # proxy grid spacing, in patch edge lengths
+PROXY_COUNT_TOLERANCE = 0.04  # the proxy's remesh aims closer (its cap is dropped afterwards)
+MAX_AUTO_ATLAS = 4096  # a procedural atlas grows up to this size to hold a mesh's faces ...
+#                        (beyond, the render mesh is decimated, for rendering only)
 
 _UP_ROTATIONS = {
     "z": np.eye(3),
@@ -172,6 +182,74 @@ def load_mesh(path: Path) -> trimesh.Trimesh:
     if not float(mesh.area) > 0:
         raise InputError("the surface has zero area", path)
     return mesh
+
+
+@dataclass(frozen=True)
+class MeshFiles:
+    """The files a mesh file refers to (an OBJ's material libraries and their images, a glTF's
+    buffers and images): ``found`` exist, ``missing`` (referring file, name) do not."""
+
+    found: list[Path]
+    missing: list[tuple[Path, str]]
+
+
+def referenced_files(path: Path) -> MeshFiles:
+    """Files referenced by the mesh file ``path`` (OBJ: mtllib and the maps of each material;
+    glTF: buffer and image URIs that are not data URIs), resolved against their folder."""
+    path = Path(path)
+    found: list[Path] = []
+    missing: list[tuple[Path, str]] = []
+
+    def add(owner: Path, name: str) -> Path | None:
+        target = owner.parent / name.strip().strip('"')
+        if target.is_file():
+            found.append(target)
+            return target
+        missing.append((owner, name.strip()))
+        return None
+
+    suffix = path.suffix.lower()
+    if suffix == ".obj":
+        for mtl_name in _obj_statements(path, ("mtllib",)):
+            mtl = add(path, mtl_name)
+            if mtl is not None:
+                for image in _obj_statements(mtl, _MTL_MAPS):
+                    add(mtl, image)
+    elif suffix == ".gltf":
+        try:
+            info = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            info = {}
+        for key in ("buffers", "images"):
+            for item in info.get(key, []) if isinstance(info, dict) else []:
+                uri = item.get("uri") if isinstance(item, dict) else None
+                if isinstance(uri, str) and not uri.startswith("data:"):
+                    add(path, urllib.parse.unquote(uri))
+    return MeshFiles(found=found, missing=missing)
+
+
+#: MTL statements that name an image: the file name is the last word (options come first)
+_MTL_MAPS = ("map_ka", "map_kd", "map_ks", "map_ns", "map_d", "map_bump", "bump", "disp",
+             "decal", "norm", "map_pr", "map_pm", "map_ke")
+
+
+def _obj_statements(path: Path, keywords: tuple[str, ...]) -> list[str]:
+    """The file names given by the statements ``keywords`` (lower case) of an OBJ or MTL file:
+    all words after ``mtllib``, the last word after a map statement."""
+    names = []
+    try:
+        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return names
+    for line in lines:
+        words = line.split()
+        if len(words) < 2 or words[0].lower() not in keywords:
+            continue
+        if words[0].lower() == "mtllib":
+            names.extend(words[1:])
+        else:
+            names.append(words[-1])
+    return names
 
 
 def _scene_meshes(loaded: Any) -> list[trimesh.Trimesh]:
@@ -317,7 +395,9 @@ def repair(mesh: trimesh.Trimesh) -> Repaired:
 
 
 def _face_pairs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pairs (P,), (P,) of faces sharing an edge, and whether each pair is wound consistently."""
+    """Pairs (P,), (P,) of faces sharing a manifold edge (one used by exactly two faces), and
+    whether each pair is wound consistently. Non-manifold edges (parts of a soup that touch) do
+    not pair their faces: winding does not carry across them."""
     edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     owner = np.tile(np.arange(len(faces)), 3)
     forward = edges[:, 0] < edges[:, 1]
@@ -325,7 +405,9 @@ def _face_pairs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     order = np.lexsort((key[:, 1], key[:, 0]))
     key, owner, forward = key[order], owner[order], forward[order]
     same = np.all(key[1:] == key[:-1], axis=1)
-    i = np.flatnonzero(same)
+    before = np.concatenate([[False], same[:-1]])  # the edge also precedes the pair
+    after = np.concatenate([same[1:], [False]])  # ... or follows it
+    i = np.flatnonzero(same & ~before & ~after)
     # consistent neighbours traverse their shared edge in opposite directions
     return owner[i], owner[i + 1], forward[i] != forward[i + 1]
 
@@ -334,8 +416,10 @@ def fix_winding(mesh: trimesh.Trimesh) -> np.ndarray:
     """Make the winding consistent within each connected component; returns the mask (F,) of
     faces flipped.
 
-    Spanning-tree propagation over edge-adjacent faces (fast; trimesh's version is slow for large
-    meshes). In each component, the smaller (by area) set of faces is flipped.
+    Over a breadth-first spanning forest of the edge-adjacent faces (one tree per component, all
+    hung from a virtual root), a face is flipped when the path to its tree's root crosses an odd
+    number of inconsistent pairs; in each component, the smaller (by area) set of faces is
+    flipped. Vectorised: the parity comes from two shortest-path runs on the forest.
     """
     faces = np.asarray(mesh.faces)
     a, b, consistent = _face_pairs(faces)
@@ -343,28 +427,30 @@ def fix_winding(mesh: trimesh.Trimesh) -> np.ndarray:
     if consistent.all():
         return np.zeros(n, dtype=bool)
     graph = sparse.coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)).tocsr()
-    parity_of_pair = sparse.coo_matrix(
-        ((~consistent).astype(np.int8) + 1, (a, b)), shape=(n, n)
-    ).tocsr()
-    parity_of_pair = parity_of_pair.maximum(parity_of_pair.T)
-    graph = graph + graph.T
     n_comp, labels = csgraph.connected_components(graph, directed=False)
-    flip = np.zeros(n, dtype=bool)
-    areas = mesh.area_faces
-    for comp in range(n_comp):
-        members = np.flatnonzero(labels == comp)
-        if len(members) < 2:
-            continue
-        order, pred = csgraph.breadth_first_order(
-            graph, members[0], directed=False, return_predecessors=True
-        )
-        p_of = np.asarray(parity_of_pair[pred[order[1:]], order[1:]]).ravel() == 2
-        for node, parent, odd in zip(
-            order[1:].tolist(), pred[order[1:]].tolist(), p_of.tolist(), strict=True
-        ):
-            flip[node] = flip[parent] ^ odd
-        if areas[members[flip[members]]].sum() > areas[members].sum() / 2:
-            flip[members] = ~flip[members]
+    # the virtual root n joins the first face of each component
+    first = np.full(n_comp, n, dtype=np.int64)
+    np.minimum.at(first, labels, np.arange(n))
+    rows = np.concatenate([a, b, np.full(n_comp, n)])
+    cols = np.concatenate([b, a, first])
+    odd = np.concatenate([~consistent, ~consistent, np.zeros(n_comp, dtype=bool)])
+    whole = sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n + 1, n + 1)).tocsr()
+    tree = csgraph.breadth_first_tree(whole, n, directed=False).tocoo()
+    # tree edge weights: 1 for an odd (inconsistent) pair, 2 for a consistent one
+    parity = sparse.coo_matrix((2 - odd.astype(np.int8), (rows, cols)), shape=(n + 1, n + 1))
+    parity = parity.tocsr()
+    weight = np.asarray(parity[tree.row, tree.col]).ravel()
+    depth_tree = sparse.coo_matrix((np.ones(len(tree.row)), (tree.row, tree.col)),
+                                   shape=(n + 1, n + 1))
+    weight_tree = sparse.coo_matrix((weight, (tree.row, tree.col)), shape=(n + 1, n + 1))
+    depth = csgraph.dijkstra(depth_tree, directed=False, indices=n)
+    weighted = csgraph.dijkstra(weight_tree, directed=False, indices=n)
+    # a path of d edges and weight w crosses 2 d - w odd pairs
+    flip = (np.rint(2 * depth[:n] - weighted[:n]).astype(np.int64) % 2).astype(bool)
+    areas = np.asarray(mesh.area_faces)
+    flipped_area = np.bincount(labels, weights=areas * flip, minlength=n_comp)
+    total_area = np.bincount(labels, weights=areas, minlength=n_comp)
+    flip ^= (flipped_area > total_area / 2)[labels]
     if flip.any():
         new = faces.copy()
         new[flip] = new[flip][:, ::-1]
@@ -375,32 +461,29 @@ def fix_winding(mesh: trimesh.Trimesh) -> np.ndarray:
 def fix_outward(mesh: trimesh.Trimesh) -> np.ndarray:
     """Point normals outward; returns the mask (F,) of faces inverted.
 
-    Closed (watertight) components with negative volume are inverted; an open surface is
-    inverted when its area-weighted normals point towards its centroid on average.
+    Closed components (every edge shared by exactly two faces) with negative volume are
+    inverted; the open surfaces together are inverted when their area-weighted normals point
+    towards their centroid on average.
     """
     faces = np.asarray(mesh.faces).copy()
-    flip = np.zeros(len(faces), dtype=bool)
+    n = len(faces)
     tri = mesh.triangles
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # 2 * area * normal
-    components = trimesh.graph.connected_components(
-        mesh.face_adjacency, nodes=np.arange(len(faces)), min_len=1
-    )
-    vertices = np.asarray(mesh.vertices)
-    centroid = vertices[np.unique(faces)].mean(axis=0)
-    open_parts = []
-    for members in components:
-        members = np.asarray(members)
-        sub = trimesh.Trimesh(vertices, faces[members], process=False)
-        if sub.is_watertight:
-            # signed volume by the divergence theorem
-            t = tri[members]
-            volume = np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6.0
-            if volume < 0:
-                flip[members] = True
-        else:
-            open_parts.append(members)
-    if open_parts:
-        members = np.concatenate(open_parts)
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, n)
+    n_comp = int(labels.max()) + 1 if n else 0
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    _, inverse, uses = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+    open_edge = uses[inverse.ravel()] != 2  # (3F,), edge k of face k % F
+    is_open = np.bincount(np.tile(labels, 3), weights=open_edge, minlength=n_comp) > 0
+    # signed volume by the divergence theorem, per component
+    volume = np.bincount(labels, weights=np.einsum("ij,ij->i", tri[:, 0],
+                                                   np.cross(tri[:, 1], tri[:, 2])) / 6.0,
+                         minlength=n_comp)
+    flip = (~is_open & (volume < 0))[labels]
+    members = np.flatnonzero(is_open[labels])
+    if len(members):
+        vertices = np.asarray(mesh.vertices)
+        centroid = vertices[np.unique(faces)].mean(axis=0)
         outward = np.einsum("ij,ij->", cross[members], tri[members].mean(axis=1) - centroid)
         if outward < 0:
             flip[members] = True
@@ -408,6 +491,99 @@ def fix_outward(mesh: trimesh.Trimesh) -> np.ndarray:
         faces[flip] = faces[flip][:, ::-1]
         mesh.faces = faces
     return flip
+
+
+def _drop_faces(repaired: Repaired, drop: np.ndarray) -> Repaired:
+    """The repaired mesh without the faces in ``drop`` (F,) bool; the face index follows."""
+    if not drop.any():
+        return repaired
+    mesh = repaired.mesh.copy()
+    mesh.update_faces(~drop)
+    mesh.remove_unreferenced_vertices()
+    return Repaired(mesh=mesh, repairs=repaired.repairs, face_index=repaired.face_index[~drop],
+                    flipped=repaired.flipped[~drop])
+
+
+# --------------------------------------------------------------------------------------------
+# patches
+
+
+def unclean_reasons(surface: trimesh.Trimesh) -> list[str]:
+    """Why ``surface`` is not a clean surface to remesh directly (empty when it is): non-manifold
+    edges, more than MAX_CLEAN_PARTS connected parts, or a part smaller than MIN_PART_SHARE of
+    the area."""
+    faces = np.asarray(surface.faces)
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    _, uses = np.unique(edges, axis=0, return_counts=True)
+    reasons = []
+    if (uses > 2).any():
+        reasons.append(f"{int(np.count_nonzero(uses > 2))} non-manifold edges")
+    labels = trimesh.graph.connected_component_labels(surface.face_adjacency, len(faces))
+    part_area = np.bincount(labels, weights=surface.area_faces)
+    if len(part_area) > MAX_CLEAN_PARTS:
+        reasons.append(f"{len(part_area)} separate parts")
+    elif part_area.min() < MIN_PART_SHARE * part_area.sum():
+        reasons.append(f"a part of {100 * part_area.min() / part_area.sum():.2g} % of the area")
+    return reasons
+
+
+def make_patches(target: trimesh.Trimesh, ground: np.ndarray, n_target: int
+                 ) -> tuple[remesh.RemeshResult, dict[str, Any]]:
+    """Patches of the visible surface of ``target`` (world frame, hidden faces dropped) less its
+    ``ground`` (F,) faces, about ``n_target`` of them.
+
+    A clean surface (no reason from unclean_reasons) is remeshed directly; when it is not clean,
+    or the direct patches miss the targets of remesh.quality_shortfalls, the patches are made
+    from a closed proxy of the outer surface (exterior.outer_proxy at a spacing of PROXY_SPACING
+    patch edges) instead. Returns the patches and a record: path ("direct" | "proxy"), why, the
+    proxy's grid, and the patches' distance to the target surface (median, p90, mean, max; m).
+    """
+    surface = target.copy()
+    surface.update_faces(~ground)
+    surface.remove_unreferenced_vertices()
+    reasons = unclean_reasons(surface)
+    if not reasons:
+        try:
+            result = remesh.remesh_patches(surface, n_target)
+        except ValueError as exc:
+            reasons = [f"the direct remesh failed ({_one_line(exc)})"]
+        else:
+            misses = remesh.quality_shortfalls(len(result.faces), n_target, result.quality)
+            if not misses:
+                return result, {
+                    "path": "direct",
+                    "distance_to_target_m": remesh.surface_distance(result.mesh(), target),
+                }
+            reasons = [f"the direct remesh gave {'; '.join(misses)}"]
+    log.info("patches from a closed proxy of the outer surface: %s", "; ".join(reasons))
+    length = remesh.target_edge_length(float(surface.area), n_target)
+    try:
+        proxy = exterior.outer_proxy(target, PROXY_OFFSET * length, PROXY_SPACING * length)
+        # the proxy's area, not the input's (which counts covered and doubled faces), sets the
+        # patch edge: an edge off by more than a tenth is worth a second pass
+        proxy_length = remesh.target_edge_length(float(proxy.mesh().area), n_target)
+        if abs(proxy_length - length) > 0.1 * length:
+            proxy = exterior.outer_proxy(target, PROXY_OFFSET * proxy_length,
+                                         PROXY_SPACING * proxy_length)
+    except ValueError as exc:
+        raise InputError(f"no outer surface to cover ({_one_line(exc)})") from exc
+    closed = proxy.mesh()
+    cap_height = 0.05 * proxy.spacing_m
+    request = n_target
+    for _ in range(3):  # the cap's share of the patches is known only after remeshing
+        whole = remesh.remesh_patches(closed, request, tolerance=PROXY_COUNT_TOLERANCE)
+        result = remesh.drop_faces(whole, exterior.ground_cap(whole.vertices, whole.faces,
+                                                              cap_height))
+        if abs(len(result.faces) - n_target) <= PROXY_COUNT_TOLERANCE * n_target:
+            break
+        request = max(4, round(request * n_target / max(len(result.faces), 1)))
+    return result, {
+        "path": "proxy",
+        "why": reasons,
+        "proxy": {"spacing_m": proxy.spacing_m, "offset_m": proxy.offset_m,
+                  "n_faces": int(len(proxy.faces))},
+        "distance_to_target_m": remesh.surface_distance(result.mesh(), target),
+    }
 
 
 def ground_faces(mesh: trimesh.Trimesh, diagonal: float) -> np.ndarray:
@@ -437,11 +613,17 @@ def build_scene(
     json_path = out_dir / "scene.json"
     if not mesh_path.is_file():
         load_mesh(mesh_path)  # raises the specific InputError
-    input_hash = settings_hash(mesh_path, dataclasses.asdict(settings), SCENE_ALGORITHM_VERSION)
+    references = referenced_files(mesh_path)
+    missing = [name for _, name in references.missing]
+    input_hash = settings_hash(mesh_path, *references.found, missing,
+                               dataclasses.asdict(settings), SCENE_ALGORITHM_VERSION)
     if _up_to_date(json_path, input_hash):
         log.info("scene %s is up to date (input hash %s); skipped", out_dir, input_hash)
         return json_path
 
+    for owner, name in references.missing:
+        log.warning("%s: the file %s it refers to is missing; a procedural texture is used "
+                    "instead", owner, name)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     loaded = load_mesh(mesh_path)
@@ -450,46 +632,65 @@ def build_scene(
 
     t0 = time.perf_counter()
     repaired = repair(world)
-    target, repairs = repaired.mesh, repaired.repairs
-    if len(target.faces) == 0:
+    if len(repaired.mesh.faces) == 0:
         raise InputError("no faces are left after removing degenerate ones", mesh_path)
-    bounds = np.array([target.vertices.min(axis=0), target.vertices.max(axis=0)])
+    bounds = np.array([repaired.mesh.vertices.min(axis=0), repaired.mesh.vertices.max(axis=0)])
     diagonal = float(np.linalg.norm(bounds[1] - bounds[0]))
-    ground = ground_faces(target, diagonal)
-    surface = target.copy()
-    if ground.any():
-        surface.update_faces(~ground)
-        surface.remove_unreferenced_vertices()
-        log.info(
-            "removed %d ground-contact faces from the surface to cover",
-            int(np.count_nonzero(ground)),
-        )
-    if len(surface.faces) == 0 or not surface.area > 0:
+    ground = ground_faces(repaired.mesh, diagonal)
+    if ground.all() or not repaired.mesh.area_faces[~ground].sum() > 0:
         raise InputError(
             "nothing is left to cover: every face lies face-down on the ground", mesh_path
         )
     timings["repair_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    result = remesh.remesh_patches(surface, settings.patches)
+    patch_edge = remesh.target_edge_length(float(repaired.mesh.area_faces[~ground].sum()),
+                                           settings.patches)
+    hidden = exterior.hidden_faces(repaired.mesh, candidates=~ground, spacing_m=patch_edge)
+    hidden_record = hidden.summary(repaired.mesh.area_faces)
+    if hidden.hidden[~ground].all():
+        raise InputError(
+            "every face is enclosed or below the ground: nothing on the target can be seen "
+            "from outside", mesh_path)
+    if hidden_record["n_faces"]:
+        log.info(
+            "dropped %d faces (%.4g m^2) that no outside camera can see: %d enclosed (inside "
+            "another part or a sealed cavity), %d below the ground", hidden_record["n_faces"],
+            hidden_record["area_m2"], hidden_record["enclosed_faces"],
+            hidden_record["below_ground_faces"])
+    timings["hidden_s"] = time.perf_counter() - t0
+    visible = _drop_faces(repaired, hidden.hidden)
+    target = visible.mesh
+    ground = ground[~hidden.hidden]
+    if ground.any():
+        log.info("%d ground-contact faces are not part of the surface to cover",
+                 int(np.count_nonzero(ground)))
+
+    t0 = time.perf_counter()
+    try:
+        result, patch_record = make_patches(target, ground, settings.patches)
+    except InputError as exc:
+        raise InputError(exc.problem, mesh_path) from exc
     patches = result.mesh()
-    hausdorff, distance_mean = remesh.surface_distance(patches, target)
     timings["remesh_s"] = time.perf_counter() - t0
     n = len(patches.faces)
     log.info(
-        "%d patches (target %d) in %d passes, L = %.4g m, area CV %.3f, min angle %.1f deg",
+        "%d patches (target %d, %s path) in %d passes, L = %.4g m, area CV %.3f, "
+        "mean min angle %.1f deg",
         n,
         settings.patches,
+        patch_record["path"],
         result.passes,
         result.edge_length,
         result.quality["area_cv"],
-        result.quality["min_angle_deg"],
+        result.quality["mean_min_angle_deg"],
     )
-    if abs(n - settings.patches) > 0.1 * settings.patches:
-        log.warning("%d patches instead of the requested %d", n, settings.patches)
+    misses = remesh.quality_shortfalls(n, settings.patches, result.quality)
+    if misses:
+        log.warning("the patches miss their targets: %s", "; ".join(misses))
 
     t0 = time.perf_counter()
-    render, render_note = _render_mesh(world, repaired, result.edge_length, settings, diagonal)
+    render, render_note = _render_mesh(world, visible, result.edge_length, settings, diagonal)
     timings["texture_s"] = time.perf_counter() - t0
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -509,12 +710,14 @@ def build_scene(
         "schema": SCENE_SCHEMA,
         "name": name or mesh_path.stem,
         "source": relative_path(mesh_path, out_dir),
+        "source_files": [relative_path(p, out_dir) for p in references.found],
+        "missing_files": missing,
         "input_hash": input_hash,
         "settings": dataclasses.asdict(settings),
         "transform": transform,
         "up": settings.up,
         "scale": scale,
-        "repairs": repairs,
+        "repairs": repaired.repairs,
         "bounds": bounds,
         "diagonal_m": diagonal,
         "target": {
@@ -530,11 +733,16 @@ def build_scene(
             "edge_length_m": result.edge_length,
             "area_m2": float(patches.area),
             **result.quality,
-            "hausdorff_m": hausdorff,
-            "distance_mean_m": distance_mean,
+            "meets_targets": not misses,
+            "shortfalls": misses,
+            **patch_record,
             "ground_faces_removed": int(np.count_nonzero(ground)),
             "remesh_passes": result.passes,
             "decimated_from": result.decimated_from,
+        },
+        "hidden": {
+            "definition": exterior.HIDDEN_DEFINITION,
+            **hidden_record,
         },
         "render": {
             "mesh": "render.obj",
@@ -593,19 +801,25 @@ def _render_mesh(
         return render, {}
     vertices = np.asarray(target.vertices, dtype=np.float64)
     faces = np.asarray(target.faces, dtype=np.int64)
-    note: dict[str, Any] = {}
-    cap = texture.max_atlas_faces(settings.texture_size)
+    size = settings.texture_size
+    while texture.max_atlas_faces(size) < len(faces) and size < MAX_AUTO_ATLAS:
+        size *= 2
+    note: dict[str, Any] = {"atlas_size": size}
+    if size != settings.texture_size:
+        log.info("a %d^2 texture atlas (not %d^2) holds the %d faces", size,
+                 settings.texture_size, len(faces))
+    cap = texture.max_atlas_faces(size)
     if len(faces) > cap:
-        vertices, faces = remesh.decimate(vertices, faces, int(cap * 0.9))
+        vertices, faces = remesh.decimate_to(vertices, faces, int(cap * 0.9))
         note["decimated_from"] = int(len(target.faces))
         log.info(
             "render mesh decimated from %d to %d faces to fit the %d^2 texture atlas",
             len(target.faces),
             len(faces),
-            settings.texture_size,
+            size,
         )
     render = texture.procedural_render_mesh(
-        vertices, faces, edge_length, settings.texture_size, diagonal, settings.texture_seed
+        vertices, faces, edge_length, size, diagonal, settings.texture_seed
     )
     return render, note
 
