@@ -718,6 +718,7 @@ def build_scene(
         "up": settings.up,
         "scale": scale,
         "repairs": repaired.repairs,
+        "repaired_faces": int(len(repaired.mesh.faces)),
         "bounds": bounds,
         "diagonal_m": diagonal,
         "target": {
