@@ -255,11 +255,35 @@ class CoverProblem:
             gram[probe, np.arange(len(probe))] = np.nan  # not itself
             out[a:b] = np.any((gram >= lo) & (gram <= hi), axis=1)
         rest = np.flatnonzero(~out & (sizes[self.entry_patch] >= 2))
-        for a, b in _group_pairs(self.entry_patch[rest], self.entry_patch):
-            ea = rest[a]
-            ok = (ea != b) & rule.valid(ea, b)
-            out[ea[ok]] = True
+        for a, _ in self.pairs_with(rest, np.arange(self.csc.nnz)):
+            out[rest[a]] = True
         return out
+
+    def pairs_with(self, entries: np.ndarray, others: np.ndarray, chunk: int = PAIR_CHUNK):
+        """Yield index arrays (a, b), positions in ``entries`` (E,) and in ``others`` (S,)
+        (ascending, so grouped by patch), of the entry pairs at one patch, of two different
+        views, that the pair rule accepts (every such pair without a rule); chunked so that
+        about ``chunk`` pairs are tested at once."""
+        patch = self.entry_patch[entries]
+        patch_other = self.entry_patch[others]
+        start = np.searchsorted(patch_other, patch, side="left")
+        fill = np.searchsorted(patch_other, patch, side="right") - start
+        ends = np.cumsum(fill)
+        if len(ends) == 0 or ends[-1] == 0:
+            return
+        cuts = np.searchsorted(ends, np.arange(chunk, int(ends[-1]), chunk), side="right")
+        for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, len(entries)], strict=True):
+            count = fill[lo:hi]
+            total = int(count.sum())
+            if total == 0:
+                continue
+            a = np.repeat(np.arange(lo, hi), count)
+            b = np.repeat(start[lo:hi] - (np.cumsum(count) - count), count) + np.arange(total)
+            ea, eb = entries[a], others[b]
+            ok = ea != eb
+            if self.rule is not None:
+                ok &= self.rule.valid(ea, eb)
+            yield a[ok], b[ok]
 
     # -- requirement counts ---------------------------------------------------------------
     def selected_entries(self, mask: np.ndarray, patches: np.ndarray | None = None
@@ -298,13 +322,12 @@ class CoverProblem:
         return np.bincount(self.entry_patch[entries[flags]], minlength=n).astype(np.int64)
 
     def paired_flags(self, entries: np.ndarray) -> np.ndarray:
-        """For selected ``entries`` (E,) grouped by patch: whether each has a valid partner
-        among the entries of its own patch, (E,) bool."""
+        """For selected ``entries`` (E,) ascending: whether each has a valid partner among
+        the entries of its own patch, (E,) bool."""
         assert self.rule is not None
         flags = np.zeros(len(entries), dtype=bool)
-        for a, b in _group_pairs(self.entry_patch[entries]):
-            ok = self.rule.valid(entries[a], entries[b])
-            flags[a[ok]] = True
+        for a, _ in self.pairs_with(entries, entries):
+            flags[a] = True
         return flags
 
     def feasible(self, rows: np.ndarray) -> bool:
@@ -328,47 +351,6 @@ def _ranges(starts: np.ndarray, stops: np.ndarray) -> np.ndarray:
         return np.zeros(0, dtype=np.int64)
     offsets = np.repeat(starts - (np.cumsum(lengths) - lengths), lengths)
     return offsets + np.arange(total, dtype=np.int64)
-
-
-def _group_pairs(groups: np.ndarray, other_groups: np.ndarray | None = None,
-                 chunk: int = PAIR_CHUNK):
-    """Yield index arrays (a, b) of all pairs a != b with ``groups[a] == groups[b]`` (or, with
-    ``other_groups``, all (a, b) with ``groups[a] == other_groups[b]``, a into the first
-    array, b into the second); both arrays grouped (equal values adjacent, same group order
-    in both). Chunked so that at most about ``chunk`` pairs are held at once."""
-    same = other_groups is None
-    other = groups if same else other_groups
-    if len(groups) == 0 or len(other) == 0:
-        return
-    keys, first = np.unique(groups, return_index=True)
-    order = np.argsort(first)
-    keys = keys[order]
-    starts = first[order]
-    sizes = np.diff(np.r_[starts, len(groups)])
-    o_keys, o_first, o_sizes = np.unique(other, return_index=True, return_counts=True)
-    where = np.searchsorted(o_keys, keys)
-    where = np.clip(where, 0, len(o_keys) - 1)
-    present = o_keys[where] == keys
-    o_start = np.where(present, o_first[where], 0)
-    o_size = np.where(present, o_sizes[where], 0)
-    per_member = np.repeat(o_size, sizes)  # partners of each member of ``groups``
-    member_other_start = np.repeat(o_start, sizes)
-    bounds = np.searchsorted(np.cumsum(per_member), np.arange(chunk, int(per_member.sum())
-                                                              + chunk, chunk), side="right")
-    lo = 0
-    for hi in np.unique(np.r_[bounds, len(groups)]):
-        hi = int(min(hi, len(groups)))
-        if hi <= lo:
-            continue
-        count = per_member[lo:hi]
-        a = np.repeat(np.arange(lo, hi), count)
-        within = np.arange(len(a)) - np.repeat(np.cumsum(count) - count, count)
-        b = np.repeat(member_other_start[lo:hi], count) + within
-        if same:
-            keep = a != b
-            a, b = a[keep], b[keep]
-        yield a, b
-        lo = hi
 
 
 # -- the selection state: requirement counts kept incrementally ------------------------------
@@ -555,27 +537,42 @@ class Tally:
         return count + (partners > 0) + unpaired
 
 
-def _pair_gains(tally: Tally, entries: np.ndarray) -> np.ndarray:
-    """Greedy gain of each entry (E,) (entries of open patches): the requirement count it
-    adds at its patch, up to the need; with the rule, else START_CREDIT where the patch is
-    open and the entry could pair with some candidate; 0 for selected rows.
+def _open_gains(tally: Tally, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy gains at open ``patches`` (K,): their entries (E,) and each entry's gain (E,),
+    the requirement count it adds at its patch, up to the need; with the rule, else
+    START_CREDIT where it could pair with some candidate; 0 for selected rows.
 
     While a coverable patch is open some unselected view that can pair there is left (else
     every such view would be selected and the patch met), so its gain is > 0 and the greedy
     never stops early."""
     p = tally.problem
-    out = np.zeros(len(entries))
-    free = np.flatnonzero(~tally.mask[p.entry_view[entries]])
-    entries = entries[free]
-    patch = p.entry_patch[entries]
-    need = p.need[patch]
-    count = tally.count[patch]
-    gain = np.minimum(need, tally.counts_adding(entries, patch)) - np.minimum(need, count)
-    out[free] = gain
+    start = p.csc.indptr[patches]
+    size = p.csc.indptr[patches + 1] - start
+    entries = _ranges(start, start + size)
+    need = np.repeat(p.need[patches], size)
+    count = np.repeat(tally.count[patches], size)
+    after = count + 1
     if p.paired:
-        assert p.has_partner is not None
-        out[free[(gain == 0) & (count < need) & p.has_partner[entries]]] = START_CREDIT
-    return out
+        assert p.rule is not None and p.has_partner is not None
+        fill = tally.fill[patches]
+        pairs = np.repeat(fill, size)  # tests per entry: the selected views of its patch
+        total = int(pairs.sum())
+        after = count.copy()
+        if total:
+            first = np.repeat(np.repeat(patches * tally.table.shape[1], size)
+                              - (np.cumsum(pairs) - pairs), pairs)
+            other = tally.table.take(first + np.arange(total))
+            mine = np.repeat(entries, pairs)
+            ok = p.rule.valid(mine, other) & (mine != other)
+            where = np.repeat(np.arange(len(entries)), pairs)[ok]
+            unpaired = tally.partners[other[ok]] == 0
+            after += np.bincount(where, minlength=len(entries)) > 0
+            after += np.bincount(where[unpaired], minlength=len(entries))
+    gain = (np.minimum(need, after) - np.minimum(need, count)).astype(np.float64)
+    if p.paired:
+        gain[(gain == 0) & (count < need) & p.has_partner[entries]] = START_CREDIT
+    gain[tally.mask[p.entry_view[entries]]] = 0.0
+    return entries, gain
 
 
 # -- greedy with the pair rule, and greedy completion ----------------------------------------
@@ -613,10 +610,10 @@ def complete_cover(tally: Tally, patches: np.ndarray, banned: np.ndarray,
     extra = np.zeros(m) if noise is None else noise
     is_open = np.zeros(p.shape[1], dtype=bool)
     is_open[tally.open_patches(np.asarray(patches, dtype=np.int64))] = True
-    entries = p.patch_entries(np.flatnonzero(is_open))
+    entries, first = _open_gains(tally, np.flatnonzero(is_open))
     parts = tally.gain_parts
-    parts[entries] = _pair_gains(tally, entries)
-    gain = np.bincount(p.entry_view[entries], weights=parts[entries], minlength=m)
+    parts[entries] = first
+    gain = np.bincount(p.entry_view[entries], weights=first, minlength=m)
     added: list[int] = []
     while (best := _best_view(gain, banned, extra)) is not None:
         added.append(best)
@@ -628,8 +625,7 @@ def complete_cover(tally: Tally, patches: np.ndarray, banned: np.ndarray,
         closed = p.patch_entries(seen[met])  # their gains drop to 0
         gain -= np.bincount(p.entry_view[closed], weights=parts[closed], minlength=m)
         parts[closed] = 0.0
-        touched = p.patch_entries(seen[~met])
-        new = _pair_gains(tally, touched)
+        touched, new = _open_gains(tally, seen[~met])
         gain += np.bincount(p.entry_view[touched], weights=new - parts[touched],
                             minlength=m)
         parts[touched] = new
@@ -1053,13 +1049,11 @@ def _pair_model(highspy, problem: CoverProblem, pool: np.ndarray, warm: np.ndarr
     column = np.full(m, -1, dtype=np.int64)
     column[pool] = np.arange(len(pool))
     entries = np.flatnonzero(in_pool[problem.entry_view] & (problem.need[problem.entry_patch] > 0))
-    patch = problem.entry_patch[entries]
     pa: list[np.ndarray] = []
     pb: list[np.ndarray] = []
-    for a, b in _group_pairs(patch):
-        ok = problem.rule.valid(entries[a], entries[b])
-        pa.append(a[ok])
-        pb.append(b[ok])
+    for a, b in problem.pairs_with(entries, entries):
+        pa.append(a)
+        pb.append(b)
     a = np.concatenate(pa) if pa else np.zeros(0, dtype=np.int64)
     b = np.concatenate(pb) if pb else np.zeros(0, dtype=np.int64)
     with_partner = np.unique(a)

@@ -105,10 +105,12 @@ class Planner:
         """``target`` is the true surface (m, Z up): it bounds the solid and occludes;
         ``patches`` approximate it and are the units to cover."""
         self.target = target
-        # the solid's inside and distance queries run on a decimated copy of a huge target
-        self.solid = target
-        if len(target.faces) > SOLID_PROXY_FACES:
-            vertices, faces = decimate(target.vertices, target.faces, SOLID_PROXY_FACES)
+        # the solid's inside and distance queries run on a copy with coincident vertices
+        # merged (a closed surface split at texture seams, or a triangle soup, is closed), and
+        # decimated when huge
+        self.solid = trimesh.Trimesh(target.vertices, target.faces)
+        if len(self.solid.faces) > SOLID_PROXY_FACES:
+            vertices, faces = decimate(self.solid.vertices, self.solid.faces, SOLID_PROXY_FACES)
             self.solid = trimesh.Trimesh(vertices, faces, process=False)
         self.patches = patches
         self.intrinsics = intrinsics
@@ -122,6 +124,7 @@ class Planner:
         self.occlusion_tolerance = offset + 1e-4 * self.diagonal
         self.timings = {"candidates": 0.0, "visibility": 0.0, "cover": 0.0}
         self._space: SamplingSpace | None = None
+        self._problem: tuple[sp.csr_matrix, np.ndarray | None, CoverProblem] | None = None
 
     @property
     def space(self) -> SamplingSpace:
@@ -145,12 +148,18 @@ class Planner:
 
     def problem(self, matrix: sp.csr_matrix, positions: np.ndarray | None) -> CoverProblem:
         """The cover problem of ``matrix`` (M, N) for candidates at ``positions`` (M, 3), with
-        the triangulation rule when the settings ask for one (None positions: without)."""
+        the triangulation rule when the settings ask for one (None positions: without). The
+        last one made is kept: the final cover reuses the last iteration's."""
+        if (self._problem is not None and self._problem[0] is matrix
+                and self._problem[1] is positions):
+            return self._problem[2]
         angle = self.settings.triangulation_angle_deg
         rule = None
         if angle is not None and positions is not None:
             rule = PairRule.from_geometry(matrix, positions, self.patches.centroids, angle)
-        return CoverProblem(matrix, self.settings.gamma, rule)
+        problem = CoverProblem(matrix, self.settings.gamma, rule)
+        self._problem = (matrix, positions, problem)
+        return problem
 
     def cover(self, matrix: sp.csr_matrix, positions: np.ndarray | None = None) -> CoverResult:
         """The greedy cover (Algorithm 3; with the triangulation rule when ``positions`` (M, 3)

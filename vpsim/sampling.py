@@ -2,9 +2,13 @@
 
 The solid target T is voxelised; D1 = T dilated by a Euclidean ball of radius FOD max, D2 = T
 dilated by a ball of radius FOD min (both from one exact Euclidean distance transform), and the
-sampling space is D1 - D2 above the minimum flying height. Positions are drawn uniformly in that
-voxel set and then checked exactly against the mesh (outside the solid by generalised winding
-number; distance to the surface at least FOD min; altitude) where the voxels are ambiguous.
+sampling space is D1 - D2 above the minimum flying height. A mesh that is not closed can let
+the voxel fill leak into its inside; then each connected piece of the space is judged by the
+generalised winding number at voxels spread over it: dropped when inside, kept when outside,
+and marked for an exact test per position where its voxels disagree (an open box's inside
+joined to the outside through its opening). Positions are drawn uniformly in that voxel set
+and then checked exactly against the mesh (distance to the surface at least FOD min, and there
+outside by winding number; altitude) where the voxels are ambiguous.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from vpsim.errors import InputError
 log = logging.getLogger(__name__)
 
 MAX_VOXELS = 1_500_000
+PIECE_SAMPLES = 64  # voxels whose winding numbers judge a piece of space (open meshes)
 
 
 @dataclass(frozen=True)
@@ -30,7 +35,8 @@ class SamplingSpace:
     """Voxel sampling space: ``mask`` (X, Y, Z) bool over a grid of cubes of side ``pitch`` (m)
     whose voxel (0, 0, 0) has its lower corner at ``origin`` (3,); ``solid`` is the voxelised
     target and ``distance`` (X, Y, Z) float32 the Euclidean distance (m) from each voxel centre
-    to the nearest solid voxel centre."""
+    to the nearest solid voxel centre. ``ambiguous`` (X, Y, Z) bool (None: nowhere) marks the
+    voxels where only an exact winding number tells inside from outside (open meshes)."""
 
     origin: np.ndarray
     pitch: float
@@ -40,6 +46,7 @@ class SamplingSpace:
     fod_min_m: float
     fod_max_m: float
     min_altitude_m: float
+    ambiguous: np.ndarray | None = None
 
     @functools.cached_property
     def voxels(self) -> np.ndarray:
@@ -109,11 +116,38 @@ def sampling_space(mesh: trimesh.Trimesh, fod_min_m: float, fod_max_m: float,
     mask &= ~solid
     z_top = lower[2] + (np.arange(shape[2]) + 1.0) * pitch
     mask &= (z_top >= min_altitude_m)[None, None, :]
+    ambiguous = None
+    if not mesh.is_watertight:
+        mask, ambiguous = _judge_pieces(mask, mesh, lower, pitch)
     space = SamplingSpace(lower, pitch, mask, solid, distance.astype(np.float32), fod_min_m,
-                          fod_max_m, min_altitude_m)
+                          fod_max_m, min_altitude_m, ambiguous)
     log.info("sampling space: %d voxels of %.3g m, %.4g m^3", int(mask.sum()), pitch,
              space.volume_m3)
     return space
+
+
+def _judge_pieces(mask: np.ndarray, mesh: trimesh.Trimesh, origin: np.ndarray, pitch: float
+                  ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Judge each connected piece of ``mask`` (X, Y, Z) by the winding numbers of ``mesh`` at
+    ``PIECE_SAMPLES`` of its voxels spread over it: inside (all > 0.5) it is dropped, outside
+    (all <= 0.5) kept; a piece whose samples disagree is kept and returned as ambiguous
+    (X, Y, Z) bool, or None when no piece is."""
+    labels, count = ndimage.label(mask)
+    if count == 0:
+        return mask, None
+    flat = np.flatnonzero(labels)
+    label = labels.ravel()[flat]
+    order = np.argsort(label, kind="stable")
+    start = np.searchsorted(label[order], np.arange(1, count + 1))
+    size = np.diff(np.r_[start, len(order)])
+    pick = start[:, None] + (np.arange(PIECE_SAMPLES)[None, :] * size[:, None]) // PIECE_SAMPLES
+    index = np.stack(np.unravel_index(flat[order[pick.ravel()]], mask.shape), axis=1)
+    inside = winding_numbers(mesh, origin + (index + 0.5) * pitch).reshape(count, -1) > 0.5
+    drop, mixed = inside.all(axis=1), inside.any(axis=1) & ~inside.all(axis=1)
+    log.info("sampling space of an open mesh: %d pieces, %d inside (dropped), %d partly "
+             "(tested exactly)", count, int(drop.sum()), int(mixed.sum()))
+    ambiguous = np.r_[False, mixed][labels] if mixed.any() else None
+    return mask & ~np.r_[False, drop][labels], ambiguous
 
 
 def winding_numbers(mesh: trimesh.Trimesh, points: np.ndarray, chunk: int = 200_000
@@ -136,29 +170,35 @@ def winding_numbers(mesh: trimesh.Trimesh, points: np.ndarray, chunk: int = 200_
 
 def feasible(mesh: trimesh.Trimesh, points: np.ndarray, fod_min_m: float, fod_max_m: float,
              min_altitude_m: float, space: SamplingSpace | None = None) -> np.ndarray:
-    """Feasibility of positions (K, 3): outside the solid, distance to the surface within
-    [fod_min, fod_max], altitude at least ``min_altitude_m`` (and above the ground).
+    """Feasibility of positions (K, 3): finite, outside the solid, distance to the surface
+    within [fod_min, fod_max], altitude at least ``min_altitude_m`` (and above the ground).
 
     Without a ``space`` every test is exact. With one, the voxel distance transform decides
     where it is unambiguous: points clearly farther than FOD min (by more than the voxel error)
-    skip the exact distance query, the outer bound FOD max is the voxel dilation itself (a
-    candidate a few centimetres beyond it would see nothing anyway: visibility tests the FOD
-    exactly), and points of a watertight target farther than two voxels from it skip the
-    inside test, which the voxel fill already answered.
+    skip the exact distance and inside queries (the space holds only voxels outside the
+    solid, except its ``ambiguous`` ones, tested exactly), and the outer bound FOD max is the
+    voxel dilation itself (a candidate a few centimetres beyond it would see nothing anyway:
+    visibility tests the FOD exactly).
     """
-    ok = (points[:, 2] >= min_altitude_m) & (points[:, 2] > 0.0)
+    points = np.asarray(points, dtype=np.float64)
+    ok = np.isfinite(points).all(axis=1)
+    ok[ok] = (points[ok, 2] >= min_altitude_m) & (points[ok, 2] > 0.0)
     exact = ok.copy()
     if space is not None:
         error = 1.5 * np.sqrt(3.0) * space.pitch
-        index = np.floor((points - space.origin) / space.pitch).astype(np.int64)
-        inside_grid = np.all((index >= 0) & (index < space.mask.shape), axis=1)
+        index = np.zeros((len(points), 3), dtype=np.int64)
+        index[ok] = np.floor((points[ok] - space.origin) / space.pitch)
+        inside_grid = ok & np.all((index >= 0) & (index < space.mask.shape), axis=1)
         ok &= inside_grid
         ok[inside_grid] &= space.mask[tuple(index[inside_grid].T)]
         voxel_distance = np.zeros(len(points))
         voxel_distance[inside_grid] = space.distance[tuple(index[inside_grid].T)]
         exact = ok & (voxel_distance < max(fod_min_m, 2.0 * space.pitch) + error)
-        if not mesh.is_watertight:
-            exact = ok.copy()
+        ambiguous = exact.copy()
+        if space.ambiguous is not None:
+            ambiguous[ok] |= space.ambiguous[tuple(index[ok].T)]
+    else:
+        ambiguous = exact
     check = np.flatnonzero(exact)
     if len(check):
         _, distance, _ = trimesh.proximity.closest_point(mesh, points[check])
@@ -166,7 +206,7 @@ def feasible(mesh: trimesh.Trimesh, points: np.ndarray, fod_min_m: float, fod_ma
         if space is None:
             far_enough &= distance <= fod_max_m
         ok[check[~far_enough]] = False
-        check = check[far_enough]
+    check = np.flatnonzero(ok & ambiguous)
     if len(check):
         ok[check[winding_numbers(mesh, points[check]) > 0.5]] = False
     return ok
@@ -182,8 +222,8 @@ def points_in_view_cones(centroids: np.ndarray, normals: np.ndarray, fod_min_m: 
                          fod_max_m: float, max_incidence_rad: float,
                          rng: np.random.Generator) -> np.ndarray:
     """One point (K, 3) per row: uniform in the volume of the view cone of the patch with
-    that centroid and normal (K, 3), half-angle ``max_incidence_rad``, between FOD min and
-    FOD max from the centroid."""
+    that centroid and unit normal (K, 3), half-angle ``max_incidence_rad``, between FOD min
+    and FOD max from the centroid."""
     count = len(centroids)
     cos_theta = rng.uniform(np.cos(max_incidence_rad), 1.0, count)
     sin_theta = np.sqrt(np.maximum(0.0, 1.0 - cos_theta**2))
@@ -208,7 +248,11 @@ def sample_in_view_cones(space: SamplingSpace, mesh: trimesh.Trimesh, centroids:
     gets its share, uniform in the part of its cone that lies in the sampling space, so a
     patch that is visible only from a sliver of the space (an underside near the ground, a
     niche) gets as many candidates as an open one. A patch whose cone yields nothing in
-    ``max_draws_per_patch`` draws gets none."""
+    ``max_draws_per_patch`` draws gets none, and so does a degenerate patch (no unit normal:
+    it has no cone, and no camera sees it)."""
+    usable = (np.isfinite(centroids).all(axis=1)
+              & (np.abs(np.linalg.norm(normals, axis=1) - 1.0) < 1e-3))
+    centroids, normals = centroids[usable], normals[usable]
     k = len(centroids)
     if k == 0 or count <= 0:
         return np.zeros((0, 3))

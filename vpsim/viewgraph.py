@@ -20,7 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from vpsim.cover import CoverProblem, _group_pairs
+from vpsim.cover import CoverProblem, _ranges
 
 log = logging.getLogger(__name__)
 
@@ -71,46 +71,48 @@ def shared_patches(problem: CoverProblem, rows: np.ndarray) -> np.ndarray:
     problem's pair rule; any angle without one); the diagonal is 0."""
     rows = np.asarray(rows, dtype=np.int64)
     k = len(rows)
-    out = np.zeros((k, k), dtype=np.int64)
+    out = np.zeros(k * k, dtype=np.int64)
     if k < 2:
-        return out
+        return out.reshape(k, k)
     mask = np.zeros(problem.shape[0], dtype=bool)
     mask[rows] = True
     entries = problem.selected_entries(mask)
     where = np.full(problem.shape[0], -1, dtype=np.int64)
     where[rows] = np.arange(k)
     pos = where[problem.entry_view[entries]]
-    for a, b in _group_pairs(problem.entry_patch[entries]):
-        if problem.rule is not None:
-            ok = problem.rule.valid(entries[a], entries[b])
-            a, b = a[ok], b[ok]
-        out += np.bincount(pos[a] * k + pos[b], minlength=k * k).reshape(k, k)
-    return out
+    for a, b in problem.pairs_with(entries, entries):
+        out += np.bincount(pos[a] * k + pos[b], minlength=k * k)
+    return out.reshape(k, k)
 
 
-def candidate_shared(problem: CoverProblem, rows: np.ndarray) -> np.ndarray:
-    """(M, K) how many patches every candidate shares with each of ``rows`` (K,) at a usable
-    angle (a row with itself: 0)."""
+def candidate_shared(problem: CoverProblem, rows: np.ndarray,
+                     among: np.ndarray | None = None) -> np.ndarray:
+    """(C, K) how many patches each candidate of ``among`` (C,) (None: all M) shares with
+    each of ``rows`` (K,) at a usable angle (a row with itself: 0)."""
     rows = np.asarray(rows, dtype=np.int64)
     m, k = problem.shape[0], len(rows)
-    out = np.zeros(m * k, dtype=np.int64)
-    if k == 0:
-        return out.reshape(m, k)
+    among = np.arange(m) if among is None else np.asarray(among, dtype=np.int64)
+    c = len(among)
+    out = np.zeros(c * k, dtype=np.int64)
+    if k == 0 or c == 0:
+        return out.reshape(c, k)
     mask = np.zeros(m, dtype=bool)
     mask[rows] = True
     sel = problem.selected_entries(mask)
-    patches = np.unique(problem.entry_patch[sel])
-    entries = problem.patch_entries(patches)
+    seen = np.zeros(problem.shape[1], dtype=bool)
+    seen[problem.entry_patch[sel]] = True
+    indptr = problem.csr.indptr
+    span = _ranges(indptr[among], indptr[among + 1])
+    entries = problem.row_entries[span]
+    owner = np.repeat(np.arange(c), np.diff(indptr)[among])
+    keep = seen[problem.entry_patch[entries]]
+    entries, owner = entries[keep], owner[keep]
     where = np.full(m, -1, dtype=np.int64)
     where[rows] = np.arange(k)
-    for a, b in _group_pairs(problem.entry_patch[entries], problem.entry_patch[sel]):
-        ea, eb = entries[a], sel[b]
-        ok = problem.entry_view[ea] != problem.entry_view[eb]
-        if problem.rule is not None:
-            ok &= problem.rule.valid(ea, eb)
-        out += np.bincount(problem.entry_view[ea[ok]] * k + where[problem.entry_view[eb[ok]]],
-                           minlength=m * k)
-    return out.reshape(m, k)
+    pos = where[problem.entry_view[sel]]
+    for a, b in problem.pairs_with(entries, sel):
+        out += np.bincount(owner[a] * k + pos[b], minlength=c * k)
+    return out.reshape(c, k)
 
 
 def view_graph(problem: CoverProblem, rows: np.ndarray, k: int) -> ViewGraph:
@@ -143,11 +145,13 @@ def connect_views(problem: CoverProblem, rows: np.ndarray, k: int,
     joined to it and the one joined to another component that together share the most
     patches (a path of two new views). When neither works, or after ``max_added`` views
     (None: as many as the selection had), the graph is left disconnected and its ``note``
-    says why. Returns the final graph; ``added`` lists the rows added in order.
+    says why. Returns the final graph; ``added`` lists the rows added in order. Each row's
+    shared patches with every candidate are counted once, when the row first needs them.
     """
     rows = [int(r) for r in rows]
     limit = len(rows) if max_added is None else max_added
     added: list[int] = []
+    columns: dict[int, np.ndarray] = {}
     while True:
         graph = view_graph(problem, np.array(rows, dtype=np.int64), k)
         graph.added = list(added)
@@ -158,7 +162,7 @@ def connect_views(problem: CoverProblem, rows: np.ndarray, k: int,
             graph.note = (f"still {graph.n_components} components after adding {len(added)} "
                           f"views (the limit)")
             return graph
-        step = _bridge(problem, graph, k)
+        step = _bridge(problem, graph, k, columns)
         if not step:
             graph.connected = False
             graph.note = (f"{graph.n_components} components: no candidate (or two) joins "
@@ -169,10 +173,16 @@ def connect_views(problem: CoverProblem, rows: np.ndarray, k: int,
         log.debug("view graph: %d components; added rows %s", graph.n_components, step)
 
 
-def _bridge(problem: CoverProblem, graph: ViewGraph, k: int) -> list[int]:
-    """One repair step of :func:`connect_views`: the rows to add (1 or 2), or []."""
+def _bridge(problem: CoverProblem, graph: ViewGraph, k: int,
+            columns: dict[int, np.ndarray]) -> list[int]:
+    """One repair step of :func:`connect_views`: the rows to add (1 or 2), or [].
+    ``columns``: each row's :func:`candidate_shared` column (M,) so far (added to)."""
     m = problem.shape[0]
-    links = candidate_shared(problem, graph.rows) >= k  # (M, K)
+    missing = [int(r) for r in graph.rows if int(r) not in columns]
+    if missing:
+        columns.update(zip(missing, candidate_shared(problem, np.array(missing)).T,
+                           strict=True))
+    links = np.stack([columns[int(r)] for r in graph.rows], axis=1) >= k  # (M, K)
     links[graph.rows] = False
     n_comp = graph.n_components
     joined = np.zeros((m, n_comp), dtype=bool)  # candidate joined to component
@@ -195,7 +205,7 @@ def _bridge(problem: CoverProblem, graph: ViewGraph, k: int) -> list[int]:
             continue
         strength = links[first][:, graph.labels == comp].sum(axis=1)
         first = first[np.lexsort((first, -strength))][:MAX_FRONTIER]
-        between = candidate_shared(problem, first)[others]  # (others, first)
+        between = candidate_shared(problem, first, others)  # (others, first)
         if between.max(initial=0) < k:
             continue
         o, f = np.unravel_index(np.argmax(between), between.shape)  # first max: lowest rows
