@@ -158,3 +158,16 @@ def test_percentages_never_round_a_shortfall_away() -> None:
     assert pct(0.0004) == "0.04 %"
     assert pct(0.0) == "0.0 %"
     assert pct_pair(0.9612, 0.9608) == ("96.12 %", "96.08 %")
+
+
+def test_surface_note_says_how_the_patches_were_made_and_what_was_dropped() -> None:
+    from vpsim.report import _surface_note
+
+    proxy = {"path": "proxy", "distance_to_target_m": {"median": 0.026, "p90": 0.03, "max": 0.05},
+             "hidden_faces": 4263, "hidden_area_m2": 3.135, "hidden_enclosed_faces": 4263,
+             "hidden_below_ground_faces": 0, "target_faces": 9000}
+    note = _surface_note(proxy, 2498)
+    assert "2498 patches on a closed proxy" in note and "2.6 cm off the mesh" in note
+    assert "4263 of 9000 faces" in note and "3.135 m" in note and "4263 enclosed" in note
+    clean = _surface_note({"path": "direct", "hidden_faces": 0}, 2421)
+    assert "2421 patches." in clean and "proxy" not in clean and "never" not in clean

@@ -491,6 +491,7 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
         "flight": artifacts.relative_path(flight_dir, out_dir)
         if flight_dir is not None and captures is not None else None,
         "scene": plan.get("scene", {}).get("name"),
+        "surface": plan.get("scene", {}).get("surface"),
         "method": plan.get("method"),
         "gamma": gamma,
         "n_patches": n_patches,

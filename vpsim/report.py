@@ -477,6 +477,29 @@ def _failures(data: ReportData) -> str:
     return "".join(parts)
 
 
+def _surface_note(surface: dict, n_patches: int) -> str:
+    """One paragraph on the surface to cover: how the patches were made and what of the mesh
+    can never be seen from outside (scene.surface_summary)."""
+    text = f"The surface to cover: {n_patches} patches"
+    distance = (surface.get("distance_to_target_m") or {}).get("median")
+    if surface.get("path") == "proxy":
+        text += (" on a closed proxy of the mesh's outer surface (the mesh is not a clean "
+                 "surface: part soup, open or intersecting parts)")
+        if distance is not None:
+            text += f", a median {length(distance)} off the mesh"
+    text += "."
+    hidden = surface.get("hidden_faces") or 0
+    if hidden:
+        total = surface.get("target_faces")
+        share = f" of {total}" if total else ""
+        text += (f" {hidden}{share} faces of the mesh ({surface.get('hidden_area_m2', 0):.4g} "
+                 "m²) can never be seen from outside and are not patches: "
+                 f"{surface.get('hidden_enclosed_faces', 0)} enclosed (inside another part or "
+                 f"a sealed cavity), {surface.get('hidden_below_ground_faces', 0)} below the "
+                 "ground. Coverage figures are over the patches.")
+    return f'<p class=note id="surface">{_e(text)}</p>'
+
+
 def render_html(data: ReportData) -> str:
     m = data.metrics
     title = f"vpsim evaluation: {m.get('scene') or 'target'}"
@@ -484,6 +507,8 @@ def render_html(data: ReportData) -> str:
             f"<p class=sub>plan method {_e(m.get('method'))}, \N{GREEK SMALL LETTER GAMMA} = "
             f"{m['gamma']}, {m['n_patches']} patches, \N{GREEK SMALL LETTER TAU} = "
             f"{length(m['tau_m'])} ({_e(m['tau_definition'])})</p>"]
+    if m.get("surface"):
+        body.append(_surface_note(m["surface"], m["n_patches"]))
     if m.get("failure"):
         body.append(f'<div class="failure" id="failure">The reconstruction failed: '
                     f"{_e(m['failure'])}. Nothing of the claimed coverage is realised "

@@ -21,6 +21,7 @@ import logging
 import math
 import time
 import urllib.parse
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -50,8 +51,9 @@ SCENE_ALGORITHM_VERSION = 3  # bump when the scene stage's output for the same i
 GROUND_NORMAL_Z = -0.9  # faces with n_z below this ...
 GROUND_TOLERANCE = 1e-3  # ... and all vertices within this fraction of the diagonal of z = 0
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".gltf", ".glb")
-MAX_CLEAN_PARTS = 8  # a surface of more separate parts is patched through a proxy ...
-MIN_PART_SHARE = 0.02  # ... and so is one with a part smaller than this share of the area
+MAX_CLEAN_PARTS = 8  # a surface of more separate parts (of a patch or more) is patched through
+#                      a proxy, and so is one with more than this share of its area in parts
+MAX_SMALL_PART_SHARE = 0.05  # smaller than a patch (fewer are left out of a direct remesh)
 PROXY_OFFSET = 0.5  # the proxy lies this many patch edges off the surface: thinner walls or
 #                     narrower gaps than a patch cannot be patched with well-shaped triangles
 PROXY_SPACING = 0.25  # proxy grid spacing, in patch edge lengths
@@ -114,6 +116,23 @@ class Scene:
     def path(self, key: str) -> Path:
         """Path of a mesh named in scene.json: "target", "patches" or "render"."""
         return self.directory / self.info[key]["mesh"]
+
+
+def surface_summary(info: dict) -> dict[str, Any]:
+    """What a scene.json says about the surface to cover, for plan.json and the report: how the
+    patches were made ("direct" | "proxy"), their distance to the target (m: median, p90, max)
+    and the faces dropped as never visible from outside (count, area in m^2, by reason)."""
+    patches, hidden = info.get("patches", {}), info.get("hidden", {})
+    distance = patches.get("distance_to_target_m") or {}
+    return {
+        "path": patches.get("path", "direct"),
+        "distance_to_target_m": {k: distance.get(k) for k in ("median", "p90", "max")},
+        "hidden_faces": hidden.get("n_faces", 0),
+        "hidden_area_m2": hidden.get("area_m2", 0.0),
+        "hidden_enclosed_faces": hidden.get("enclosed_faces", 0),
+        "hidden_below_ground_faces": hidden.get("below_ground_faces", 0),
+        "target_faces": info.get("repaired_faces"),
+    }
 
 
 def load_scene(path: Path) -> Scene:
@@ -508,10 +527,15 @@ def _drop_faces(repaired: Repaired, drop: np.ndarray) -> Repaired:
 # patches
 
 
-def unclean_reasons(surface: trimesh.Trimesh) -> list[str]:
-    """Why ``surface`` is not a clean surface to remesh directly (empty when it is): non-manifold
-    edges, more than MAX_CLEAN_PARTS connected parts, or a part smaller than MIN_PART_SHARE of
-    the area."""
+def direct_surface(surface: trimesh.Trimesh, n_target: int
+                   ) -> tuple[trimesh.Trimesh, list[str], dict[str, float | int]]:
+    """The surface to remesh directly into ``n_target`` patches, why it is not clean (empty
+    when it is), and what was left out of it.
+
+    Parts smaller than one patch (area / n_target) cannot hold a patch and are left out, unless
+    they add up to more than MAX_SMALL_PART_SHARE of the area; the surface is not clean with
+    non-manifold edges, with more than MAX_CLEAN_PARTS parts of a patch or more, or with that
+    much area in small parts."""
     faces = np.asarray(surface.faces)
     edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
     _, uses = np.unique(edges, axis=0, return_counts=True)
@@ -520,31 +544,52 @@ def unclean_reasons(surface: trimesh.Trimesh) -> list[str]:
         reasons.append(f"{int(np.count_nonzero(uses > 2))} non-manifold edges")
     labels = trimesh.graph.connected_component_labels(surface.face_adjacency, len(faces))
     part_area = np.bincount(labels, weights=surface.area_faces)
-    if len(part_area) > MAX_CLEAN_PARTS:
-        reasons.append(f"{len(part_area)} separate parts")
-    elif part_area.min() < MIN_PART_SHARE * part_area.sum():
-        reasons.append(f"a part of {100 * part_area.min() / part_area.sum():.2g} % of the area")
-    return reasons
+    small = part_area < part_area.sum() / n_target
+    if np.count_nonzero(~small) > MAX_CLEAN_PARTS:
+        reasons.append(f"{np.count_nonzero(~small)} separate parts")
+    small_share = float(part_area[small].sum() / part_area.sum())
+    if small_share > MAX_SMALL_PART_SHARE:
+        reasons.append(f"{np.count_nonzero(small)} parts smaller than a patch "
+                       f"({100 * small_share:.2g} % of the area)")
+    left_out = small[labels]
+    record = {"small_parts_left_out": int(np.count_nonzero(small)),
+              "small_parts_faces": int(np.count_nonzero(left_out)),
+              "small_parts_area_m2": float(part_area[small].sum())}
+    if reasons or not left_out.any():
+        return surface, reasons, record
+    kept = surface.copy()
+    kept.update_faces(~left_out)
+    kept.remove_unreferenced_vertices()
+    log.info("left out %d parts smaller than a patch (%d faces, %.3g m^2)",
+             record["small_parts_left_out"], record["small_parts_faces"],
+             record["small_parts_area_m2"])
+    return kept, reasons, record
 
 
-def make_patches(target: trimesh.Trimesh, ground: np.ndarray, n_target: int
-                 ) -> tuple[remesh.RemeshResult, dict[str, Any]]:
-    """Patches of the visible surface of ``target`` (world frame, hidden faces dropped) less its
-    ``ground`` (F,) faces, about ``n_target`` of them.
+def make_patches(target: trimesh.Trimesh, ground: np.ndarray, hidden: np.ndarray,
+                 n_target: int) -> tuple[remesh.RemeshResult, dict[str, Any]]:
+    """About ``n_target`` patches of the visible surface of ``target`` (world frame, repaired):
+    its faces less the ``ground`` (F,) and ``hidden`` (F,) ones.
 
-    A clean surface (no reason from unclean_reasons) is remeshed directly; when it is not clean,
-    or the direct patches miss the targets of remesh.quality_shortfalls, the patches are made
-    from a closed proxy of the outer surface (exterior.outer_proxy at a spacing of PROXY_SPACING
-    patch edges) instead. Returns the patches and a record: path ("direct" | "proxy"), why, the
-    proxy's grid, and the patches' distance to the target surface (median, p90, mean, max; m).
+    A clean surface (direct_surface: no reason) is remeshed directly, hidden faces included so
+    that their edges crowd no small triangles, and the patches nearest a hidden face dropped;
+    when it is not clean, or the direct patches miss the targets of
+    remesh.quality_shortfalls, the patches are made from a closed proxy of the outer surface
+    (exterior.outer_proxy, PROXY_OFFSET patch edges off it) instead, its ground cap dropped.
+    Returns the patches and a record: path ("direct" | "proxy"), why, the proxy's grid, and
+    the patches' distance to the visible target (median, p90, mean, max; m).
     """
+    visible = target.copy()
+    visible.update_faces(~hidden)
     surface = target.copy()
     surface.update_faces(~ground)
     surface.remove_unreferenced_vertices()
-    reasons = unclean_reasons(surface)
+    direct, reasons, left_out = direct_surface(surface, n_target)
     if not reasons:
+        hidden_faces = hidden[~ground]
         try:
-            result = remesh.remesh_patches(surface, n_target)
+            result = _remesh_dropping(direct, n_target, remesh.COUNT_TOLERANCE,
+                                      lambda r: _nearest_hidden(r, surface, hidden_faces))
         except ValueError as exc:
             reasons = [f"the direct remesh failed ({_one_line(exc)})"]
         else:
@@ -552,38 +597,60 @@ def make_patches(target: trimesh.Trimesh, ground: np.ndarray, n_target: int
             if not misses:
                 return result, {
                     "path": "direct",
-                    "distance_to_target_m": remesh.surface_distance(result.mesh(), target),
+                    **left_out,
+                    "distance_to_target_m": remesh.surface_distance(result.mesh(), visible),
                 }
             reasons = [f"the direct remesh gave {'; '.join(misses)}"]
     log.info("patches from a closed proxy of the outer surface: %s", "; ".join(reasons))
-    length = remesh.target_edge_length(float(surface.area), n_target)
+    length = remesh.target_edge_length(float(surface.area_faces[~hidden[~ground]].sum()),
+                                       n_target)
     try:
-        proxy = exterior.outer_proxy(target, PROXY_OFFSET * length, PROXY_SPACING * length)
+        proxy = exterior.outer_proxy(visible, PROXY_OFFSET * length, PROXY_SPACING * length)
         # the proxy's area, not the input's (which counts covered and doubled faces), sets the
         # patch edge: an edge off by more than a tenth is worth a second pass
         proxy_length = remesh.target_edge_length(float(proxy.mesh().area), n_target)
         if abs(proxy_length - length) > 0.1 * length:
-            proxy = exterior.outer_proxy(target, PROXY_OFFSET * proxy_length,
+            proxy = exterior.outer_proxy(visible, PROXY_OFFSET * proxy_length,
                                          PROXY_SPACING * proxy_length)
     except ValueError as exc:
         raise InputError(f"no outer surface to cover ({_one_line(exc)})") from exc
-    closed = proxy.mesh()
     cap_height = 0.05 * proxy.spacing_m
-    request = n_target
-    for _ in range(3):  # the cap's share of the patches is known only after remeshing
-        whole = remesh.remesh_patches(closed, request, tolerance=PROXY_COUNT_TOLERANCE)
-        result = remesh.drop_faces(whole, exterior.ground_cap(whole.vertices, whole.faces,
-                                                              cap_height))
-        if abs(len(result.faces) - n_target) <= PROXY_COUNT_TOLERANCE * n_target:
-            break
-        request = max(4, round(request * n_target / max(len(result.faces), 1)))
+    result = _remesh_dropping(proxy.mesh(), n_target, PROXY_COUNT_TOLERANCE,
+                              lambda r: exterior.ground_cap(r.vertices, r.faces, cap_height))
     return result, {
         "path": "proxy",
         "why": reasons,
         "proxy": {"spacing_m": proxy.spacing_m, "offset_m": proxy.offset_m,
                   "n_faces": int(len(proxy.faces))},
-        "distance_to_target_m": remesh.surface_distance(result.mesh(), target),
+        "distance_to_target_m": remesh.surface_distance(result.mesh(), visible),
     }
+
+
+def _remesh_dropping(mesh: trimesh.Trimesh, n_target: int, tolerance: float,
+                     drop: Callable[[remesh.RemeshResult], np.ndarray]) -> remesh.RemeshResult:
+    """remesh_patches of ``mesh`` less the faces ``drop`` marks (F,) bool, with the request
+    corrected (at most twice) until ``n_target`` faces are left within ``tolerance``: what is
+    dropped is known only after remeshing."""
+    request = n_target
+    for _ in range(3):
+        whole = remesh.remesh_patches(mesh, request, tolerance=tolerance)
+        mask = drop(whole)
+        result = remesh.drop_faces(whole, mask) if mask.any() else whole
+        if abs(len(result.faces) - n_target) <= tolerance * n_target:
+            break
+        request = max(4, round(request * n_target / max(len(result.faces), 1)))
+    return result
+
+
+def _nearest_hidden(result: remesh.RemeshResult, surface: trimesh.Trimesh,
+                    hidden: np.ndarray) -> np.ndarray:
+    """Patches (F,) of ``result`` whose centroid is nearest a ``hidden`` (S,) face of
+    ``surface``."""
+    if not hidden.any():
+        return np.zeros(len(result.faces), dtype=bool)
+    centroids = result.vertices[result.faces].mean(axis=1)
+    _, _, nearest = trimesh.proximity.closest_point(surface, centroids)
+    return hidden[nearest]
 
 
 def ground_faces(mesh: trimesh.Trimesh, diagonal: float) -> np.ndarray:
@@ -661,14 +728,15 @@ def build_scene(
     timings["hidden_s"] = time.perf_counter() - t0
     visible = _drop_faces(repaired, hidden.hidden)
     target = visible.mesh
-    ground = ground[~hidden.hidden]
+    ground_all, ground = ground, ground[~hidden.hidden]
     if ground.any():
         log.info("%d ground-contact faces are not part of the surface to cover",
                  int(np.count_nonzero(ground)))
 
     t0 = time.perf_counter()
     try:
-        result, patch_record = make_patches(target, ground, settings.patches)
+        result, patch_record = make_patches(repaired.mesh, ground_all, hidden.hidden,
+                                            settings.patches)
     except InputError as exc:
         raise InputError(exc.problem, mesh_path) from exc
     patches = result.mesh()
