@@ -7,6 +7,7 @@ import scipy.sparse as sp
 from vpsim.cover import (
     CoverProblem,
     PairRule,
+    Tally,
     greedy_cover,
     greedy_multicover,
     ilp_multicover,
@@ -225,3 +226,35 @@ def test_ilp_with_the_rule_on_a_pool_keeps_the_rule_and_reports_both_bounds():
     assert problem.feasible(result.selected) and result.count <= len(warm)
     assert result.model["pool"] == max(25, len(warm))
     assert result.model["plain_lp_bound"] <= result.count + 1e-6
+
+
+@pytest.mark.parametrize("paired", [False, True])
+def test_tally_counts_match_a_recount_through_moves_and_rollbacks(paired):
+    for problem, _ in small_problems(31 + paired, 10, paired):
+        rng = np.random.default_rng(problem.shape[0])
+        tally = Tally(problem)
+        for step in range(30):
+            if step % 10 == 0:
+                tally.checkpoint() if tally._log is None else tally.rollback()
+            row = int(rng.integers(problem.shape[0]))
+            if tally.mask[row]:
+                tally.remove(row)
+            else:
+                tally.add(row)
+            rows = np.flatnonzero(tally.mask)
+            full = problem.counts(rows)
+            assert np.array_equal(tally.count[problem.coverable], full[problem.coverable])
+            assert np.array_equal(tally.result(rows).counts, full)
+        if tally._log is not None:
+            tally.rollback()
+
+
+def test_a_large_random_instance_keeps_its_greedy_and_improved_covers_feasible():
+    rng = np.random.default_rng(12)
+    a, positions, centroids = random_instance(rng, 400, 600, density=0.08)
+    problem = CoverProblem(a, 2, PairRule.from_geometry(a, positions, centroids, (5.0, 40.0)))
+    greedy = greedy_cover(problem)
+    assert np.array_equal(greedy.counts, problem.counts(greedy.selected))
+    rows, stats = improve_cover(problem, greedy.selected, rounds=50, seed=3)
+    assert problem.feasible(rows) and len(rows) <= len(greedy.selected)
+    assert stats.stopped == "converged"

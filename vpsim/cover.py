@@ -162,11 +162,15 @@ class PairRule:
         return float(np.cos(self.hi_rad)), float(np.cos(self.lo_rad))
 
     def valid(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Whether entries ``a`` (K,) and ``b`` (K,) (same patch) form a valid pair, (K,).
-        Symmetric to the last bit (products commute; the sum runs over x, y, z in order), so
-        a pair tested from either side gets the same answer."""
+        """Whether entries ``a`` (K,) and ``b`` (K,) (same patch) form a valid pair, (K,)."""
+        return self.accepts(self.rays.take(a, axis=0), self.rays.take(b, axis=0))
+
+    def accepts(self, ray_a: np.ndarray, ray_b: np.ndarray) -> np.ndarray:
+        """Whether rays ``ray_a`` (K, 3) and ``ray_b`` (K, 3) (rows of ``rays``) make a valid
+        angle, (K,). Symmetric to the last bit (products commute; the sum runs over x, y, z
+        in order), so a pair tested from either side gets the same answer."""
         lo, hi = self.cos_range
-        dot = np.einsum("ij,ij->i", self.rays.take(a, axis=0), self.rays.take(b, axis=0))
+        dot = np.einsum("ij,ij->i", ray_a, ray_b)
         return (dot >= lo) & (dot <= hi)
 
 
@@ -363,7 +367,8 @@ class Tally:
 
     ``mask`` (M,) bool the selection; ``count`` (N,) int64 its requirement counts at the
     coverable patches (0 elsewhere). With the pair rule, ``table`` (N, W) holds each coverable
-    patch's selected entries in its first ``fill`` (N,) slots (-1 after), and for the
+    patch's selected entries in its first ``fill`` (N,) slots (-1 after), ``table_rays``
+    (N, W, 3) their rays (read in slot order, not gathered from all rays), and for the
     selected entries (nnz,) ``partners`` (int32) counts their selected valid partners and
     ``partner_sum`` (int64) sums those partners' entries (the partner's entry where
     ``partners`` is 1); both are 0 at unselected entries.
@@ -377,6 +382,7 @@ class Tally:
         self.count = np.zeros(n, dtype=np.int64)
         paired = nnz if problem.paired else 0
         self.table = np.full((n if problem.paired else 0, 8), -1, dtype=np.int64)
+        self.table_rays = np.zeros((*self.table.shape, 3), dtype=np.float32)
         self.fill = np.zeros(n, dtype=np.int64)
         self.partners = np.zeros(paired, dtype=np.int32)
         self.partner_sum = np.zeros(paired, dtype=np.int64)
@@ -428,11 +434,12 @@ class Tally:
         total = int(fill.sum())
         if total == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-        first = np.repeat(patch * self.table.shape[1] - (np.cumsum(fill) - fill), fill)
-        other = self.table.take(first + np.arange(total))
-        ok = p.rule.valid(np.repeat(entries, fill), other)
+        slot = (np.repeat(patch * self.table.shape[1] - (np.cumsum(fill) - fill), fill)
+                + np.arange(total))
+        ok = p.rule.accepts(np.repeat(p.rule.rays.take(entries, axis=0), fill, axis=0),
+                            self.table_rays.reshape(-1, 3).take(slot, axis=0))
         where = np.repeat(np.arange(len(entries)), fill)
-        return where[ok], other[ok]
+        return where[ok], self.table.take(slot[ok])
 
     def add(self, row: int, pairs: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Select ``row`` (not selected yet); ``pairs``: its :meth:`_pairs_with` when known."""
@@ -441,7 +448,7 @@ class Tally:
         patches, own = self._row(row)
         if not p.paired:
             self.count[patches] += 1
-        else:
+        elif len(patches):
             where, other = self._pairs_with(own) if pairs is None else pairs
             pairs = (where, other)
             newly = other[self.partners[other] == 0]  # selected views the row pairs up
@@ -452,11 +459,12 @@ class Tally:
             np.add.at(self.partner_sum, own[where], other)
             self.count[patches] += self.partners[own] > 0
             slot = self.fill[patches]
-            if len(slot) and slot.max() >= self.table.shape[1]:
-                grown = np.full((len(self.table), 2 * self.table.shape[1]), -1, dtype=np.int64)
-                grown[:, :self.table.shape[1]] = self.table
-                self.table = grown
+            width = self.table.shape[1]
+            if len(slot) and slot.max() >= width:
+                self.table = np.pad(self.table, ((0, 0), (0, width)), constant_values=-1)
+                self.table_rays = np.pad(self.table_rays, ((0, 0), (0, width), (0, 0)))
             self.table[patches, slot] = own
+            self.table_rays[patches, slot] = p.rule.rays[own]
             self.fill[patches] += 1
         if self._log is not None:
             self._log.append((row, True, pairs))
@@ -468,11 +476,12 @@ class Tally:
         patches, own = self._row(row)
         if not p.paired:
             self.count[patches] -= 1
-        else:
-            width = int(self.fill[patches].max(initial=0))
+        elif len(patches):
+            width = int(self.fill[patches].max())
             slot = np.argmax(self.table[patches, :width] == own[:, None], axis=1)
             last = self.fill[patches] - 1
             self.table[patches, slot] = self.table[patches, last]
+            self.table_rays[patches, slot] = self.table_rays[patches, last]
             self.table[patches, last] = -1
             self.fill[patches] -= 1
             self.count[patches] -= self.partners[own] > 0
@@ -486,6 +495,16 @@ class Tally:
             np.subtract.at(self.count, p.entry_patch[lost], 1)
         if self._log is not None:
             self._log.append((row, False, pairs))
+
+    def result(self, rows: np.ndarray) -> CoverResult:
+        """The CoverResult of the selection, whose rows are ``rows`` (K,) in this order; the
+        counts outside the coverable patches are counted afresh."""
+        p = self.problem
+        counts = self.count.copy()
+        rest = np.flatnonzero(p.need == 0)
+        counts[rest] = p.counts_at(self.mask, rest)
+        views = p.view_counts(rows) if p.paired else None
+        return CoverResult(rows, counts, p.coverable, p.gamma, p.requirement, views)
 
     def open_patches(self, patches: np.ndarray) -> np.ndarray:
         """The coverable ones of ``patches`` (K,) whose requirement is not met yet."""
@@ -559,11 +578,13 @@ def _open_gains(tally: Tally, patches: np.ndarray) -> tuple[np.ndarray, np.ndarr
         total = int(pairs.sum())
         after = count.copy()
         if total:
-            first = np.repeat(np.repeat(patches * tally.table.shape[1], size)
-                              - (np.cumsum(pairs) - pairs), pairs)
-            other = tally.table.take(first + np.arange(total))
+            slot = (np.repeat(np.repeat(patches * tally.table.shape[1], size)
+                              - (np.cumsum(pairs) - pairs), pairs) + np.arange(total))
             mine = np.repeat(entries, pairs)
-            ok = p.rule.valid(mine, other) & (mine != other)
+            other = tally.table.take(slot)
+            ok = p.rule.accepts(np.repeat(p.rule.rays.take(entries, axis=0), pairs, axis=0),
+                                tally.table_rays.reshape(-1, 3).take(slot, axis=0))
+            ok &= mine != other
             where = np.repeat(np.arange(len(entries)), pairs)[ok]
             unpaired = tally.partners[other[ok]] == 0
             after += np.bincount(where, minlength=len(entries)) > 0
@@ -592,7 +613,7 @@ def greedy_cover(problem: CoverProblem) -> CoverResult:
         return greedy_multicover(problem.csr, problem.gamma)
     tally = Tally(problem)
     added = complete_cover(tally, np.flatnonzero(problem.need > 0), tally.mask.copy())
-    return problem.result(np.array(added, dtype=np.int64))
+    return tally.result(np.array(added, dtype=np.int64))
 
 
 def complete_cover(tally: Tally, patches: np.ndarray, banned: np.ndarray,
@@ -823,7 +844,8 @@ def _first_swap(tally: Tally, order: list[int], timed_out) -> tuple[int, int, in
                           shape=(p.shape[1], k))
     hits = (p.csr_counts @ short).toarray()  # (M, K) short patches of each row seen
     able = (hits == np.bincount(owner, minlength=k)[None, :]) & ~tally.mask[:, None]
-    common = able.T.astype(np.int32) @ able.astype(np.int32)  # (K, K)
+    stand = sp.csc_matrix(able, dtype=np.int32)  # few candidates fit each row
+    common = (stand.T @ stand).toarray()  # (K, K) candidates fitting both
     where = np.full(m, -1, dtype=np.int64)
     where[rows] = np.arange(k)
     current = np.array([r for r in dict.fromkeys(order) if tally.mask[r]], dtype=np.int64)

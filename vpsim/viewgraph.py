@@ -176,26 +176,27 @@ def connect_views(problem: CoverProblem, rows: np.ndarray, k: int,
 def _bridge(problem: CoverProblem, graph: ViewGraph, k: int,
             columns: dict[int, np.ndarray]) -> list[int]:
     """One repair step of :func:`connect_views`: the rows to add (1 or 2), or [].
-    ``columns``: each row's :func:`candidate_shared` column (M,) so far (added to)."""
+
+    ``columns``: each row's :func:`candidate_shared` column (M,) so far (added to). A single
+    bridge is joined to a component other than the largest, so the largest component's
+    rows are counted only against the candidates joined to another one, and against all
+    candidates only when no single bridge exists."""
     m = problem.shape[0]
-    missing = [int(r) for r in graph.rows if int(r) not in columns]
-    if missing:
-        columns.update(zip(missing, candidate_shared(problem, np.array(missing)).T,
-                           strict=True))
-    links = np.stack([columns[int(r)] for r in graph.rows], axis=1) >= k  # (M, K)
-    links[graph.rows] = False
     n_comp = graph.n_components
+    big = graph.labels == 0  # the largest component (labels go by decreasing size)
     joined = np.zeros((m, n_comp), dtype=bool)  # candidate joined to component
-    for c in range(n_comp):
-        joined[:, c] = links[:, graph.labels == c].any(axis=1)
+    _join(problem, graph, k, columns, ~big, joined)
+    near = np.flatnonzero(joined[:, 1:].any(axis=1))
+    rows = graph.rows[big]
+    joined[near, 0] = (candidate_shared(problem, rows, near) >= k).any(axis=1)
+    joined[graph.rows] = False
     sizes = np.bincount(graph.labels, minlength=n_comp)
     count = joined.sum(axis=1)
     if count.max(initial=0) >= 2:
         size = joined @ sizes
         best = np.lexsort((np.arange(m), -size, -count))[0]
         return [int(best)]
-    chosen = np.zeros(m, dtype=bool)
-    chosen[graph.rows] = True
+    links = _join(problem, graph, k, columns, np.ones(len(graph.rows), dtype=bool), joined)
     for comp in np.argsort(sizes, kind="stable"):  # smallest first
         first = np.flatnonzero(joined[:, comp])
         if len(first) == 0:
@@ -211,3 +212,23 @@ def _bridge(problem: CoverProblem, graph: ViewGraph, k: int,
         o, f = np.unravel_index(np.argmax(between), between.shape)  # first max: lowest rows
         return [int(first[f]), int(others[o])]
     return []
+
+
+def _join(problem: CoverProblem, graph: ViewGraph, k: int, columns: dict[int, np.ndarray],
+          which: np.ndarray, joined: np.ndarray) -> np.ndarray:
+    """Fill ``joined`` (M, C) for the components of the graph rows chosen by ``which`` (K,)
+    bool from their full columns (counted once, into ``columns``); returns the links (M, K)
+    (>= k shared patches; False for the rows not chosen and for the graph's own rows)."""
+    m = problem.shape[0]
+    chosen = [int(r) for r in graph.rows[which]]
+    missing = [r for r in chosen if r not in columns]
+    if missing:
+        columns.update(zip(missing, candidate_shared(problem, np.array(missing)).T,
+                           strict=True))
+    links = np.zeros((m, len(graph.rows)), dtype=bool)
+    for i in np.flatnonzero(which):
+        links[:, i] = columns[int(graph.rows[i])] >= k
+    links[graph.rows] = False
+    for c in np.unique(graph.labels[which]):
+        joined[:, c] = links[:, graph.labels == c].any(axis=1)
+    return links
