@@ -124,7 +124,7 @@ def parts() -> trimesh.Trimesh:
 
 def sphere_500k() -> trimesh.Trimesh:
     """A noisy sphere of about 500k faces."""
-    return _noisy_sphere(trimesh.creation.uv_sphere(count=[501, 501]))
+    return _noisy_sphere(trimesh.creation.uv_sphere(count=[354, 354]))
 
 
 MESHES: dict[str, tuple[Callable[[], trimesh.Trimesh], int]] = {

@@ -1,7 +1,11 @@
+import warnings
+
 import numpy as np
 import trimesh
 
+from vpsim import sampling
 from vpsim.sampling import (
+    feasible,
     points_in_view_cones,
     sample_in_view_cones,
     sample_positions,
@@ -108,3 +112,40 @@ def test_cone_sampling_gives_each_patch_its_share_even_a_hard_one():
     in_hard_cone = -rel[:, 2] >= np.cos(np.radians(60)) * np.linalg.norm(rel, axis=1)
     assert in_hard_cone.sum() == 20  # half of them serve the hard patch
     assert np.all(points[:, 2] > 0)
+
+
+def test_a_closed_shell_with_a_small_hole_has_no_space_inside_and_tests_few_positions(
+        monkeypatch):
+    # a 6 m sphere missing a few faces: open, so the voxel fill leaks inside through the
+    # hole; the inside piece (farther than FOD min from the shell) is judged and dropped
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=3.0)
+    sphere.apply_translation([0, 0, 4.0])
+    holed = sphere.submesh([np.flatnonzero(sphere.face_normals[:, 2] < 0.995)], append=True)
+    assert not holed.is_watertight
+    space = sampling_space(holed, 0.5, 2.0, 0.0)
+    centres = space.voxel_centres(space.voxels)
+    assert np.all(np.linalg.norm(centres - [0, 0, 4.0], axis=1) > 3.0)
+    assert space.ambiguous is None
+    tested = []
+    original = sampling.winding_numbers
+    monkeypatch.setattr(sampling, "winding_numbers",
+                        lambda mesh, points: tested.append(len(points)) or original(mesh, points))
+    points = sample_positions(space, holed, 1000, np.random.default_rng(3))
+    assert len(points) == 1000 and sum(tested) < 500  # only positions near FOD min
+
+
+def test_non_finite_positions_and_degenerate_patches_are_infeasible_without_warnings():
+    box = trimesh.creation.box((2.0, 2.0, 2.0))
+    box.apply_translation([0, 0, 1.0])
+    space = sampling_space(box, 0.3, 3.0, 0.0)
+    points = np.array([[np.nan, 0.0, 1.0], [np.inf, 0.0, 1.0], [0.0, 0.0, 3.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert feasible(box, points, 0.3, 3.0, 0.0, space).tolist() == [False, False, True]
+        # a zero-area patch (zero normal) and a NaN one get no cone and no candidates
+        centroids = np.array([[0.0, 0.0, 2.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]])
+        normals = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [np.nan, 0.0, 0.0]])
+        got = sample_in_view_cones(space, box, centroids, normals, np.radians(60), 30,
+                                   np.random.default_rng(0))
+    assert len(got) == 30 and np.isfinite(got).all()
+    assert np.all(got[:, 2] >= 2.0 + 0.3 * np.cos(np.radians(60)) - 1e-9)
