@@ -28,14 +28,17 @@ def potential_directions(positions: np.ndarray, attractors: np.ndarray, radius_m
     step = max(1, 4_000_000 // max(1, len(attractors)))
     for lo in range(0, len(positions), step):
         p = positions[lo:lo + step]
-        # |a - p|^2 by expansion: (C, K) without forming (C, K, 3) differences
-        sq = np.maximum(attractor_sq[None, :] - 2.0 * p @ attractors.T
-                        + np.einsum("ci,ci->c", p, p)[:, None], 0.0)
-        dist = np.sqrt(sq)
-        pull = np.where((dist < radius_m) & (dist > 0),
-                        weights / np.maximum(dist, 1e-12) ** 3, 0.0)  # |F| / d, (C, K)
-        force[lo:lo + step] = pull @ attractors - pull.sum(axis=1, keepdims=True) * p
+        # |a - p|^2 by expansion, in place: (C, K) without forming (C, K, 3) differences
+        sq = p @ attractors.T
+        sq *= -2.0
+        sq += attractor_sq[None, :]
+        sq += np.einsum("ci,ci->c", p, p)[:, None]
+        np.maximum(sq, 0.0, out=sq)
         nearest[lo:lo + step] = np.argmin(sq, axis=1)
+        dist = np.sqrt(sq)
+        pull = np.divide(weights, dist * sq, out=np.zeros_like(sq),
+                         where=(dist < radius_m) & (dist > 0))  # |F| / d = w / d^3, (C, K)
+        force[lo:lo + step] = pull @ attractors - pull.sum(axis=1, keepdims=True) * p
     length = np.linalg.norm(force, axis=1)
     empty = length <= 1e-300
     if empty.any():
