@@ -2,11 +2,14 @@
 four settings, gamma = 1) and statue (Table II's two settings, gamma = 2), over several seeds.
 
     python scripts/bench_paper_tables.py [--seeds 5] [--work DIR] [--json FILE]
+                                         [--scenes tower statue] [--default-scenes ...]
 
 Prints n_res and delta (mean +- sd) per method in the paper's layout, the share of coverable
 patches each method covers, the time split (candidates, visibility, cover), the visibility
-throughput (viewpoint x patch pairs per second), and the headline run (`vpsim plan statue`,
-whole stage, in a fresh process) with its wall time and peak memory.
+throughput (viewpoint x patch pairs per second), the headline run (`vpsim plan statue`,
+whole stage, in a fresh process) with its wall time and peak memory, and the default planner
+(triangulation rule, view graph, improvement) with every method on the built-in scenes, its
+cover split into the iterations' greedy covers, the improvement and the view graph.
 
 "Coverable" (for one setting): a patch seen by >= gamma viewpoints among all candidates that
 all methods and seeds generated for that setting, under the same visibility model.
@@ -55,11 +58,16 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--work", type=Path, default=None, help="folder for the runs")
     parser.add_argument("--json", type=Path, default=None, help="also write results here")
-    parser.add_argument("--scenes", nargs="*", default=list(TABLES))
+    parser.add_argument("--scenes", nargs="*", default=list(TABLES),
+                        help="scenes of the paper's tables (none: skip the tables)")
+    parser.add_argument("--default-scenes", nargs="*", default=list(DEFAULT_SCENES),
+                        help="built-in scenes planned with the default planner")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     work = args.work or Path(tempfile.mkdtemp(prefix="vpsim-bench-"))
-    results = {"headline": headline(work / "headline"), "settings": []}
+    results = {"headline": headline(work / "headline"),
+               "default_planner": default_planner(work / "default", args.default_scenes),
+               "settings": []}
     for scene_name in args.scenes:
         scene_file = load_scene_file(ROOT / "scenes" / f"{scene_name}.toml")
         scene_json = build_scene(scene_file.mesh, work / scene_name / "scene", scene_file.scene,
@@ -89,6 +97,7 @@ def main() -> int:
 
 
 PAPER = {"triangulation_angle_deg": None, "view_graph_min_shared": None, "improve": False}
+DEFAULT_SCENES = ("statue", "statue-field", "tower")
 
 
 def headline(out: Path) -> dict:
@@ -103,6 +112,24 @@ def headline(out: Path) -> dict:
             "patch_quality": {k: scene["patches"][k] for k in
                               ("area_cv", "min_angle_deg", "mean_min_angle_deg")},
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}
+
+
+def default_planner(work: Path, scenes: list[str]) -> list[dict]:
+    """`vpsim plan NAME --method M` with the default planner, each in a fresh process, one
+    folder per scene (its scene stage runs once, with the first method)."""
+    rows = []
+    for name in scenes:
+        for method in METHODS:
+            wall = vpsim("plan", name, "-o", str(work / name), "--method", method)
+            plan = json.loads((work / name / "plan.json").read_text())
+            cover = plan["details"]["cover"]
+            rows.append({"scene": name, "method": method, "wall_s": wall,
+                         "n_candidates": plan["n_candidates"],
+                         "n_viewpoints": plan["n_viewpoints"],
+                         "greedy_count": cover["greedy_count"], "coverage": plan["coverage"],
+                         "timings_s": plan["timings_s"], "cover_times_s": cover["times_s"],
+                         "improve": cover["improve"]})
+    return rows
 
 
 def summarise(scene_name: str, variant: str, gamma: int, runs: list[dict]) -> dict:
@@ -154,6 +181,18 @@ def print_tables(results: dict) -> None:
           f"peak RSS {h['peak_rss_mb']:.0f} MB; patches: area CV "
           f"{h['patch_quality']['area_cv']:.3f}, min angle "
           f"{h['patch_quality']['min_angle_deg']:.1f} deg")
+    print()
+    print("Default planner (5-40 deg pairs, view graph k = 10, improvement), fresh processes")
+    print(f"{'scene':12} {'method':9} {'cands':>6} {'cand s':>7} {'vis s':>6} {'cover s':>7} "
+          f"{'iter s':>6} {'impr s':>6} {'graph s':>7} {'plan s':>7} {'views':>9} {'cov %':>6}")
+    for r in results["default_planner"]:
+        t, c = r["timings_s"], r["cover_times_s"]
+        print(f"{r['scene']:12} {r['method']:9} {r['n_candidates']:6d} {t['candidates']:7.2f} "
+              f"{t['visibility']:6.2f} {t['cover']:7.2f} {c.get('iterations', 0):6.2f} "
+              f"{c.get('improve', 0):6.2f} {c.get('view_graph', 0):7.2f} {t['total']:7.2f} "
+              f"{r['greedy_count']:>4}->{r['n_viewpoints']:<4} {100 * r['coverage']:6.1f}")
+    print("iter s: the sampling iterations' greedy covers (problems included); views: greedy ->"
+          " final (after the improvement and the view graph)")
     print()
     header = (f"{'scene':7} {'setting':11} {'cov.':>6} | " + " | ".join(
         f"{m:^29}" for m in ("Sampling", "Offset", "SPH")) + " | paper (S / O / SPH)")

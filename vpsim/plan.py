@@ -57,7 +57,7 @@ from vpsim.visibility import Constraints, PatchArrays, RayCaster, may_see, visib
 log = logging.getLogger(__name__)
 
 PLAN_SCHEMA = artifacts.PLAN_SCHEMA
-PLAN_ALGORITHM_VERSION = 2  # bump when the planner's output for the same inputs changes
+PLAN_ALGORITHM_VERSION = 3  # bump when the planner's output for the same inputs changes
 SOLID_PROXY_FACES = 8_000
 
 
@@ -177,12 +177,13 @@ class Planner:
 
         The ILP runs here only, once, on all candidates: the sampling iterations attract
         patches by how many *candidates* see them, so their covers are only logged and the
-        greedy is enough there. Returns the cover, plan.json's "cover" record, its
-        "view_graph" block and warnings.
+        greedy is enough there. Returns the cover, plan.json's "cover" record (its times_s:
+        ``iterations`` the iterations' greedy covers with their problems, then each step
+        here), its "view_graph" block and warnings.
         """
         s = self.settings
         start = time.perf_counter()
-        times: dict[str, float] = {}
+        times: dict[str, float] = {"iterations": self.timings["cover"]}
         problem = self.problem(matrix, positions)
         times["problem"] = time.perf_counter() - start
         if greedy is None:
@@ -225,9 +226,11 @@ class Planner:
                 log.info("view graph: added %d viewpoints to connect it", len(graph.added))
             if repair and not graph.connected:
                 warnings.append(f"the view graph is not connected: {graph.note}")
+            record["times_s"]["view_graph"] = round(time.perf_counter() - t, 4)
         record["count_final"] = int(len(rows))
+        result = problem.result(rows)
         self.timings["cover"] += time.perf_counter() - start
-        return problem.result(rows), record, graph_record, warnings
+        return result, record, graph_record, warnings
 
     def _timed(self, key: str, start: float) -> None:
         self.timings[key] += time.perf_counter() - start
