@@ -14,6 +14,11 @@ Beyond the paper's greedy (Algorithm 3, :func:`greedy_multicover`):
   views that see it are paired (:data:`TRIANGULATION_REQUIREMENT`); for gamma = 2 that is
   exactly "the selected views of the patch hold a valid pair". Both solvers honour it.
 
+The greedy, the completions and the local search keep the selection's requirement counts in
+a :class:`Tally` that rows join and leave incrementally (the pairs a row makes with the selected
+views of its patches), and recompute gains only at patches whose requirement is still open;
+nothing loops in Python over patches or over candidates.
+
 Arrays: the visibility matrix A (M, N) is boolean CSR, M candidate viewpoints by N patches.
 "Entries" are A's nonzeros in CSC order (patch by patch, views ascending), shape (nnz,).
 A *requirement count* (N,) is what a patch's requirement is judged on: the number of selected
@@ -424,9 +429,9 @@ class Tally:
 
     def _pairs_with(self, entries: np.ndarray, patch: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray]:
-        """The valid pairs of ``entries`` (E,) (not in the table; at patches ``patch`` (E,)
-        when known) with the selected entries at their patches: (position in entries,
-        selected entry), both (P,)."""
+        """The valid pairs of ``entries`` (E,) (at patches ``patch`` (E,) when known) with
+        the other selected entries at their patches: (position in entries, selected entry),
+        both (P,)."""
         p = self.problem
         assert p.rule is not None
         patch = p.entry_patch[entries] if patch is None else patch
@@ -436,10 +441,12 @@ class Tally:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         slot = (np.repeat(patch * self.table.shape[1] - (np.cumsum(fill) - fill), fill)
                 + np.arange(total))
+        other = self.table.take(slot)
         ok = p.rule.accepts(np.repeat(p.rule.rays.take(entries, axis=0), fill, axis=0),
                             self.table_rays.reshape(-1, 3).take(slot, axis=0))
+        ok &= np.repeat(entries, fill) != other
         where = np.repeat(np.arange(len(entries)), fill)
-        return where[ok], self.table.take(slot[ok])
+        return where[ok], other[ok]
 
     def add(self, row: int, pairs: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Select ``row`` (not selected yet); ``pairs``: its :meth:`_pairs_with` when known."""
@@ -541,10 +548,10 @@ class Tally:
 
     def counts_adding(self, entries: np.ndarray, patch: np.ndarray | None = None
                       ) -> np.ndarray:
-        """For entries (E,) of unselected rows (at patches ``patch`` (E,) when known): the
-        requirement count of each entry's patch were its row added (E,) int64 (with the
-        rule: the row itself when it has a selected partner, plus the unpaired selected
-        views it pairs up)."""
+        """For entries (E,) (at patches ``patch`` (E,) when known): the requirement count of
+        each entry's patch were its row added (E,) int64 (with the rule: the row itself when
+        it has a selected partner, plus the unpaired selected views it pairs up); meaningful
+        for unselected rows."""
         p = self.problem
         patch = p.entry_patch[entries] if patch is None else patch
         count = self.count[patch]
@@ -568,27 +575,10 @@ def _open_gains(tally: Tally, patches: np.ndarray) -> tuple[np.ndarray, np.ndarr
     start = p.csc.indptr[patches]
     size = p.csc.indptr[patches + 1] - start
     entries = _ranges(start, start + size)
-    need = np.repeat(p.need[patches], size)
-    count = np.repeat(tally.count[patches], size)
-    after = count + 1
-    if p.paired:
-        assert p.rule is not None and p.has_partner is not None
-        fill = tally.fill[patches]
-        pairs = np.repeat(fill, size)  # tests per entry: the selected views of its patch
-        total = int(pairs.sum())
-        after = count.copy()
-        if total:
-            slot = (np.repeat(np.repeat(patches * tally.table.shape[1], size)
-                              - (np.cumsum(pairs) - pairs), pairs) + np.arange(total))
-            mine = np.repeat(entries, pairs)
-            other = tally.table.take(slot)
-            ok = p.rule.accepts(np.repeat(p.rule.rays.take(entries, axis=0), pairs, axis=0),
-                                tally.table_rays.reshape(-1, 3).take(slot, axis=0))
-            ok &= mine != other
-            where = np.repeat(np.arange(len(entries)), pairs)[ok]
-            unpaired = tally.partners[other[ok]] == 0
-            after += np.bincount(where, minlength=len(entries)) > 0
-            after += np.bincount(where[unpaired], minlength=len(entries))
+    patch = np.repeat(patches, size)
+    need = p.need[patch]
+    count = tally.count[patch]
+    after = tally.counts_adding(entries, patch)
     gain = (np.minimum(need, after) - np.minimum(need, count)).astype(np.float64)
     if p.paired:
         gain[(gain == 0) & (count < need) & p.has_partner[entries]] = START_CREDIT
