@@ -16,8 +16,8 @@ Beyond the paper's greedy (Algorithm 3, :func:`greedy_multicover`):
 
 The greedy, the completions and the local search keep the selection's requirement counts in
 a :class:`Tally` that rows join and leave incrementally (the pairs a row makes with the selected
-views of its patches), and recompute gains only at patches whose requirement is still open;
-nothing loops in Python over patches or over candidates.
+views of its patches), and recompute gains only at patches whose requirement is still open:
+they loop in Python over their moves only, never over patches or candidates.
 
 Arrays: the visibility matrix A (M, N) is boolean CSR, M candidate viewpoints by N patches.
 "Entries" are A's nonzeros in CSC order (patch by patch, views ascending), shape (nnz,).
