@@ -1,9 +1,10 @@
 """Plan-stage time on third-party-like meshes, built in code: every method, a fresh process.
 
 Each mesh is written to the work folder, then ``vpsim plan MESH -o DIR --height 1.6
---patches N --method M`` runs for each method on the same folder (the scene stage runs once,
-with the first method). The table gives the plan stage's split (candidates, visibility,
-cover) from plan.json, the whole command's wall time and the process's peak memory.
+--patches N --method M`` (statue settings) runs for each method on the same folder (the scene
+stage runs once, with the first method). The table gives the plan stage's split (candidates,
+visibility, cover) from plan.json, the whole command's wall time and the process's peak
+memory (of the scene stage too, where it ran).
 
     python scripts/bench_plan_meshes.py [--work DIR] [--meshes torus-knot blob ...]
                                         [--methods sampling offset sphere] [--json FILE]
@@ -12,8 +13,10 @@ Meshes (scaled to 1.6 m by ``--height``): ``torus-knot`` (a (2, 3) knot tube, 9.
 ``blob`` (a noisy sphere, 20k faces), ``gear`` (an upright spur gear with a bore, from
 manifold3d), ``soup`` (the blob with every face's vertices apart, as a textured mesh's UV
 seams leave it: not watertight to the planner), ``parts`` (a figure of 12 overlapping closed
-pieces, as a convex decomposition leaves it) and ``sphere-500k`` (a noisy 500k-face sphere
-planned at 10,000 patches; not in the default set).
+pieces, as a convex decomposition leaves it), ``site`` (a 100 m site of 400 boxes and 300
+loose panels, planned in metres with Table I's settings: gamma 1, FOD 1-100 m, 90 deg, 20 mm)
+and ``sphere-500k`` (a noisy 500k-face sphere planned at 10,000 patches; not in the default
+set).
 """
 
 from __future__ import annotations
@@ -122,21 +125,45 @@ def parts() -> trimesh.Trimesh:
     return trimesh.util.concatenate(pieces)
 
 
+def site(boxes: int = 400, panels: int = 300, size: float = 100.0) -> trimesh.Trimesh:
+    """A site of disconnected parts: boxes of 2-10 m (overlapping where they fall so) and
+    upright single-triangle panels, on a ``size`` m square."""
+    rng = np.random.default_rng(1)
+    parts = []
+    for _ in range(boxes):
+        corner = np.append(rng.uniform(0.0, size - 10.0, 2), 0.0)
+        parts.append(trimesh.creation.box(
+            bounds=[corner, corner + rng.uniform([2.0, 2.0, 2.0], [10.0, 10.0, 15.0])]))
+    for _ in range(panels):
+        base = np.append(rng.uniform(0.0, size, 2), 0.0)
+        along = np.append(rng.normal(size=2), 0.0)
+        along *= rng.uniform(1.0, 4.0) / np.linalg.norm(along)
+        triangle = np.array([base, base + along, base + along / 2 + [0.0, 0.0, 3.0]])
+        parts.append(trimesh.Trimesh(triangle, [[0, 1, 2]], process=False))
+    return trimesh.util.concatenate(parts)
+
+
 def sphere_500k() -> trimesh.Trimesh:
     """A noisy sphere of about 500k faces."""
     return _noisy_sphere(trimesh.creation.uv_sphere(count=[354, 354]))
 
 
-MESHES: dict[str, tuple[Callable[[], trimesh.Trimesh], int]] = {
-    "torus-knot": (torus_knot, 2500), "blob": (blob, 2500), "gear": (gear, 2500),
-    "soup": (soup, 2500), "parts": (parts, 2500), "sphere-500k": (sphere_500k, 10_000)}
-DEFAULT = ("torus-knot", "blob", "gear", "soup", "parts")
+STATUE = ("--height", "1.6")
+TABLE_I = ("--scale", "1", "--gamma", "1", "--fod", "1,100", "--max-incidence", "90",
+           "--focal-35mm", "20")
+MESHES: dict[str, tuple[Callable[[], trimesh.Trimesh], int, tuple[str, ...]]] = {
+    "torus-knot": (torus_knot, 2500, STATUE), "blob": (blob, 2500, STATUE),
+    "gear": (gear, 2500, STATUE), "soup": (soup, 2500, STATUE),
+    "parts": (parts, 2500, STATUE), "site": (site, 2500, TABLE_I),
+    "sphere-500k": (sphere_500k, 10_000, STATUE)}
+DEFAULT = ("torus-knot", "blob", "gear", "soup", "parts", "site")
 
 
-def run_plan(mesh: Path, out: Path, method: str, patches: int) -> dict:
+def run_plan(mesh: Path, out: Path, method: str, patches: int, options: tuple[str, ...]
+             ) -> dict:
     """One ``vpsim plan`` in a fresh process: its wall time, peak RSS and plan.json."""
     command = [sys.executable, "-m", "vpsim.cli", "-q", "plan", str(mesh), "-o", str(out),
-               "--height", "1.6", "--patches", str(patches), "--method", method]
+               *options, "--patches", str(patches), "--method", method]
     start = time.perf_counter()
     child = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL)
     _, status, usage = os.wait4(child.pid, 0)
@@ -163,7 +190,7 @@ def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
     rows = []
     for name in args.meshes:
-        build, patches = MESHES[name]
+        build, patches, options = MESHES[name]
         folder = args.work / name
         folder.mkdir(parents=True, exist_ok=True)
         mesh_path = folder / f"{name}.ply"
@@ -172,7 +199,7 @@ def main() -> int:
         log.info("%s: %d faces, watertight %s", name, len(mesh.faces), mesh.is_watertight)
         for method in args.methods:
             row = {"mesh": name, "faces": len(mesh.faces),
-                   **run_plan(mesh_path, folder / "run", method, patches)}
+                   **run_plan(mesh_path, folder / "run", method, patches, options)}
             rows.append(row)
             log.info("%s %s: plan %.2f s (candidates %.2f, visibility %.2f, cover %.2f), "
                      "%d views, coverage %.3f, peak %.0f MB", name, method, row["total_s"],
