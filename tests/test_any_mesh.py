@@ -116,13 +116,17 @@ def test_a_huge_mesh_lands_on_the_patch_count(tmp_path: Path) -> None:
     assert info["render"]["n_faces"] <= 2 * (info["render"]["atlas_size"] // 16) ** 2
 
 
-def test_the_render_atlas_grows_or_the_render_mesh_is_decimated(tmp_path: Path) -> None:
-    soup = site_soup(n_boxes=1200, n_triangles=800)  # 15,200 faces: more than a 512^2 atlas holds
-    info = _build(soup, tmp_path, 400)
-    assert info["render"]["atlas_size"] > 256
-    assert info["render"]["n_faces"] <= 2 * (info["render"]["atlas_size"] // 16) ** 2
-    image = Image.open(tmp_path / "scene" / "texture.png")
-    assert image.size == (info["render"]["atlas_size"],) * 2
+def test_a_part_soup_is_decimated_to_fit_the_render_atlas(tmp_path: Path) -> None:
+    soup = site_soup(n_boxes=1200, n_triangles=800)  # 15,200 faces of 2,000 parts
+    info = _build(soup, tmp_path, 400)  # a 256^2 atlas holds 512 faces
+    assert info["render"]["atlas_size"] == 256
+    assert info["render"]["decimated_from"] == info["target"]["n_faces"]
+    assert info["render"]["n_faces"] <= 512
+    render = trimesh.load(tmp_path / "scene" / "render.obj", process=False, force="mesh")
+    assert len(render.faces) == info["render"]["n_faces"]
+    # decimated, the render mesh still spans the site
+    assert np.allclose(render.bounds[:, :2], np.asarray(info["bounds"])[:, :2],
+                       atol=0.1 * info["diagonal_m"])
 
 
 @pytest.fixture()
@@ -226,3 +230,33 @@ def test_a_site_soup_plans_with_table_one_settings(tmp_path: Path) -> None:
     assert abs(plan["scene"]["n_patches"] - 500) <= 50
     assert plan["coverage"] > 0.9
     assert len(plan["viewpoints"]) > 0
+
+
+ODD_MESHES = {
+    "one triangle": ([[0, 0, 0], [1, 0, 0], [0, 0, 1]], [[0, 1, 2]]),
+    "a plate on the ground, facing up": ([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]],
+                                         [[0, 1, 2], [0, 2, 3]]),
+    "a sliver": ([[0, 0, 0], [10, 0, 0], [5, 1e-7, 0.5]], [[0, 1, 2]]),
+    "a non-manifold fan": ([[0, 0, 0], [1, 0, 0], [0, 0, 1], [0, 1, 0], [0, -1, 0], [1, 1, 1]],
+                           [[0, 1, 2], [0, 1, 3], [0, 1, 4], [0, 1, 5]]),
+}
+
+
+@pytest.mark.parametrize("patches", [50, 600])
+@pytest.mark.parametrize("name", [*ODD_MESHES, "random triangles", "five copies of a box"])
+def test_odd_meshes_give_patches_or_one_clear_error(tmp_path: Path, name: str, patches: int
+                                                    ) -> None:
+    rng = np.random.default_rng(0)
+    if name == "random triangles":
+        mesh = trimesh.Trimesh(rng.uniform(0, 10, (300, 3)), rng.integers(0, 300, (200, 3)))
+    elif name == "five copies of a box":
+        mesh = trimesh.util.concatenate([trimesh.creation.box()] * 5)
+    else:
+        mesh = trimesh.Trimesh(*ODD_MESHES[name])
+    try:
+        info = _build(mesh, tmp_path, patches)
+    except InputError as exc:  # bad input is fine, named and on one line; nothing else is
+        assert "mesh.ply" in str(exc) and "\n" not in str(exc)
+        return
+    assert info["patches"]["n_patches"] > 0
+    assert (tmp_path / "scene" / "patches.ply").is_file()

@@ -215,9 +215,9 @@ def test_scene_folder_contents_and_round_trip(tmp_path: Path) -> None:
     assert np.allclose(info["bounds"], [[-1, -1, 0], [1, 1, 2]], atol=1e-6)
     assert info["diagonal_m"] == pytest.approx(np.sqrt(12))
     assert np.array(info["transform"]).shape == (4, 4)
-    # the 1,280 faces do not fit a 256^2 atlas: it grows to the next size that holds them
-    assert info["render"]["atlas_size"] == 512
-    assert Image.open(out / "texture.png").size == (512, 512)
+    # the 1,280 faces do not fit a 256^2 atlas: the render mesh is decimated to fit
+    assert info["render"]["atlas_size"] == 256 and info["render"]["decimated_from"] == 1280
+    assert Image.open(out / "texture.png").size == (256, 256)
     scene = load_scene(out)
     again = load_scene(json_path)
     assert np.array_equal(scene.patch_corners, again.patch_corners)

@@ -24,8 +24,10 @@ log = logging.getLogger(__name__)
 DECIMATE_ABOVE = 20
 #: ... down to this many times the target face count.
 DECIMATE_TO = 10
-#: Inputs with longer edges than this fraction of the target edge length are split first.
+#: Inputs with longer edges than this fraction of the target edge length are split first ...
 REFINE_TO = 0.5
+#: ... into at most this many faces (longer edges stay where more would be needed)
+REFINE_BUDGET = 2_000_000
 #: After the feature-preserving pass, faces with a smaller angle (deg) than this, or an area
 #: outside [BAD_AREA_LO, BAD_AREA_HI] times the target area, are remeshed again (with their
 #: neighbours) without feature preservation: details smaller than L cannot be kept by
@@ -138,7 +140,7 @@ def remesh_patches(
     mesh: trimesh.Trimesh,
     n_target: int,
     tolerance: float = 0.10,
-    max_passes: int = 4,
+    max_passes: int = 6,
     iterations: int = 8,
     feature_deg: float = 80.0,
 ) -> RemeshResult:
@@ -149,8 +151,9 @@ def remesh_patches(
     than L) those are remeshed without features and short edges collapsed (see _remesh_once),
     which smooths such details away. The edge length is corrected (face count ~ 1 / L^2) and
     the remeshing re-run from the input (with a stronger correction where the count did not
-    move), at most ``max_passes`` times, until the count is within
-    ``tolerance`` (relative) of ``n_target``; the pass closest to the target is kept.
+    move, and by bisection once the lengths bracket the target), at most ``max_passes`` times,
+    until the count is within ``tolerance`` (relative) of ``n_target``; the pass closest to
+    the target is kept. A pass that collapses the mesh away counts as too coarse.
     Deterministic: the same input gives the same output.
     """
     if n_target < 1:
@@ -172,34 +175,44 @@ def remesh_patches(
     length = target_edge_length(area, n_target)
     # a coarse input (a 12-triangle box, a regular icosphere) is first split exactly, so that the
     # remesher reaches its target by collapsing and the face count varies smoothly with L
-    edges = np.linalg.norm(src_v[src_f] - src_v[np.roll(src_f, 1, axis=1)], axis=2)
-    if edges.max() > REFINE_TO * length:
-        src_v, src_f = trimesh.remesh.subdivide_to_size(
-            src_v, src_f, max_edge=REFINE_TO * length, max_iter=20
-        )
-        src_f = src_f.astype(np.int32)
+    src_v, src_f, _ = subdivide_within(src_v, src_f, REFINE_TO * length, REFINE_BUDGET)
+    src_f = src_f.astype(np.int32)
     best: tuple[float, np.ndarray, np.ndarray, float] | None = None
     passes = 0
     previous = -1
     gain = 0.5
+    too_fine, too_coarse = 0.0, math.inf  # edge lengths known to give too many / too few faces
     for passes in range(1, max_passes + 1):
-        v, f = _remesh_once(src_v, src_f, length, iterations, feature_deg)
+        try:
+            v, f = _remesh_once(src_v, src_f, length, iterations, feature_deg)
+        except pymeshlab.PyMeshLabException as exc:  # a pass that collapsed the mesh away
+            log.debug("remesh pass %d at L = %.4g m failed: %s", passes, length, exc)
+            v, f = np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
         error = abs(len(f) - n_target) / n_target
         log.debug(
             "remesh pass %d: L = %.4g m -> %d faces (target %d)", passes, length, len(f), n_target
         )
         if best is None or error < best[0]:
             best = (error, v, f, length)
-        if error <= tolerance or len(f) == 0:
+        if error <= tolerance:
             break
         # count ~ 1 / L^2; the remesher leaves edges within [4/5, 4/3] L alone, so a correction
         # that did not move the count is made stronger
         if previous >= 0 and abs(len(f) - previous) < 0.02 * n_target:
             gain *= 2.0
         previous = len(f)
-        length *= (len(f) / n_target) ** gain
+        if len(f) > n_target:
+            too_fine = max(too_fine, length)
+        else:
+            too_coarse = min(too_coarse, length)
+        if too_fine > 0 and too_coarse < math.inf:
+            length = math.sqrt(too_fine * too_coarse)  # bracketed: bisect (in log L)
+        else:
+            length *= max(len(f) / n_target, 0.25) ** gain  # no faces at all: halve L
     assert best is not None
     _, v, f, length = best
+    if len(f) == 0:
+        raise ValueError("the remesher left no faces")
     return RemeshResult(
         vertices=v,
         faces=f,
@@ -208,6 +221,28 @@ def remesh_patches(
         decimated_from=decimated_from,
         quality=triangle_quality(v, f),
     )
+
+
+def subdivide_within(vertices: np.ndarray, faces: np.ndarray, max_edge: float, budget: int
+                     ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Split faces (exactly: new vertices on the old faces) until no edge of (V, 3), (F, 3) is
+    longer than ``max_edge`` (m), or, where that would give more than ``budget`` faces, than
+    the shortest edge (grown by 1.25 at a time) that keeps within it. Each face splits into 4
+    as often as its longest edge needs. Returns float64 vertices, int64 faces and the edge
+    limit reached (max_edge when nothing needed splitting)."""
+    v, f = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+    longest = np.max(np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=2), axis=1)
+    edge = float(max_edge)
+    for _ in range(200):
+        if not edge > 0 or edge >= longest.max():
+            break
+        splits = np.ceil(np.log2(np.maximum(longest / edge, 1.0)))
+        if np.sum(4.0**splits) <= budget:
+            sv, sf = trimesh.remesh.subdivide_to_size(v, f, max_edge=edge, max_iter=60)
+            if len(sf) <= budget:
+                return np.asarray(sv, dtype=np.float64), np.asarray(sf, dtype=np.int64), edge
+        edge *= 1.25
+    return v, f, edge
 
 
 def drop_faces(result: RemeshResult, drop: np.ndarray) -> RemeshResult:

@@ -58,8 +58,6 @@ PROXY_OFFSET = 0.5  # the proxy lies this many patch edges off the surface: thin
 #                     narrower gaps than a patch cannot be patched with well-shaped triangles
 PROXY_SPACING = 0.25  # proxy grid spacing, in patch edge lengths
 PROXY_COUNT_TOLERANCE = 0.04  # the proxy's remesh aims closer (its cap is dropped afterwards)
-MAX_AUTO_ATLAS = 4096  # a procedural atlas grows up to this size to hold a mesh's faces ...
-#                        (beyond, the render mesh is decimated, for rendering only)
 
 _UP_ROTATIONS = {
     "z": np.eye(3),
@@ -615,8 +613,14 @@ def make_patches(target: trimesh.Trimesh, ground: np.ndarray, hidden: np.ndarray
     except ValueError as exc:
         raise InputError(f"no outer surface to cover ({_one_line(exc)})") from exc
     cap_height = 0.05 * proxy.spacing_m
-    result = _remesh_dropping(proxy.mesh(), n_target, PROXY_COUNT_TOLERANCE,
-                              lambda r: exterior.ground_cap(r.vertices, r.faces, cap_height))
+    try:
+        result = _remesh_dropping(proxy.mesh(), n_target, PROXY_COUNT_TOLERANCE,
+                                  lambda r: exterior.ground_cap(r.vertices, r.faces, cap_height))
+    except ValueError:
+        result = None
+    if result is None or len(result.faces) == 0:
+        raise InputError(f"no patches can be made of the surface at {n_target} patches (it is "
+                         "too thin or too small; try more patches)")
     return result, {
         "path": "proxy",
         "why": reasons,
@@ -870,13 +874,10 @@ def _render_mesh(
         return render, {}
     vertices = np.asarray(target.vertices, dtype=np.float64)
     faces = np.asarray(target.faces, dtype=np.int64)
+    # the atlas keeps its size: more texels per face than the images resolve would alias
+    # (TinyRenderer samples the nearest texel), so a larger mesh is decimated for rendering
     size = settings.texture_size
-    while texture.max_atlas_faces(size) < len(faces) and size < MAX_AUTO_ATLAS:
-        size *= 2
     note: dict[str, Any] = {"atlas_size": size}
-    if size != settings.texture_size:
-        log.info("a %d^2 texture atlas (not %d^2) holds the %d faces", size,
-                 settings.texture_size, len(faces))
     cap = texture.max_atlas_faces(size)
     if len(faces) > cap:
         vertices, faces = remesh.decimate_to(vertices, faces, int(cap * 0.9))

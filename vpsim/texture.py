@@ -26,6 +26,8 @@ import trimesh
 from PIL import Image
 from scipy import ndimage
 
+from vpsim.remesh import subdivide_within
+
 log = logging.getLogger(__name__)
 
 GUTTER = 2  # texels between a face's triangle and anything else
@@ -279,19 +281,7 @@ def procedural_render_mesh(
     v, f = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
     if len(f) > cap:
         raise ValueError(f"{len(f)} faces exceed the atlas capacity {cap}; decimate first")
-    longest = np.max(np.linalg.norm(v[f] - v[np.roll(f, 1, axis=1)], axis=2), axis=1)
-    edge = max_edge
-    for _ in range(60):
-        if not edge > 0 or edge >= longest.max():
-            break
-        # each face with a longer edge splits into 4, as often as its longest edge needs
-        splits = np.ceil(np.log2(np.maximum(longest / edge, 1.0)))
-        if np.sum(4.0**splits) <= cap:
-            sv, sf = trimesh.remesh.subdivide_to_size(v, f, max_edge=edge, max_iter=30)
-            if len(sf) <= cap:
-                v, f = sv, np.asarray(sf, dtype=np.int64)
-                break
-        edge *= 1.25
+    v, f, edge = subdivide_within(v, f, max_edge, cap)
     if edge > max_edge:
         log.info(
             "render mesh edges up to %.3g m (not %.3g m): the %d^2 atlas holds %d faces",
