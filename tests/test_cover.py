@@ -258,3 +258,14 @@ def test_a_large_random_instance_keeps_its_greedy_and_improved_covers_feasible()
     rows, stats = improve_cover(problem, greedy.selected, rounds=50, seed=3)
     assert problem.feasible(rows) and len(rows) <= len(greedy.selected)
     assert stats.stopped == "converged"
+
+
+def test_a_ray_is_never_its_own_partner_even_from_zero_degrees():
+    # two views 50 degrees apart at one patch, range 0-40 deg: no pair, so not coverable
+    angles = np.radians([0.0, 50.0])
+    positions = 2.0 * np.stack([np.sin(angles), np.zeros(2), np.cos(angles)], axis=1)
+    a = sp.csr_matrix(np.ones((2, 1), dtype=bool))
+    problem = CoverProblem(a, 2, PairRule.from_geometry(a, positions, np.zeros((1, 3)),
+                                                        (0.0, 40.0)))
+    assert problem.has_partner.tolist() == [False, False]
+    assert problem.coverable.tolist() == [False] and len(greedy_cover(problem).selected) == 0

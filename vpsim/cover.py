@@ -246,8 +246,9 @@ class CoverProblem:
 
         Per patch, the rays are first screened against up to ``PROBES`` of them spread over
         the patch's views, by a product whose rounding cannot decide (a find must lie inside
-        the range by a margin); most find a partner there, and only the rest are tested
-        against all views of their patch with :meth:`PairRule.valid`.
+        the range by a margin; so a ray never finds itself, its cosine being 1 within
+        rounding); most find a partner there, and only the rest are tested against all views
+        of their patch with :meth:`PairRule.valid`.
         """
         rule = self.rule
         assert rule is not None
@@ -257,12 +258,10 @@ class CoverProblem:
         sizes = np.diff(indptr)
         out = np.zeros(self.csc.nnz, dtype=bool)
         for p in np.flatnonzero(sizes >= 2):
-            a, b = indptr[p], indptr[p + 1]
+            a, b = int(indptr[p]), int(indptr[p + 1])
             block = rule.rays[a:b]
-            probe = np.arange(0, b - a, max(1, (b - a) // PROBES))
-            gram = block @ block[probe].T
-            gram[probe, np.arange(len(probe))] = np.nan  # not itself
-            out[a:b] = np.any((gram >= lo) & (gram <= hi), axis=1)
+            gram = block @ block[::max(1, (b - a) // PROBES)].T
+            out[a:b] = ((gram >= lo) & (gram <= hi)).any(axis=1)
         rest = np.flatnonzero(~out & (sizes[self.entry_patch] >= 2))
         for a, _ in self.pairs_with(rest, np.arange(self.csc.nnz)):
             out[rest[a]] = True
