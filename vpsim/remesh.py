@@ -151,9 +151,10 @@ def remesh_patches(
     than L) those are remeshed without features and short edges collapsed (see _remesh_once),
     which smooths such details away. The edge length is corrected (face count ~ 1 / L^2) and
     the remeshing re-run from the input (with a stronger correction where the count did not
-    move, and by bisection once the lengths bracket the target), at most ``max_passes`` times,
-    until the count is within ``tolerance`` (relative) of ``n_target``; the pass closest to
-    the target is kept. A pass that collapses the mesh away counts as too coarse.
+    move, and by bisection where it would leave the lengths that bracket the target), at most
+    ``max_passes`` times, until the count is within ``tolerance`` (relative) of ``n_target``;
+    the pass closest to the target is kept; a pass that collapses the mesh away counts as too
+    coarse.
     Deterministic: the same input gives the same output.
     """
     if n_target < 1:
@@ -205,10 +206,10 @@ def remesh_patches(
             too_fine = max(too_fine, length)
         else:
             too_coarse = min(too_coarse, length)
-        if too_fine > 0 and too_coarse < math.inf:
-            length = math.sqrt(too_fine * too_coarse)  # bracketed: bisect (in log L)
-        else:
-            length *= max(len(f) / n_target, 0.25) ** gain  # no faces at all: halve L
+        step = length * max(len(f) / n_target, 0.25) ** gain  # no faces at all: halve L
+        if not too_fine < step < too_coarse:  # the step leaves the bracket: bisect (in log L)
+            step = math.sqrt(too_fine * too_coarse)
+        length = step
     assert best is not None
     _, v, f, length = best
     if len(f) == 0:

@@ -54,6 +54,8 @@ MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".gltf", ".glb")
 MAX_CLEAN_PARTS = 8  # a surface of more separate parts (of a patch or more) is patched through
 #                      a proxy, and so is one with more than this share of its area in parts
 MAX_SMALL_PART_SHARE = 0.05  # smaller than a patch (fewer are left out of a direct remesh)
+DIRECT_SLIVER_LIMIT = 0.05  # a clean surface's direct patches are kept with up to this share
+#                             of slivers (details thinner than a patch) if all else is met
 PROXY_OFFSET = 0.5  # the proxy lies this many patch edges off the surface: thinner walls or
 #                     narrower gaps than a patch cannot be patched with well-shaped triangles
 PROXY_SPACING = 0.25  # proxy grid spacing, in patch edge lengths
@@ -572,7 +574,8 @@ def make_patches(target: trimesh.Trimesh, ground: np.ndarray, hidden: np.ndarray
     A clean surface (direct_surface: no reason) is remeshed directly, hidden faces included so
     that their edges crowd no small triangles, and the patches nearest a hidden face dropped;
     when it is not clean, or the direct patches miss the targets of
-    remesh.quality_shortfalls, the patches are made from a closed proxy of the outer surface
+    remesh.quality_shortfalls (beyond up to DIRECT_SLIVER_LIMIT of slivers), the patches are
+    made from a closed proxy of the outer surface
     (exterior.outer_proxy, PROXY_OFFSET patch edges off it) instead, its ground cap dropped.
     Returns the patches and a record: path ("direct" | "proxy"), why, the proxy's grid, and
     the patches' distance to the visible target (median, p90, mean, max; m).
@@ -592,7 +595,12 @@ def make_patches(target: trimesh.Trimesh, ground: np.ndarray, hidden: np.ndarray
             reasons = [f"the direct remesh failed ({_one_line(exc)})"]
         else:
             misses = remesh.quality_shortfalls(len(result.faces), n_target, result.quality)
-            if not misses:
+            # slivers where a clean surface has details thinner than a patch are kept up to
+            # a limit: a proxy would lift every patch half a patch edge off the surface
+            others = remesh.quality_shortfalls(len(result.faces), n_target,
+                                               {**result.quality, "sliver_share": 0.0})
+            if not misses or (not others
+                              and result.quality["sliver_share"] <= DIRECT_SLIVER_LIMIT):
                 return result, {
                     "path": "direct",
                     **left_out,
