@@ -94,3 +94,24 @@ def test_the_report_draws_the_view_graph():
     assert "k = 10" in caption and "2 components" in caption and "1 added" in caption
     data.view_graph = None
     assert view_graph_figure(data) is None
+
+
+def test_the_bridge_is_the_best_over_all_candidates_with_three_components():
+    # islands A (views 0-2, patches 0-9), B (3-4, 10-19), C (5, 20-29); candidates 6-11 join
+    # them in different ways: the repair must pick what a full count over every candidate
+    # and component picks (most components, then the largest in total, then the lowest row)
+    seen = {0: range(0, 10), 1: range(0, 10), 2: range(0, 10), 3: range(10, 20),
+            4: range(10, 20), 5: range(20, 30), 6: range(15, 25), 7: range(5, 15),
+            8: [*range(5, 10), *range(25, 30)], 9: range(0, 12), 10: range(8, 12),
+            11: [*range(0, 5), *range(14, 18), *range(26, 30)]}
+    problem = CoverProblem(matrix(seen, 12, 30), 2)
+    rows, k = np.arange(6), 4
+    graph = view_graph(problem, rows, k)
+    assert graph.n_components == 3
+    links = candidate_shared(problem, rows) >= k
+    links[rows] = False
+    joined = np.stack([links[:, graph.labels == c].any(axis=1) for c in range(3)], axis=1)
+    count, size = joined.sum(axis=1), joined @ np.bincount(graph.labels)
+    expected = int(np.lexsort((np.arange(12), -size, -count))[0])
+    repaired = connect_views(problem, rows, k)
+    assert repaired.added == [expected] == [11] and repaired.connected
