@@ -8,11 +8,13 @@ import numpy as np
 import pytest
 import trimesh
 
+from vpsim.camera import Intrinsics
 from vpsim.cli import main
 from vpsim.cover import CoverProblem, CoverResult, PairRule, patch_counts
-from vpsim.plan import PlanResult, _reported_cover, load_visibility
+from vpsim.plan import Planner, PlanResult, _reported_cover, load_visibility
 from vpsim.scene import load_scene
-from vpsim.settings import PlanSettings, load_scene_file
+from vpsim.settings import CameraSettings, PlanSettings, load_scene_file
+from vpsim.visibility import PatchArrays
 
 FAST = ["--patches", "300", "--candidates", "150", "--iterations", "2"]
 
@@ -154,3 +156,18 @@ def test_a_cover_made_elsewhere_is_scored_with_the_rule(ilp_plan):
     rule = PairRule.from_geometry(visibility, candidates.positions, scene.patch_centroids,
                                   (5.0, 40.0))
     np.testing.assert_array_equal(CoverProblem(visibility, 2, rule).counts(rows), cover.counts)
+
+
+def test_the_planners_solid_of_a_mesh_split_at_its_seams_is_closed():
+    # every face with vertices of its own, as a textured mesh's UV seams leave it: the solid
+    # that bounds the sampling space must still read as closed (else every position is
+    # tested exactly against the mesh)
+    box = trimesh.creation.box((1.0, 0.8, 1.2))
+    box.apply_translation([0.0, 0.0, 0.6])
+    soup = trimesh.Trimesh(box.triangles.reshape(-1, 3), np.arange(36).reshape(-1, 3),
+                           process=False)
+    assert not soup.is_watertight
+    planner = Planner(soup, PatchArrays.from_corners(box.triangles),
+                      Intrinsics.from_settings(CameraSettings()), PlanSettings())
+    assert planner.solid.is_watertight and len(planner.solid.faces) == 12
+    assert planner.space.ambiguous is None
