@@ -27,7 +27,8 @@ from vpsim.errors import InputError
 log = logging.getLogger(__name__)
 
 MAX_VOXELS = 1_500_000
-PIECE_SAMPLES = 64  # voxels whose winding numbers judge a piece of space (open meshes)
+PIECE_SAMPLES = 64  # voxels whose winding numbers judge a piece of space (open meshes)...
+PIECE_BUDGET = 4096  # ... fewer (down to 4) when there are many pieces: samples in all
 SEAL_VOXELS = 2  # an open mesh's shell is thickened by this for the fill: gaps up to ~4 seal
 
 
@@ -135,9 +136,9 @@ def sampling_space(mesh: trimesh.Trimesh, fod_min_m: float, fod_max_m: float,
 def _judge_pieces(mask: np.ndarray, mesh: trimesh.Trimesh, origin: np.ndarray, pitch: float
                   ) -> tuple[np.ndarray, np.ndarray | None]:
     """Judge each connected piece of ``mask`` (X, Y, Z) by the winding numbers of ``mesh`` at
-    ``PIECE_SAMPLES`` of its voxels spread over it: inside (all > 0.5) it is dropped, outside
-    (all <= 0.5) kept; a piece whose samples disagree is kept and returned as ambiguous
-    (X, Y, Z) bool, or None when no piece is."""
+    ``PIECE_SAMPLES`` of its voxels spread over it (``PIECE_BUDGET`` in all, at least 4 each):
+    inside (all > 0.5) it is dropped, outside (all <= 0.5) kept; a piece whose samples
+    disagree is kept and returned as ambiguous (X, Y, Z) bool, or None when no piece is."""
     labels, count = ndimage.label(mask)
     if count == 0:
         return mask, None
@@ -146,7 +147,8 @@ def _judge_pieces(mask: np.ndarray, mesh: trimesh.Trimesh, origin: np.ndarray, p
     order = np.argsort(label, kind="stable")
     start = np.searchsorted(label[order], np.arange(1, count + 1))
     size = np.diff(np.r_[start, len(order)])
-    pick = start[:, None] + (np.arange(PIECE_SAMPLES)[None, :] * size[:, None]) // PIECE_SAMPLES
+    per = int(np.clip(PIECE_BUDGET // count, 4, PIECE_SAMPLES))
+    pick = start[:, None] + (np.arange(per)[None, :] * size[:, None]) // per
     index = np.stack(np.unravel_index(flat[order[pick.ravel()]], mask.shape), axis=1)
     inside = winding_numbers(mesh, origin + (index + 0.5) * pitch).reshape(count, -1) > 0.5
     drop, mixed = inside.all(axis=1), inside.any(axis=1) & ~inside.all(axis=1)
