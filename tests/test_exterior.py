@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
-from mesh_builders import cavity_box, grid_box, overlapping_boxes
+from mesh_builders import cavity_box, grid_box, overlapping_boxes, site_soup
 
 from vpsim import exterior
 from vpsim.scene import ground_faces, repair
@@ -123,3 +123,25 @@ def test_proxy_closes_gaps_narrower_than_twice_the_offset() -> None:
     apart = exterior.outer_proxy(mesh, offset_m=0.1, spacing_m=0.05).mesh()
     assert len(joined.split(only_watertight=False)) == 1
     assert len(apart.split(only_watertight=False)) == 2
+
+
+def test_the_closed_part_shortcut_settles_only_what_rays_would(monkeypatch: pytest.MonkeyPatch
+                                                               ) -> None:
+    """On a soup of overlapping boxes and loose panels, settling the points inside closed parts
+    by ray parity hides exactly the faces the full escape test hides."""
+    mesh = repair(site_soup(n_boxes=300, n_triangles=300, size=40.0)).mesh
+    candidates = _not_ground(mesh)
+    monkeypatch.setattr(exterior, "SOLID_CHECK_ABOVE", 0)
+    shortcut = exterior.hidden_faces(mesh, candidates=candidates, spacing_m=2.0)
+    monkeypatch.setattr(exterior, "SOLID_CHECK_ABOVE", 10**9)
+    full = exterior.hidden_faces(mesh, candidates=candidates, spacing_m=2.0)
+    assert full.hidden.sum() > 500
+    assert np.array_equal(shortcut.hidden, full.hidden)
+
+
+def test_parts_are_labelled_and_closed_ones_found() -> None:
+    box = trimesh.creation.box()
+    sheet = trimesh.Trimesh([[3, 0, 0], [4, 0, 0], [3, 1, 0]], [[0, 1, 2]])
+    labels, closed = exterior.parts(trimesh.util.concatenate([box, sheet]))
+    assert len(closed) == 2 and closed[labels[0]] and not closed[labels[-1]]
+    assert np.all(labels[:12] == labels[0]) and labels[-1] != labels[0]

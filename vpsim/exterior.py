@@ -48,6 +48,13 @@ N_DIRECTIONS = 64
 MAX_SAMPLES = 64
 #: a face smaller than (TINY x the sample spacing) squared is judged by its centroid alone
 TINY = 0.05
+#: after this many directions, when more than SOLID_CHECK_ABOVE sample points have not escaped,
+#: those inside closed parts (ray parity along PARITY_DIRECTIONS) need no more rays
+SOLID_CHECK_AFTER = 8
+SOLID_CHECK_ABOVE = 1000
+PARITY_DIRECTIONS = np.array([[0.123, 0.231, 0.965], [-0.412, 0.087, 0.907]])
+PARITY_DIRECTIONS /= np.linalg.norm(PARITY_DIRECTIONS, axis=1, keepdims=True)
+MAX_CROSSINGS = 64
 #: ray origins start this fraction of the bounding diagonal off the face
 RAY_OFFSET = 1e-5
 #: the proxy grid holds at most this many points (the spacing grows beyond)
@@ -116,7 +123,9 @@ def hidden_faces(mesh: trimesh.Trimesh, candidates: np.ndarray | None = None,
     face larger than ``spacing_m`` squared at about one more random point per ``spacing_m``
     squared (at most MAX_SAMPLES in all), so a large face partly covered by another part is
     judged by its uncovered part too; a face smaller than (TINY * ``spacing_m``) squared is
-    judged by its centroid alone. Deterministic for a seed.
+    judged by its centroid alone. Sample points still enclosed after SOLID_CHECK_AFTER
+    directions that lie inside closed parts (_inside_closed_parts) are settled at once.
+    Deterministic for a seed.
     """
     tri = np.asarray(mesh.triangles, dtype=np.float64)
     n_faces = len(tri)
@@ -140,6 +149,10 @@ def hidden_faces(mesh: trimesh.Trimesh, candidates: np.ndarray | None = None,
     face, points = face[keep], points[keep]
     rotations = _random_rotations(len(face), rng)
     for k in range(n_directions):
+        if k == SOLID_CHECK_AFTER and len(face) > SOLID_CHECK_ABOVE:
+            # what has not escaped yet lies mostly inside closed parts: settle that at once
+            solid = _inside_closed_parts(mesh, normals, face, points, offset)
+            face, points, rotations = face[~solid], points[~solid], rotations[~solid]
         for sign in (1.0, -1.0):
             if len(face) == 0:
                 break
@@ -157,6 +170,57 @@ def hidden_faces(mesh: trimesh.Trimesh, candidates: np.ndarray | None = None,
             keep = ~visible[face]
             face, points, rotations = face[keep], points[keep], rotations[keep]
     return HiddenFaces(hidden=~visible | below, below_ground=below)
+
+
+def _inside_closed_parts(mesh: trimesh.Trimesh, normals: np.ndarray, face: np.ndarray,
+                         points: np.ndarray, offset: float) -> np.ndarray:
+    """Which sample points (P,) of faces ``face`` (P,) lie inside the closed parts of ``mesh``
+    on both sides of their face (normals (F, 3), outward): along each of PARITY_DIRECTIONS the
+    signed count of crossings of closed parts' faces (leaving +1, entering -1) from the point,
+    moved ``offset`` off the face, is at least one. A point inside a closed solid sees nothing
+    outside it; only closed (watertight) parts count, so loose sheets cannot fool the count. A
+    ray that crosses more than MAX_CROSSINGS faces leaves its point undecided (False)."""
+    labels, closed_part = parts(mesh)
+    closed = closed_part[labels]
+    inside = np.zeros(len(face), dtype=bool)
+    if not closed.any():
+        return inside
+    caster = RayCaster(np.asarray(mesh.triangles)[closed])
+    closed_normals = normals[closed]
+    inside[:] = True
+    for side in (1.0, -1.0):
+        start = points + (side * offset) * normals[face]
+        for direction in PARITY_DIRECTIONS:
+            todo = np.flatnonzero(inside)
+            origin, count = start[todo], np.zeros(len(todo), dtype=np.int64)
+            for _ in range(MAX_CROSSINGS):
+                if len(todo) == 0:
+                    break
+                distance, hit = caster.first_hit(origin, np.broadcast_to(direction, origin.shape))
+                crossed = np.isfinite(distance)
+                out = todo[~crossed]
+                inside[out[count[~crossed] < 1]] = False
+                todo, origin, count = todo[crossed], origin[crossed], count[crossed]
+                hit, distance = hit[crossed], distance[crossed]
+                count += np.where(closed_normals[hit] @ direction > 0, 1, -1)
+                origin = origin + (distance + offset)[:, None] * direction
+            inside[todo] = False
+    return inside
+
+
+def parts(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    """The connected parts of ``mesh`` (faces joined by manifold edges): the part of each face
+    (F,) int, and whether each part is closed (P,) bool: every edge of it shared by exactly two
+    of its faces."""
+    faces = np.asarray(mesh.faces)
+    n = len(faces)
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, n)
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    _, inverse, uses = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+    open_edge = uses[inverse.ravel()] != 2  # edge k belongs to face k % F
+    n_parts = int(labels.max()) + 1 if n else 0
+    is_open = np.bincount(np.tile(labels, 3), weights=open_edge, minlength=n_parts) > 0
+    return labels, ~is_open
 
 
 def _sample_points(tri: np.ndarray, test: np.ndarray, spacing_m: float | None,

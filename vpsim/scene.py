@@ -485,21 +485,15 @@ def fix_outward(mesh: trimesh.Trimesh) -> np.ndarray:
     towards their centroid on average.
     """
     faces = np.asarray(mesh.faces).copy()
-    n = len(faces)
     tri = mesh.triangles
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # 2 * area * normal
-    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, n)
-    n_comp = int(labels.max()) + 1 if n else 0
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    _, inverse, uses = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
-    open_edge = uses[inverse.ravel()] != 2  # (3F,), edge k of face k % F
-    is_open = np.bincount(np.tile(labels, 3), weights=open_edge, minlength=n_comp) > 0
+    labels, closed = exterior.parts(mesh)
     # signed volume by the divergence theorem, per component
     volume = np.bincount(labels, weights=np.einsum("ij,ij->i", tri[:, 0],
                                                    np.cross(tri[:, 1], tri[:, 2])) / 6.0,
-                         minlength=n_comp)
-    flip = (~is_open & (volume < 0))[labels]
-    members = np.flatnonzero(is_open[labels])
+                         minlength=len(closed))
+    flip = (closed & (volume < 0))[labels]
+    members = np.flatnonzero(~closed[labels])
     if len(members):
         vertices = np.asarray(mesh.vertices)
         centroid = vertices[np.unique(faces)].mean(axis=0)
