@@ -390,7 +390,6 @@ class Tally:
         self.fill = np.zeros(n, dtype=np.int64)
         self.partners = np.zeros(paired, dtype=np.int32)
         self.partner_sum = np.zeros(paired, dtype=np.int64)
-        self.gain_parts = np.zeros(nnz)  # per-entry gains while complete_cover runs
         self._position = np.zeros(paired, dtype=np.int64)  # scratch of removal_shortfall
         self._log: list[tuple[int, bool, tuple | None]] | None = None
         for row in [] if rows is None else np.asarray(rows, dtype=np.int64).tolist():
@@ -562,27 +561,47 @@ class Tally:
         return count + (partners > 0) + unpaired
 
 
-def _open_gains(tally: Tally, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy gains at open ``patches`` (K,): their entries (E,) and each entry's gain (E,),
-    the requirement count it adds at its patch, up to the need; with the rule, else
-    START_CREDIT where it could pair with some candidate; 0 for selected rows.
+def _entry_gains(tally: Tally, entries: np.ndarray) -> np.ndarray:
+    """Greedy gain (E,) of each of ``entries`` (E,) (at open patches, of unselected rows): the
+    requirement count it adds at its patch, up to the need; with the rule, else START_CREDIT
+    where it could pair with some candidate.
 
     While a coverable patch is open some unselected view that can pair there is left (else
     every such view would be selected and the patch met), so its gain is > 0 and the greedy
     never stops early."""
     p = tally.problem
-    start = p.csc.indptr[patches]
-    size = p.csc.indptr[patches + 1] - start
-    entries = _ranges(start, start + size)
-    patch = np.repeat(patches, size)
+    patch = p.entry_patch[entries]
     need = p.need[patch]
     count = tally.count[patch]
     after = tally.counts_adding(entries, patch)
     gain = (np.minimum(need, after) - np.minimum(need, count)).astype(np.float64)
     if p.paired:
+        assert p.has_partner is not None
         gain[(gain == 0) & (count < need) & p.has_partner[entries]] = START_CREDIT
-    gain[tally.mask[p.entry_view[entries]]] = 0.0
-    return entries, gain
+    return gain
+
+
+def _patch_bounds(tally: Tally, patches: np.ndarray) -> np.ndarray:
+    """An upper bound (K,) on any unselected row's gain at each of the open ``patches`` (K,):
+    its shortfall, or with the rule START_CREDIT where no view is selected yet (nothing to pair
+    with). Plain: exactly 1."""
+    p = tally.problem
+    if not p.paired:
+        return np.ones(len(patches))
+    short = (p.need[patches] - tally.count[patches]).astype(np.float64)
+    return np.where(tally.fill[patches] > 0, short, START_CREDIT)
+
+
+def _row_gains(tally: Tally, rows: np.ndarray, is_open: np.ndarray) -> np.ndarray:
+    """The greedy gains (K,) of ``rows`` (K,) (unselected): their entries' gains summed over
+    the open patches (``is_open`` (N,) bool)."""
+    p = tally.problem
+    indptr = p.csr.indptr
+    entries = p.row_entries[_ranges(indptr[rows], indptr[rows + 1])]
+    owner = np.repeat(np.arange(len(rows)), np.diff(indptr)[rows])
+    keep = is_open[p.entry_patch[entries]]
+    entries, owner = entries[keep], owner[keep]
+    return np.bincount(owner, weights=_entry_gains(tally, entries), minlength=len(rows))
 
 
 # -- greedy with the pair rule, and greedy completion ----------------------------------------
@@ -614,44 +633,74 @@ def complete_cover(tally: Tally, patches: np.ndarray, banned: np.ndarray,
     may not be added (it must include the selection; changed in place: added rows join
     it); ``noise`` (M,) in [0, 0.5) breaks ties (None: lowest row). Patches that the rows
     allowed cannot complete are left open.
+
+    Lazily: every row keeps an upper bound on its gain, the smaller of the sum of
+    :func:`_patch_bounds` over the open patches it sees and its last exact gain plus the
+    bounds of the patches picks have changed since (a change can raise a gain only up to the
+    patch's bound), and its exact gain once asked for, until a pick changes a patch it sees;
+    each pick asks rows for their exact gains in descending order of bound only until no bound
+    can beat the best (:func:`_pick`), so the pick is the one a full evaluation makes, ties
+    included.
     """
     p = tally.problem
     m = p.shape[0]
     extra = np.zeros(m) if noise is None else noise
     is_open = np.zeros(p.shape[1], dtype=bool)
     is_open[tally.open_patches(np.asarray(patches, dtype=np.int64))] = True
-    entries, first = _open_gains(tally, np.flatnonzero(is_open))
-    parts = tally.gain_parts
-    parts[entries] = first
-    gain = np.bincount(p.entry_view[entries], weights=first, minlength=m)
+    bound_at = np.zeros(p.shape[1])
+    opened = np.flatnonzero(is_open)
+    bound_at[opened] = _patch_bounds(tally, opened)
+    entries = p.patch_entries(opened)
+    total = np.bincount(p.entry_view[entries], weights=bound_at[p.entry_patch[entries]],
+                        minlength=m)
+    bound = total.copy()
+    gain = np.full(m, np.nan)  # exact gains asked for; NaN: not known
     added: list[int] = []
-    while (best := _best_view(gain, banned, extra)) is not None:
+    while (best := _pick(tally, bound, gain, banned, extra, is_open)) is not None:
         added.append(best)
         banned[best] = True
         tally.add(best)
         seen = p.row_patches(best)
         seen = seen[is_open[seen]]
-        met = tally.count[seen] >= p.need[seen]
-        closed = p.patch_entries(seen[met])  # their gains drop to 0
-        gain -= np.bincount(p.entry_view[closed], weights=parts[closed], minlength=m)
-        parts[closed] = 0.0
-        touched, new = _open_gains(tally, seen[~met])
-        gain += np.bincount(p.entry_view[touched], weights=new - parts[touched],
-                            minlength=m)
-        parts[touched] = new
-        is_open[seen[met]] = False
-    parts[entries] = 0.0
+        is_open[seen[tally.count[seen] >= p.need[seen]]] = False
+        new = np.where(is_open[seen], _patch_bounds(tally, seen), 0.0)
+        size = np.diff(p.csc.indptr)[seen]
+        views = p.entry_view[p.patch_entries(seen)]
+        total += np.bincount(views, weights=np.repeat(new - bound_at[seen], size), minlength=m)
+        bound += np.bincount(views, weights=np.repeat(new, size), minlength=m)
+        np.minimum(bound, total, out=bound)
+        bound_at[seen] = new
+        gain[views] = np.nan
     return added
 
 
-def _best_view(gain: np.ndarray, banned: np.ndarray, extra: np.ndarray) -> int | None:
-    """The view (index into gain (M,)) with the largest positive gain + extra among those not
-    banned, or None when no view gains anything."""
-    if len(gain) == 0:
-        return None
-    score = np.where(banned | (gain < GAIN_EPS), -1.0, gain + extra)
-    best = int(np.argmax(score))
-    return best if score[best] >= GAIN_EPS else None
+PICK_BATCH = 32  # rows asked for their exact gains at once by _pick
+
+
+def _pick(tally: Tally, bound: np.ndarray, gain: np.ndarray, banned: np.ndarray,
+          extra: np.ndarray, is_open: np.ndarray) -> int | None:
+    """The row with the largest positive gain + extra among those not banned (ties: lowest
+    row), or None when no row gains anything. ``bound`` (M,) bounds each row's gain from
+    above; ``gain`` (M,) holds exact gains (NaN: unknown); both get the exact gains asked
+    for here."""
+    hope = np.where(banned | (bound < GAIN_EPS), -np.inf, bound + extra)
+    order = np.lexsort((np.arange(len(hope)), -hope))
+    order = order[np.isfinite(hope[order])]
+    best, best_score = None, -np.inf
+    for lo in range(0, len(order), PICK_BATCH):
+        first = order[lo]
+        if hope[first] < best_score or (hope[first] == best_score and first > best):
+            break  # no row from here on can beat (or tie below) the best
+        rows = order[lo:lo + PICK_BATCH]
+        unknown = rows[np.isnan(gain[rows])]
+        if len(unknown):
+            gain[unknown] = bound[unknown] = _row_gains(tally, unknown, is_open)
+        score = np.where(gain[rows] < GAIN_EPS, -np.inf, gain[rows] + extra[rows])
+        top = score.max()
+        if top > best_score or (top == best_score and top > -np.inf
+                                and rows[score == top].min() < best):
+            best_score, best = top, int(rows[score == top].min())
+    return best
 
 
 # -- improvement: redundant views, two-for-one swaps, destroy and repair -----------------------
