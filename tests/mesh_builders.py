@@ -1,9 +1,11 @@
 """Meshes unlike the built-in scenes, built in code (nothing large is committed): part soups, an
 overlapping pair of closed boxes, a sealed cavity, parts of wildly different face sizes, a huge
-subdivided sphere, and a textured OBJ with its .mtl and PNG.
+subdivided sphere, a textured OBJ with its .mtl and PNG, a torus knot, a noisy blob, a gear, a
+mesh split at every seam, and figures of overlapping closed pieces.
 
 Each builder returns a trimesh.Trimesh in metres, Z up, resting on z = 0 unless it says otherwise,
-and is deterministic for its seed. Used by the tests and by scripts/bench_scene_meshes.py.
+and is deterministic for its seed. Used by the tests and by scripts/bench_scene_meshes.py and
+scripts/bench_plan_meshes.py.
 """
 
 from __future__ import annotations
@@ -176,3 +178,91 @@ def convex_pieces_figure(n_pieces: int = 80, height: float = 1.6, seed: int = 0
     mesh = trimesh.util.concatenate(parts)
     mesh.apply_translation([0.0, 0.0, -mesh.bounds[0, 2]])
     return mesh
+
+
+def torus_knot(p: int = 2, q: int = 3, segments: int = 240, sides: int = 20,
+               tube: float = 0.35) -> trimesh.Trimesh:
+    """A closed tube of radius ``tube`` around the (p, q) torus knot (radii 2 and 1)."""
+    t = np.linspace(0.0, 2.0 * np.pi, segments, endpoint=False)
+    r = 2.0 + np.cos(q * t)
+    curve = np.stack([r * np.cos(p * t), r * np.sin(p * t), -np.sin(q * t)], axis=1)
+    tangent = np.roll(curve, -1, axis=0) - np.roll(curve, 1, axis=0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    bend = np.roll(tangent, -1, axis=0) - np.roll(tangent, 1, axis=0)
+    binormal = np.cross(tangent, bend)
+    binormal /= np.linalg.norm(binormal, axis=1, keepdims=True)
+    normal = np.cross(binormal, tangent)
+    a = np.linspace(0.0, 2.0 * np.pi, sides, endpoint=False)
+    ring = np.cos(a)[None, :, None] * normal[:, None] + np.sin(a)[None, :, None] * binormal[:, None]
+    vertices = (curve[:, None] + tube * ring).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(segments), np.arange(sides), indexing="ij")
+    v00 = i * sides + j
+    v10 = ((i + 1) % segments) * sides + j
+    v01 = i * sides + (j + 1) % sides
+    v11 = ((i + 1) % segments) * sides + (j + 1) % sides
+    faces = np.concatenate([np.stack([v00, v10, v11], -1).reshape(-1, 3),
+                            np.stack([v00, v11, v01], -1).reshape(-1, 3)])
+    mesh = trimesh.Trimesh(vertices, faces)
+    mesh.fix_normals()
+    return mesh
+
+
+def _noisy_sphere(mesh: trimesh.Trimesh, amplitude: float = 0.25, seed: int = 0
+                  ) -> trimesh.Trimesh:
+    """``mesh`` (a unit sphere) displaced along its radius by a few random smooth waves."""
+    rng = np.random.default_rng(seed)
+    unit = mesh.vertices / np.linalg.norm(mesh.vertices, axis=1, keepdims=True)
+    radius = np.ones(len(unit))
+    for k in range(1, 7):
+        axis = rng.normal(size=3)
+        radius += amplitude / k * np.sin(2.0 * k * unit @ (axis / np.linalg.norm(axis))
+                                         + rng.uniform(0, 2 * np.pi))
+    return trimesh.Trimesh(unit * radius[:, None], mesh.faces)
+
+
+def blob() -> trimesh.Trimesh:
+    """A noisy sphere of 20,480 faces."""
+    return _noisy_sphere(trimesh.creation.icosphere(subdivisions=4).subdivide())
+
+
+def gear(teeth: int = 18) -> trimesh.Trimesh:
+    """An upright spur gear (axis horizontal) with a bore, from manifold3d."""
+    import manifold3d
+
+    angle = np.linspace(0.0, 2.0 * np.pi, 4 * teeth, endpoint=False)
+    radius = np.tile([1.0, 1.0, 0.82, 0.82], teeth)
+    outline = np.stack([radius * np.cos(angle), radius * np.sin(angle)], axis=1)
+    body = manifold3d.Manifold.extrude(manifold3d.CrossSection([outline]), 0.35)
+    bore = manifold3d.Manifold.cylinder(0.6, 0.25, 0.25, 64).translate([0.0, 0.0, -0.1])
+    out = (body - bore).to_mesh()
+    mesh = trimesh.Trimesh(np.asarray(out.vert_properties)[:, :3], np.asarray(out.tri_verts))
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    return mesh
+
+
+def seam_soup() -> trimesh.Trimesh:
+    """The blob with every face's three vertices its own: closed in space, open in topology."""
+    mesh = blob()
+    return trimesh.Trimesh(mesh.triangles.reshape(-1, 3),
+                           np.arange(3 * len(mesh.faces)).reshape(-1, 3), process=False)
+
+
+def overlapping_pieces() -> trimesh.Trimesh:
+    """A standing figure of 12 overlapping closed pieces (not united)."""
+    pieces = [trimesh.creation.box((0.9, 0.6, 0.25)),  # base
+              trimesh.creation.box((0.45, 0.3, 0.6)),  # hips
+              trimesh.creation.box((0.55, 0.32, 0.7)),  # torso
+              trimesh.creation.icosphere(3, radius=0.22),  # head
+              *(trimesh.creation.capsule(0.65, 0.09) for _ in range(4)),  # limbs
+              *(trimesh.creation.icosphere(2, radius=0.12) for _ in range(4))]  # joints
+    offsets = [(0, 0, 0.125), (0, 0, 0.85), (0, 0, 1.4), (0, 0, 1.95),
+               (-0.13, 0, 0.55), (0.13, 0, 0.55), (-0.38, 0, 1.35), (0.38, 0, 1.35),
+               (-0.13, 0, 1.15), (0.13, 0, 1.15), (-0.38, 0, 1.7), (0.38, 0, 1.7)]
+    for piece, offset in zip(pieces, offsets, strict=True):
+        piece.apply_translation(offset)
+    return trimesh.util.concatenate(pieces)
+
+
+def sphere_500k() -> trimesh.Trimesh:
+    """A noisy sphere of about 500k faces."""
+    return _noisy_sphere(trimesh.creation.uv_sphere(count=[354, 354]))

@@ -227,6 +227,10 @@ def test_a_site_soup_plans_with_table_one_settings(tmp_path: Path) -> None:
     plan = json.loads((tmp_path / "plan" / "plan.json").read_text())
     scene = json.loads((tmp_path / "plan" / "scene" / "scene.json").read_text())
     assert scene["patches"]["path"] == "proxy"
+    surface = plan["scene"]["surface"]  # plan.json says what the patches are and what was dropped
+    assert surface["path"] == "proxy" and surface["hidden_faces"] == scene["hidden"]["n_faces"] > 0
+    assert surface["hidden_area_m2"] == pytest.approx(scene["hidden"]["area_m2"])
+    assert surface["distance_to_target_m"]["median"] > 0
     assert abs(plan["scene"]["n_patches"] - 500) <= 50
     assert plan["coverage"] > 0.9
     assert len(plan["viewpoints"]) > 0

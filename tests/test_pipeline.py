@@ -65,6 +65,9 @@ def test_a_run_writes_every_stage_config_log_and_summary(finished):
     m = _metrics(out)
     assert m["registered_images"] >= 0.9 * m["n_images"]
     assert m["claimed_coverage"] > 0.9 and m["completeness"] > 0.6
+    # the surface the claim is over reaches the metrics and the report
+    assert m["surface"]["path"] == "direct" and m["surface"]["hidden_faces"] == 0
+    assert 'id="surface"' in (out / "eval" / "report.html").read_text()
     # the summary says what a user needs first
     assert f"registered images: {m['registered_images']} of {m['n_images']}" in stdout
     assert f"claimed coverage {100 * m['claimed_coverage']:.1f} %" in stdout

@@ -447,6 +447,7 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
             "patches": rel(scene.path("patches")),
             "n_patches": int(csr.shape[1]),
             "diagonal_m": scene.info.get("diagonal_m"),
+            "surface": scene.surface_summary,
         },
         "camera": intrinsics.to_json(),
         "constraints": {"fod_min_m": settings.fod_min_m, "fod_max_m": settings.fod_max_m,

@@ -113,26 +113,27 @@ class Scene:
     def n_patches(self) -> int:
         return int(len(self.patches.faces))
 
+    @property
+    def surface_summary(self) -> dict[str, Any]:
+        """What scene.json says about the surface to cover, for plan.json and the report: how
+        the patches were made ("direct" | "proxy"), their distance to the target (m: median,
+        p90, max) and the faces dropped as never visible from outside (count, area in m^2, by
+        reason)."""
+        patches, hidden = self.info.get("patches", {}), self.info.get("hidden", {})
+        distance = patches.get("distance_to_target_m") or {}
+        return {
+            "path": patches.get("path", "direct"),
+            "distance_to_target_m": {k: distance.get(k) for k in ("median", "p90", "max")},
+            "hidden_faces": hidden.get("n_faces", 0),
+            "hidden_area_m2": hidden.get("area_m2", 0.0),
+            "hidden_enclosed_faces": hidden.get("enclosed_faces", 0),
+            "hidden_below_ground_faces": hidden.get("below_ground_faces", 0),
+            "target_faces": self.info.get("repaired_faces"),
+        }
+
     def path(self, key: str) -> Path:
         """Path of a mesh named in scene.json: "target", "patches" or "render"."""
         return self.directory / self.info[key]["mesh"]
-
-
-def surface_summary(info: dict) -> dict[str, Any]:
-    """What a scene.json says about the surface to cover, for plan.json and the report: how the
-    patches were made ("direct" | "proxy"), their distance to the target (m: median, p90, max)
-    and the faces dropped as never visible from outside (count, area in m^2, by reason)."""
-    patches, hidden = info.get("patches", {}), info.get("hidden", {})
-    distance = patches.get("distance_to_target_m") or {}
-    return {
-        "path": patches.get("path", "direct"),
-        "distance_to_target_m": {k: distance.get(k) for k in ("median", "p90", "max")},
-        "hidden_faces": hidden.get("n_faces", 0),
-        "hidden_area_m2": hidden.get("area_m2", 0.0),
-        "hidden_enclosed_faces": hidden.get("enclosed_faces", 0),
-        "hidden_below_ground_faces": hidden.get("below_ground_faces", 0),
-        "target_faces": info.get("repaired_faces"),
-    }
 
 
 def load_scene(path: Path) -> Scene:
