@@ -322,3 +322,22 @@ def test_own_texture_is_kept(tmp_path: Path) -> None:
     assert np.allclose(
         np.sort(render.visual.uv, axis=0), np.sort(soup.visual.uv, axis=0), atol=1e-6
     )
+
+
+def test_winding_and_normals_are_fixed_part_by_part() -> None:
+    """Three separate spheres with a seventh, an eleventh and a third of their faces flipped,
+    and one sphere inside out: every part ends consistent and outward."""
+    from vpsim.scene import fix_outward, fix_winding
+
+    parts = []
+    for k, step in enumerate((7, 11, 3, 1)):
+        sphere = trimesh.creation.icosphere(2)
+        sphere.apply_translation([3.0 * k, 0.0, 1.0])
+        faces = sphere.faces.copy()
+        faces[::step] = faces[::step, ::-1]
+        parts.append(trimesh.Trimesh(sphere.vertices, faces, process=False))
+    mesh = trimesh.util.concatenate(parts)
+    fix_winding(mesh)
+    fix_outward(mesh)
+    for part in mesh.split(only_watertight=False):
+        assert part.is_winding_consistent and part.volume > 0
