@@ -173,3 +173,22 @@ def test_command_line_overrides_the_scene_file(tmp_path, capsys):
     default = run_config_from_args(build_parser().parse_args(["run", "-o", str(tmp_path)]))
     assert default.name == "statue" and default.plan.max_incidence_deg == 80.0
     assert os.path.basename(default.mesh) == "statue.ply"
+
+
+def test_stale_temporaries_files_and_folders_are_cleaned_before_a_run(tmp_path):
+    """A run killed while writing leaves .NAME.XXXX.part files and folders (the reconstruction
+    writes recon/.sparse.part/ whole); the next run removes them all and nothing else."""
+    from vpsim.pipeline import _exclusive
+
+    (tmp_path / "recon" / ".sparse.part" / "0").mkdir(parents=True)
+    (tmp_path / "recon" / ".sparse.part" / "0" / "images.bin").write_bytes(b"half")
+    (tmp_path / "recon" / ".sparse.part" / ".cameras.bin.ab12.part").write_bytes(b"half")
+    (tmp_path / "flight").mkdir()
+    (tmp_path / "flight" / ".captures.json.x1y2.part").write_text("{")
+    (tmp_path / "flight" / "captures.json").write_text("{}")
+    (tmp_path / "recon" / "sparse").mkdir()
+    with _exclusive(tmp_path):
+        pass
+    assert not list(tmp_path.rglob(".*.part"))
+    assert (tmp_path / "flight" / "captures.json").read_text() == "{}"
+    assert (tmp_path / "recon" / "sparse").is_dir()

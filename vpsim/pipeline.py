@@ -14,6 +14,7 @@ import contextlib
 import dataclasses
 import fcntl
 import logging
+import shutil
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -72,15 +73,18 @@ def run_pipeline(config: SceneFile, out_dir: Path, force: str | None = None) -> 
 def _exclusive(out_dir: Path) -> Iterator[None]:
     """Hold DIR/.vpsim.lock for the run (a second run on the same folder is refused); the
     kernel releases it however the process ends. Temporary files a killed run left behind
-    (``.NAME.XXXX.part``, never a final name) are removed."""
+    (``.NAME.XXXX.part`` files and folders, never a final name) are removed."""
     lock = open(out_dir / ".vpsim.lock", "a")  # noqa: SIM115 (held for the whole run)
     try:
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError as exc:
             raise InputError("another vpsim run is using this folder", out_dir) from exc
-        for stale in out_dir.rglob(".*.part"):
-            stale.unlink(missing_ok=True)
+        for stale in sorted(out_dir.rglob(".*.part"), key=lambda path: len(path.parts)):
+            if stale.is_dir() and not stale.is_symlink():  # a folder being written: sparse/
+                shutil.rmtree(stale, ignore_errors=True)
+            else:
+                stale.unlink(missing_ok=True)
         yield
     finally:
         lock.close()
