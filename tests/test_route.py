@@ -208,3 +208,32 @@ def test_route_figure(box_scene, tmp_path):
     assert pixels.shape[0] > 300 and pixels.shape[1] > 600
     assert pixels.std() > 10.0
     assert not list(tmp_path.glob(".*part"))
+
+
+def test_the_visiting_order_is_optimal_and_deterministic_for_a_seed() -> None:
+    """On 8 random stops LKH (elkai's public API) finds the brute-force optimum whatever the
+    seed, and the same seed gives the same tour in a fresh process."""
+    import itertools
+    import subprocess
+    import sys
+
+    from vpsim.route import _solve_tsp
+
+    rng = np.random.default_rng(5)
+    points = rng.uniform(0.0, 10.0, (8, 2))
+    matrix = np.linalg.norm(points[:, None] - points[None], axis=2)
+
+    def length(tour: list[int]) -> float:
+        return float(sum(matrix[a, b] for a, b in zip(tour, tour[1:] + tour[:1], strict=True)))
+
+    best = min(length([0, *rest]) for rest in itertools.permutations(range(1, 8)))
+    tours = {seed: _solve_tsp(matrix, seed) for seed in (0, 1, 2)}
+    for tour in tours.values():
+        assert tour[0] == 0 and sorted(tour) == list(range(8))
+        assert length(tour) == pytest.approx(best, abs=0.01)
+    assert _solve_tsp(matrix, 1) == tours[1]
+    code = ("import numpy as np; from vpsim.route import _solve_tsp; "
+            f"print(_solve_tsp(np.array({matrix.tolist()}), 1))")
+    fresh = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                           check=True).stdout.strip()
+    assert fresh == str(tours[1])

@@ -500,23 +500,21 @@ def _climb_point(obstacle: ObstacleMap, takeoff: np.ndarray) -> np.ndarray:
 
 
 def _solve_tsp(matrix: np.ndarray, seed: int) -> list[int]:
-    """A closed tour (node indices, starting at node 0) by LKH-3 through elkai, on the matrix
-    rounded to millimetres. LKH's random seed is ``seed + 1`` (LKH reads 0 as "clock")."""
+    """A closed tour (node indices, starting at node 0) by LKH-3 through elkai's public API, on
+    the symmetric matrix (N, N) rounded to millimetres. elkai runs LKH with its fixed default
+    random seed, so the tour is deterministic; ``seed`` relabels the nodes (a seeded
+    permutation that keeps node 0 first) before solving, so that a different seed may give
+    another, equally short tour."""
+    import elkai
+
     n = len(matrix)
     if n <= 3:
         return list(range(n))
     weights = np.rint(np.asarray(matrix) * 1000.0).astype(np.int64)
     weights = np.minimum(weights, weights.T)
-    try:
-        from elkai import _elkai
-        problem = (f"TYPE : TSP\nDIMENSION : {n}\nEDGE_WEIGHT_TYPE : EXPLICIT\n"
-                   "EDGE_WEIGHT_FORMAT : FULL_MATRIX\nEDGE_WEIGHT_SECTION\n")
-        problem += "\n".join(" ".join(map(str, row)) for row in weights.tolist()) + "\n"
-        params = f"RUNS = 10\nSEED = {int(seed) + 1}\nPROBLEM_FILE = :stdin:\n"
-        tour = [int(v) - 1 for v in _elkai.solve_problem(params, problem)]
-    except (ImportError, AttributeError):  # pragma: no cover - other elkai versions
-        import elkai
-        tour = elkai.DistanceMatrix(weights.tolist()).solve_tsp()[:-1]
+    order = np.concatenate([[0], 1 + np.random.default_rng(seed).permutation(n - 1)])
+    relabelled = weights[np.ix_(order, order)]
+    tour = [int(order[i]) for i in elkai.DistanceMatrix(relabelled.tolist()).solve_tsp()[:-1]]
     start = tour.index(0)
     return tour[start:] + tour[:start]
 
