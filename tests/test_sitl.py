@@ -17,7 +17,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from vpsim import sitl  # sets MAVLINK20=1 before mavutil is imported below
+from vpsim import sitl
 from vpsim.errors import InputError
 from vpsim.mission import (
     Home,
@@ -30,7 +30,8 @@ from vpsim.mission import (
 )
 from vpsim.settings import FlySettings
 
-from pymavlink import mavutil  # isort: skip  (after vpsim.sitl: MAVLink 2)
+os.environ.setdefault("MAVLINK20", "1")  # the ground station speaks MAVLink 2 (mavutil below)
+from pymavlink import mavutil  # noqa: E402  # isort: skip
 
 HOME = Home(47.397742, 8.545594, 488.0)
 FAST = FlySettings(image_scale=0.1, wind_mps=0.0, gust_mps=0.0)
@@ -48,7 +49,7 @@ class Gcs:
 
     def __init__(self, port: int, key: bytes | None = None, link_id: int = 1,
                  component: int = 190) -> None:
-        if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # mavutil came before vpsim.sitl
+        if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # mavutil came first, as MAVLink 1
             os.environ["MAVLINK20"] = "1"
             mavutil.set_dialect(mavutil.current_dialect)
         self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255,

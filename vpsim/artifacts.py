@@ -6,7 +6,7 @@ import hashlib
 import io
 import json
 import os
-import tempfile
+import secrets
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -20,26 +20,36 @@ CAPTURES_SCHEMA = "vpsim.captures/1"
 RECON_SCHEMA = "vpsim.recon/1"
 METRICS_SCHEMA = "vpsim.metrics/1"
 
-_UMASK = os.umask(0)
-os.umask(_UMASK)
-
 
 def atomic_write(path: Path, write: Callable[[io.BufferedWriter], None]) -> Path:
     """Write through ``write(fileobj)`` into a temporary file beside ``path``, then rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+    fd, tmp = _temporary(path)
     try:
         with os.fdopen(fd, "wb") as handle:
             write(handle)
             handle.flush()
             os.fsync(handle.fileno())
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp creates 0600; artifacts are ordinary files
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def _temporary(path: Path) -> tuple[int, str]:
+    """A new file ``.NAME.XXXXXXXX.part`` beside ``path``, open for writing: (fd, its path).
+    Created with mode 0666 so that the process's umask applies, as to any ordinary file
+    (mkstemp would make it 0600; reading the umask would mean setting it)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
+    for _ in range(100):
+        tmp = str(path.parent / f".{path.name}.{secrets.token_hex(4)}.part")
+        try:
+            return os.open(tmp, flags, 0o666), tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free temporary name beside {path}")
 
 
 def write_bytes(path: Path, data: bytes) -> Path:

@@ -1,6 +1,7 @@
 """The evaluation report: one self-contained HTML page (inline CSS, figures as base64 PNG).
 
-Figures are drawn with matplotlib's Agg backend; nothing outside the page is needed to view it.
+Figures are matplotlib Figure objects printed by the Agg canvas (no pyplot, no backend chosen
+for the process); nothing outside the page is needed to view it.
 The numbers come from vpsim.evaluate; this module only presents them.
 """
 
@@ -14,16 +15,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
+from matplotlib import colormaps
+from matplotlib import colors as mcolors
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.cm import ScalarMappable
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
+from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib import colors as mcolors  # noqa: E402
-from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection  # noqa: E402
-
-from vpsim import artifacts  # noqa: E402
-from vpsim.errors import InputError  # noqa: E402
+from vpsim import artifacts
+from vpsim.errors import InputError
 
 log = logging.getLogger(__name__)
 
@@ -94,10 +96,17 @@ def _e(text: Any) -> str:
     return html.escape(str(text))
 
 
-def _png(fig) -> str:
+def _figure(**kwargs: Any) -> Figure:
+    """A figure drawn on its own Agg canvas (nothing registered with pyplot: no figure is left
+    open when a report fails halfway)."""
+    fig = Figure(**kwargs)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _png(fig: Figure) -> str:
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=100, bbox_inches="tight")
-    plt.close(fig)
     return base64.b64encode(buffer.getvalue()).decode("ascii")
 
 
@@ -131,7 +140,7 @@ def _patch_views(corners: np.ndarray, rgba: np.ndarray, title: str, colourbar=No
     shade = _shade(corners)
     shaded = rgba.copy()
     shaded[:, :3] *= shade[:, None]
-    fig = plt.figure(figsize=(16, 4.6))
+    fig = _figure(figsize=(16, 4.6))
     for k, azimuth in enumerate(VIEW_AZIMUTHS):
         ax = fig.add_subplot(1, 4, k + 1, projection="3d")
         ax.add_collection3d(Poly3DCollection(corners, facecolors=shaded, edgecolors=shaded,
@@ -145,7 +154,7 @@ def _patch_views(corners: np.ndarray, rgba: np.ndarray, title: str, colourbar=No
         cax = fig.add_axes([0.92, 0.12, 0.012, 0.68])
         fig.colorbar(mappable, cax=cax, label=label)
     elif isinstance(colourbar, dict):
-        handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in colourbar.values()]
+        handles = [Rectangle((0, 0), 1, 1, color=c) for c in colourbar.values()]
         fig.legend(handles, list(colourbar), loc="center right", fontsize=10, frameon=False)
     return _png(fig)
 
@@ -155,20 +164,20 @@ def heat_maps(data: ReportData) -> dict[str, str]:
     corners = data.patch_corners
     views = np.asarray(data.claimed_views)
     top = max(int(np.percentile(views, 99)) if len(views) else 1, gamma + 1, 1)
-    cmap = plt.get_cmap("viridis")
+    cmap = colormaps.get_cmap("viridis")
     norm = mcolors.Normalize(0, top)
     claimed_fig = _patch_views(
         corners, cmap(norm(views)),
         f"Claimed: selected viewpoints seeing each patch (planner's model; claim is >= {gamma})",
-        (plt.cm.ScalarMappable(norm=norm, cmap=cmap), "viewpoints (colour capped at p99)"))
+        (ScalarMappable(norm=norm, cmap=cmap), "viewpoints (colour capped at p99)"))
     share = np.nan_to_num(np.asarray(data.realised_share, float), nan=0.0)
-    rcmap = plt.get_cmap("RdYlGn")
+    rcmap = colormaps.get_cmap("RdYlGn")
     rnorm = mcolors.Normalize(0, 1)
     realised_fig = _patch_views(
         corners, rcmap(rnorm(share)),
         "Realised: share of each patch's surface within \N{GREEK SMALL LETTER TAU} of a "
         "reconstructed point (realised at >= 0.5)",
-        (plt.cm.ScalarMappable(norm=rnorm, cmap=rcmap), "realised share"))
+        (ScalarMappable(norm=rnorm, cmap=rcmap), "realised share"))
     claimed, realised = np.asarray(data.claimed), np.asarray(data.realised)
     category = np.where(claimed & realised, 0, np.where(claimed, 1, np.where(realised, 2, 3)))
     palette = np.array([mcolors.to_rgba(c) for c in CATEGORY_COLOURS.values()])
@@ -191,7 +200,7 @@ def route_figure(data: ReportData) -> str | None:
                 if len(leg) > 1]
     extra = np.vstack([positions, *legs]) if legs else positions
     scale = 0.08 * float(np.ptp(extra, axis=0).max() or 1.0)
-    fig = plt.figure(figsize=(14, 5.6))
+    fig = _figure(figsize=(14, 5.6))
     for k, azimuth in enumerate((-60.0, 60.0)):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
         grey = np.tile([0.75, 0.75, 0.78, 1.0], (len(corners), 1))
@@ -227,8 +236,8 @@ def view_graph_figure(data: ReportData) -> str | None:
     positions = np.array([v["position"] for v in vps], float)
     labels = np.asarray(graph["components"], int)
     edges = np.asarray(graph.get("edges") or np.zeros((0, 3)), float).reshape(-1, 3)
-    palette = plt.get_cmap("tab10")
-    fig = plt.figure(figsize=(6.5, 4.8))
+    palette = colormaps.get_cmap("tab10")
+    fig = _figure(figsize=(6.5, 4.8))
     ax = fig.add_subplot(1, 1, 1, projection="3d")
     corners = data.patch_corners
     grey = np.tile([0.8, 0.8, 0.82, 0.35], (len(corners), 1))
@@ -272,7 +281,8 @@ def histograms(data: ReportData) -> str | None:
     rot = np.asarray(data.pose_rotation_deg, float)
     if len(acc) == 0 and len(pos) == 0:
         return None
-    fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
+    fig = _figure(figsize=(15, 3.8))
+    axes = fig.subplots(1, 3)
     ax = axes[0]
     if len(acc):
         top = max(3 * tau, float(np.percentile(acc, 99)))
@@ -301,7 +311,8 @@ def histograms(data: ReportData) -> str | None:
 def curve_figure(data: ReportData) -> str:
     curve = data.metrics["curve"]
     taus = np.array([c["tau_m"] for c in curve]) * 1000
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = _figure(figsize=(7, 4))
+    ax = fig.subplots()
     for key, colour in (("precision", "#4a7fc1"), ("completeness", "#2ca25f"),
                         ("f_score", "#333333")):
         ax.plot(taus, [100 * c[key] for c in curve], marker="o", color=colour,

@@ -1,4 +1,3 @@
-# ruff: noqa: E402  (MAVLINK20 must be set before anything can import pymavlink's mavutil)
 """`vpsim sitl`: a MAVLink 2 vehicle backed by the PyBullet flight of :mod:`vpsim.fly`.
 
 Ground-control software (QGroundControl, MAVProxy, a pymavlink script) connects to it, uploads
@@ -26,8 +25,9 @@ Link (``listen``)
     signing). A port already bound raises InputError.
 
 Identity and messages
-    MAVLink 2 only (the ``pymavlink.dialects.v20.common`` module, whatever MAVLINK20 says; the
-    module also sets MAVLINK20=1 for any mavutil imported later in the process). System 1:
+    MAVLink 2 only (the ``pymavlink.dialects.v20.common`` module, whatever MAVLINK20 says;
+    importing this module changes nothing in the process: a caller's own mavutil keeps the
+    protocol its MAVLINK20 chose). System 1:
     the autopilot, component 1 (HEARTBEAT as MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_GENERIC), and
     the camera, component 100 (its own HEARTBEAT as MAV_TYPE_CAMERA, CAMERA_INFORMATION on
     request, CAMERA_IMAGE_CAPTURED per shot). Streams, in simulated time: HEARTBEAT,
@@ -92,10 +92,6 @@ Robustness
 """
 
 from __future__ import annotations
-
-import os
-
-os.environ["MAVLINK20"] = "1"
 
 import dataclasses
 import errno
