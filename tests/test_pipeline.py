@@ -86,7 +86,7 @@ def test_a_run_writes_every_stage_config_log_and_summary(finished):
     assert "colmap | " in log and "feature_extraction" in log
 
 
-def test_a_repeated_run_does_nothing_and_force_reruns_from_a_stage(finished):
+def test_a_repeated_run_does_nothing_and_force_reruns_a_stage(finished):
     out, _ = finished
     stamps = {r: (out / r).stat().st_mtime_ns for r in RECORDS}
     code, stdout, err = run_to_end("run", str(SMALL), "-o", str(out))
@@ -103,6 +103,13 @@ def test_a_repeated_run_does_nothing_and_force_reruns_from_a_stage(finished):
     assert (out / "eval/metrics.json").stat().st_mtime_ns != stamps["eval/metrics.json"]
     assert all((out / r).stat().st_mtime_ns == stamps[r] for r in RECORDS[:-1])
     assert _metrics(out)["completeness"] == before["completeness"]
+    # a plan made again is the same plan (its timings aside): nothing after it reruns
+    stamps = {r: (out / r).stat().st_mtime_ns for r in RECORDS}
+    code, stdout, err = run_to_end("run", str(SMALL), "-o", str(out), "--force", "plan")
+    assert code == 0, err
+    assert "ran plan;" in stdout
+    assert (out / "plan/plan.json").stat().st_mtime_ns != stamps["plan/plan.json"]
+    assert all((out / r).stat().st_mtime_ns == stamps[r] for r in RECORDS if r != "plan/plan.json")
 
 
 def test_a_run_killed_twice_resumes_to_the_same_result(finished, tmp_path):

@@ -81,14 +81,48 @@ def to_jsonable(obj: Any) -> Any:
 
 
 def settings_hash(*parts: Any) -> str:
-    """A stable content hash of settings (JSON-able values) and input files (Paths)."""
+    """A stable content hash of settings (JSON-able values) and input files (Paths): a file by
+    its bytes (a stage record, a .json file, by its content less how long it took:
+    WALL_CLOCK_KEYS), a Path that is not a file by a 'missing' marker alone (not by its text,
+    which would tie the hash to the working directory), every part tagged with its kind."""
     digest = hashlib.sha256()
     for part in parts:
-        if isinstance(part, Path) and part.is_file():
-            digest.update(part.read_bytes())
+        if isinstance(part, Path):
+            if part.is_file():
+                digest.update(b"\0file\0" + _content(part))
+            else:
+                digest.update(b"\0missing\0")
         else:
-            digest.update(json.dumps(to_jsonable(part), sort_keys=True).encode("utf-8"))
+            digest.update(b"\0value\0"
+                          + json.dumps(to_jsonable(part), sort_keys=True).encode("utf-8"))
     return digest.hexdigest()[:16]
+
+
+#: keys of stage records that say how long something took on this machine, not what it made
+#: (a capture's simulated "time_s" goes too: no stage downstream reads it)
+WALL_CLOCK_KEYS = frozenset({"timings_s", "times_s", "time_s", "wall_time_s", "realtime_factor",
+                             "simulation_realtime_factor", "visibility_pairs_per_s"})
+
+
+def _content(path: Path) -> bytes:
+    """The bytes of ``path`` to hash: a JSON file re-serialised without WALL_CLOCK_KEYS (a stage
+    rerun that made the same record then changes no downstream hash); any other file as is."""
+    data = path.read_bytes()
+    if path.suffix.lower() != ".json":
+        return data
+    try:
+        value = json.loads(data)
+    except ValueError:
+        return data
+
+    def strip(obj: Any) -> Any:
+        if isinstance(obj, dict):
+            return {k: strip(v) for k, v in obj.items() if k not in WALL_CLOCK_KEYS}
+        if isinstance(obj, list):
+            return [strip(v) for v in obj]
+        return obj
+
+    return json.dumps(strip(value), sort_keys=True).encode("utf-8")
 
 
 def current_record(json_path: Path, schema: str, input_hash: str) -> dict | None:

@@ -4,8 +4,9 @@
 and runs the stages into DIR/{scene,plan,flight,recon,eval}. Every stage records a content
 hash of its inputs and settings beside its output and skips itself when that record is current,
 and every file is written atomically (vpsim.artifacts), so a run that was killed resumes where
-it stopped and a finished run repeated does nothing. ``force`` reruns one stage and all after
-it, by removing their records first.
+it stopped and a finished run repeated does nothing. ``force`` reruns one stage, by removing
+its record first; the stages after it rerun when what it made changed (hashes cover content,
+not how long it took).
 """
 
 from __future__ import annotations
@@ -99,8 +100,7 @@ def _run_stages(config: SceneFile, out_dir: Path, force: str | None) -> RunResul
 
     artifacts.write_json(out_dir / "config.json", config.to_json(out_dir))
     if force is not None:
-        for stage in STAGES[STAGES.index(force):]:
-            stage_record(out_dir, stage).unlink(missing_ok=True)
+        stage_record(out_dir, force).unlink(missing_ok=True)
     folder = {stage: out_dir / name for stage, name in FOLDERS.items()}
     result = RunResult(out_dir)
     recon_settings, dense = dense_backend(config.reconstruct)
