@@ -372,3 +372,28 @@ def test_ransac_sim3_recovers_a_similarity_despite_outliers():
     np.testing.assert_allclose(t, [1, 2, 3], atol=1e-2)
     s2, r2, _ = umeyama(src[5:], dst[5:])
     assert s2 == pytest.approx(2.5, rel=1e-3)
+
+
+def test_a_failed_dense_step_is_tried_again(flight, tmp_path):
+    """A dense stereo that fails (a transient error) is recorded, and the next run on the same
+    folder does not take the record as current: it reconstructs again and the step succeeds."""
+    calls = []
+
+    def flaky_dense(rec, image_dir, masks, out, settings):
+        calls.append(len(calls))
+        if len(calls) == 1:
+            raise RuntimeError("the GPU ran out of memory")
+        points = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64)
+        return points, np.full((len(points), 3), 128, np.uint8)
+
+    settings = ReconSettings(mode="sfm", dense="cpu")
+    out = tmp_path / "recon"
+    first = json.loads(run_reconstruction(flight, out, settings, dense=flaky_dense).read_text())
+    assert "RuntimeError" in first["dense"]["error"]
+    second = json.loads(run_reconstruction(flight, out, settings, dense=flaky_dense).read_text())
+    assert len(calls) == 2
+    assert "error" not in second["dense"] and second["dense"]["n_points"] > 100
+    assert second["points"] == "points.ply (dense)"
+    # now current: a third run is skipped
+    run_reconstruction(flight, out, settings, dense=flaky_dense)
+    assert len(calls) == 2

@@ -164,14 +164,25 @@ def run_reconstruction(flight_dir: Path, out_dir: Path, settings: ReconSettings,
         [im.name for im in flight.images],
         getattr(dense, "__qualname__", type(dense).__name__) if dense_on else None)
     record = artifacts.current_record(summary_path, RECON_SCHEMA, input_hash)
-    if record is not None and (record.get("failure") or (
-            (out_dir / "sparse").is_dir() and (out_dir / "points.ply").is_file())):
+    if record is not None and is_complete(record, out_dir):
         log.info("reconstruction is up to date: %s", summary_path)
         if record.get("failure"):
             raise ReconstructionFailed(record["failure"])
         return summary_path
     out_dir.mkdir(parents=True, exist_ok=True)
     return _Run(flight, out_dir, settings, dense if dense_on else None, input_hash).run()
+
+
+def is_complete(record: dict, out_dir: Path) -> bool:
+    """Whether a current summary.json ``record`` in ``out_dir`` needs no rerun: a recorded
+    failure (too few images registered: the same inputs fail the same way), or a finished
+    reconstruction with sparse/ and points.ply, whose dense step, when it ran, did not fail
+    (a failed step may be transient: it is tried again)."""
+    if record.get("failure"):
+        return True
+    if (record.get("dense") or {}).get("error"):
+        return False
+    return (out_dir / "sparse").is_dir() and (out_dir / "points.ply").is_file()
 
 
 def load_reconstruction(recon_dir: Path):
