@@ -213,3 +213,24 @@ def test_a_scene_description_is_one_line_of_text(tmp_path, capsys, box_obj):
     path = write(tmp_path / "d.toml", f'description = 3\n[scene]\nmesh = "{box_obj}"\n')
     expect_bad_input(capsys, ["plan", str(path), "-o", str(tmp_path / "o")], "d.toml",
                      "description")
+
+
+@pytest.mark.parametrize("command", [
+    ["fly", "{target}", "-o", "{out}"],
+    ["sitl", "{target}", "-o", "{out}", "--timeout", "1"],
+    ["mission", "export", "{target}", "-o", "{out}.plan", "--home", "47,8,400"],
+    ["evaluate", "{target}", "{out}", "-o", "{out}"],
+])
+@pytest.mark.parametrize("given, says", [
+    ("scene.toml", "got a scene file (run vpsim plan"),
+    ("statue.ply", "got a mesh file (run vpsim plan"),
+])
+def test_the_wrong_kind_of_input_says_what_was_expected_and_what_was_given(
+        tmp_path, capsys, command, given, says):
+    target = tmp_path / given
+    target.write_text("[scene]\nmesh = 'statue.ply'\n" if given.endswith(".toml") else "ply\n")
+    argv = [a.format(target=target, out=tmp_path / "out") for a in command]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "expected a plan.json" in err and says in err and given in err

@@ -142,8 +142,8 @@ def test_a_viewpoint_that_never_settles_is_missed_not_hung(tmp_path, capsys, pla
 
 @pytest.mark.parametrize("content, needle", [
     (None, "no such file"),
-    ("{not json", "not a readable plan.json"),
-    ('{"schema": "vpsim.captures/1"}', "schema"),
+    ("{not json", "expected a plan.json"),
+    ('{"schema": "vpsim.captures/1"}', "got a flight's captures.json"),
     ('{"schema": "vpsim.plan/1", "viewpoints": []}', "lacks"),
 ])
 def test_bad_plans_exit_2_with_one_line(tmp_path, capsys, content, needle):

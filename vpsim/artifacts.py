@@ -162,17 +162,44 @@ def read_record(path: Path, schema: str | None = None, missing: str = "no such f
     from vpsim.errors import InputError
 
     path = Path(path)
+    expected = f"expected {_RECORDS.get(schema, 'a JSON record')}"
     try:
         record = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
         raise InputError(missing, path) from exc
     except (OSError, ValueError) as exc:
-        raise InputError(f"not a readable {path.name} ({exc})", path) from exc
+        raise InputError(f"{expected}, got {_kind_of_file(path, exc)}", path) from exc
     if not isinstance(record, dict):
-        raise InputError(f"not a {path.name} (expected a JSON object)", path)
+        raise InputError(f"{expected}, got JSON that is not an object", path)
     if schema is not None and record.get("schema") != schema:
-        raise InputError(f"schema is {record.get('schema')!r}, expected {schema!r}", path)
+        got = _RECORDS.get(record.get("schema"))
+        raise InputError(f"{expected}, got {got}" if got else
+                         f"{expected}, got schema {record.get('schema')!r}", path)
     return record
+
+
+#: what each record is, for messages
+_RECORDS = {
+    SCENE_SCHEMA: "a scene.json (a folder the scene stage wrote)",
+    PLAN_SCHEMA: "a plan.json (from vpsim plan; or its folder, or a vpsim run folder)",
+    CAPTURES_SCHEMA: "a flight's captures.json (a folder vpsim fly or vpsim sitl wrote)",
+    RECON_SCHEMA: "a reconstruction's summary.json (a folder vpsim reconstruct wrote)",
+    METRICS_SCHEMA: "an evaluation's metrics.json",
+}
+_MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".gltf", ".glb")
+
+
+def _kind_of_file(path: Path, exc: Exception) -> str:
+    """What an unreadable record file looks like it is, with what to do about it."""
+    suffix = path.suffix.lower()
+    if suffix == ".toml":
+        return "a scene file (run vpsim plan or vpsim run on it first)"
+    if suffix in _MESH_SUFFIXES:
+        return "a mesh file (run vpsim plan or vpsim run on it first)"
+    if suffix in (".plan", ".waypoints", ".txt"):
+        return "what looks like a mission file (vpsim mission import makes a plan of it)"
+    text = " ".join(str(exc).split())[:120]
+    return f"a file that is not JSON ({text})"
 
 
 def summary_stats(values) -> dict:

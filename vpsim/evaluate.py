@@ -313,10 +313,8 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
     plan_path, recon_dir, out_dir = Path(plan_path), Path(recon_dir), Path(out_dir)
     if plan_path.is_dir():
         plan_path = plan_path / "plan.json"
-    plan = artifacts.read_record(plan_path, missing="no plan.json (run the plan stage first)")
-    if plan.get("schema") != PLAN_SCHEMA:
-        raise InputError(f"schema is {plan.get('schema')!r}, expected {PLAN_SCHEMA!r}",
-                         plan_path)
+    plan = artifacts.read_record(plan_path, artifacts.PLAN_SCHEMA,
+                                 missing="no plan.json (run the plan stage first)")
     try:
         gamma = int(plan["gamma"])
         counts = np.asarray(plan["patch_counts"], dtype=np.int64)
