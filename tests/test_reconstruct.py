@@ -295,10 +295,10 @@ def test_not_a_flight_raises_input_error(tmp_path):
         run_reconstruction(tmp_path, tmp_path / "out", ReconSettings())
     assert str(tmp_path) in str(info.value)
     (tmp_path / "captures.json").write_text('{"schema": "vpsim.plan/1"}')
-    with pytest.raises(InputError, match="schema"):
+    with pytest.raises(InputError, match="expected a flight's captures.json .*, got a plan.json"):
         run_reconstruction(tmp_path, tmp_path / "out", ReconSettings())
     (tmp_path / "captures.json").write_text("{not json")
-    with pytest.raises(InputError, match="readable"):
+    with pytest.raises(InputError, match="got a file that is not JSON"):
         run_reconstruction(tmp_path, tmp_path / "out", ReconSettings())
 
 
