@@ -108,7 +108,7 @@ def test_proxy_is_closed_outside_the_target_and_at_its_offset() -> None:
     # off the ground, the proxy lies at the offset from the surface
     cap = exterior.ground_cap(closed.vertices, closed.faces, 0.05 * proxy.spacing_m)
     points = closed.triangles_center[~cap]
-    distance = exterior.distance_to_surface(points, mesh)
+    _, distance, _ = trimesh.proximity.closest_point(mesh, points)
     assert np.median(distance) == pytest.approx(0.2, abs=0.03)
     assert distance.max() < 0.2 + proxy.spacing_m
     assert cap.any() and np.all(closed.triangles[cap][:, :, 2] < 0.01)

@@ -45,6 +45,7 @@ from scipy.spatial import cKDTree
 
 from vpsim import artifacts
 from vpsim.errors import InputError
+from vpsim.exterior import random_points
 from vpsim.scene import ground_faces
 
 log = logging.getLogger(__name__)
@@ -76,12 +77,7 @@ def surface_samples(target: trimesh.Trimesh, exclude_faces: np.ndarray, count: i
         return np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(tri), size=count, p=area / area.sum())
-    u, v = rng.random(count), rng.random(count)
-    flip = u + v > 1.0
-    u[flip], v[flip] = 1.0 - u[flip], 1.0 - v[flip]
-    a, b, c = tri[pick, 0], tri[pick, 1], tri[pick, 2]
-    points = a + u[:, None] * (b - a) + v[:, None] * (c - a)
-    return points, keep[pick]
+    return random_points(tri[pick], rng), keep[pick]
 
 
 def distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -238,7 +238,7 @@ def _sample_points(tri: np.ndarray, test: np.ndarray, spacing_m: float | None,
         extra = np.minimum(np.floor(area / spacing_m**2), MAX_SAMPLES - len(_SAMPLE_BARY))
         more = np.repeat(index, extra.astype(np.int64))
         face = np.concatenate([face, more])
-        points = np.concatenate([points, _random_points(tri[more], rng)])
+        points = np.concatenate([points, random_points(tri[more], rng)])
     return face, points
 
 
@@ -268,12 +268,12 @@ def surface_samples(mesh: trimesh.Trimesh, spacing: float, seed: int = 0) -> np.
     areas = np.asarray(mesh.area_faces, dtype=np.float64)
     rng = np.random.default_rng(seed)
     counts = np.floor(areas / spacing**2 + rng.random(len(areas))).astype(np.int64)
-    random = _random_points(tri[np.repeat(np.arange(len(tri)), counts)], rng)
+    random = random_points(tri[np.repeat(np.arange(len(tri)), counts)], rng)
     return np.concatenate([np.asarray(mesh.vertices, dtype=np.float64), tri.mean(axis=1), random])
 
 
-def _random_points(tri: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """One point (K, 3) uniform on each triangle (K, 3, 3)."""
+def random_points(tri: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One point (K, 3) uniform on each triangle (K, 3, 3) (two uniform draws of K each)."""
     r1, r2 = rng.random(len(tri)), rng.random(len(tri))
     flip = r1 + r2 > 1.0
     r1[flip], r2[flip] = 1.0 - r1[flip], 1.0 - r2[flip]
@@ -367,9 +367,3 @@ def ground_cap(vertices: np.ndarray, faces: np.ndarray, height_m: float) -> np.n
     length = np.linalg.norm(normal, axis=1)
     down = normal[:, 2] < -0.9 * np.where(length > 0, length, np.inf)
     return down & np.all(tri[:, :, 2] < height_m, axis=1)
-
-
-def distance_to_surface(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
-    """Exact distance (P,) in metres from points (P, 3) to the surface of ``mesh``."""
-    _, distance, _ = trimesh.proximity.closest_point(mesh, np.asarray(points, dtype=np.float64))
-    return np.asarray(distance, dtype=np.float64)
