@@ -2,6 +2,7 @@
 exiting 2 with one line that names the file and the problem."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -234,3 +235,34 @@ def test_the_wrong_kind_of_input_says_what_was_expected_and_what_was_given(
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
     assert "expected a plan.json" in err and says in err and given in err
+
+
+@pytest.mark.parametrize("key, value", [("fod_min_m", -1.0), ("min_altitude_m", float("nan"))])
+@pytest.mark.parametrize("command", [
+    ["fly", "{plan}", "-o", "{out}"],
+    ["sitl", "{plan}", "-o", "{out}", "--timeout", "1"],
+    ["mission", "export", "{plan}", "-o", "{out}/m.plan", "--home", "47,8,400"],
+])
+def test_a_plan_with_impossible_constraints_names_plan_json(tmp_path, capsys, box_plan,
+                                                            command, key, value):
+    folder = tmp_path / "plan"
+    shutil.copytree(box_plan, folder)
+    plan = json.loads((folder / "plan.json").read_text())
+    plan["constraints"][key] = value
+    (folder / "plan.json").write_text(json.dumps(plan))
+    argv = [a.format(plan=folder, out=tmp_path / "out") for a in command]
+    line = expect_bad_input(capsys, ["-q", *argv], "plan.json", key)
+    assert "must be a non-negative number" in line
+
+
+def test_a_route_that_cannot_be_planned_is_an_input_error_naming_the_plan(box_plan):
+    from vpsim.control import QuadParams
+    from vpsim.errors import InputError
+    from vpsim.fly import Mission, load_plan
+    from vpsim.settings import FlySettings
+
+    plan = load_plan(box_plan)
+    mission = Mission(plan, box_plan, FlySettings(safety_margin_m=float("nan")), QuadParams())
+    with pytest.raises(InputError, match="no route: safety margin") as caught:
+        mission.route()
+    assert str(plan.path) in str(caught.value)

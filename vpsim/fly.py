@@ -13,6 +13,7 @@ import csv
 import dataclasses
 import io
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -90,10 +91,14 @@ def load_plan(path: Path, image_scale: float = 1.0) -> LoadedPlan:
                              np.asarray(v["direction"], float)) for v in data["viewpoints"]]
         scene_json = path.parent / data["scene"]["scene_json"]
         constraints = data["constraints"]
-        float(constraints["fod_min_m"]), float(constraints["min_altitude_m"])
+        limits = {key: float(constraints[key]) for key in ("fod_min_m", "min_altitude_m")}
         intrinsics = scaled_intrinsics(camera, image_scale)
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"plan.json lacks or mangles a field ({exc!r})", path) from exc
+    for key, value in limits.items():
+        if not (math.isfinite(value) and value >= 0):
+            raise InputError(f"constraints.{key} must be a non-negative number of metres, "
+                             f"not {value}", path)
     for view in views:
         if view.position.shape != (3,) or view.direction.shape != (3,) or not (
                 np.all(np.isfinite(view.position)) and np.linalg.norm(view.direction) > 0):
@@ -175,7 +180,14 @@ class Mission:
 
     def route(self):
         """The tour ``vpsim fly`` flies: (flyable views, route.Route over them, skipped views
-        with their reasons). ``vpsim mission export`` writes the same tour."""
+        with their reasons). ``vpsim mission export`` writes the same tour. A plan no route
+        can be planned for raises InputError naming plan.json."""
+        try:
+            return self._route()
+        except ValueError as exc:
+            raise InputError(f"no route: {exc}", self.plan.path) from exc
+
+    def _route(self):
         views = self.plan.views
         target = self.plan.scene.target
         positions = np.array([v.position for v in views]).reshape(-1, 3)

@@ -416,10 +416,7 @@ def plan_to_mission(plan_path: Path, home: Home, gimbal: str = "manager", hold_s
     plan = load_plan(Path(plan_path))
     params = QuadParams()
     flight = Mission(plan, plan.path.parent, fly_settings, params)
-    try:
-        flyable, route, skipped = flight.route()  # the very route `vpsim fly` flies
-    except ValueError as exc:
-        raise InputError(f"no route: {exc}", plan.path) from exc
+    flyable, route, skipped = flight.route()  # the very route `vpsim fly` flies
     unreachable = [flyable[int(i)].id for i in route.unreachable]
     for vid in unreachable:
         log.warning("viewpoint %d left out of the mission: unreachable (no free path)", vid)
