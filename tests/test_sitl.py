@@ -45,10 +45,12 @@ def free_port() -> int:
 
 
 class Gcs:
-    """A pymavlink ground station (system 255) talking to the vehicle's udpin port."""
+    """A pymavlink ground station (system 255) talking to the vehicle's udpin port; while it
+    waits it sends a HEARTBEAT every ``beat_s`` seconds, as a ground station does (None:
+    silent)."""
 
     def __init__(self, port: int, key: bytes | None = None, link_id: int = 1,
-                 component: int = 190) -> None:
+                 component: int = 190, beat_s: float | None = 1.0) -> None:
         if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # mavutil came first, as MAVLink 1
             os.environ["MAVLINK20"] = "1"
             mavutil.set_dialect(mavutil.current_dialect)
@@ -57,6 +59,9 @@ class Gcs:
         if key is not None:
             self.conn.setup_signing(key, sign_outgoing=True, link_id=link_id)
         self.counts: Counter = Counter()
+        self.texts: list[str] = []  # every STATUSTEXT received
+        self.beat_s = beat_s
+        self._last_beat = -math.inf
 
     @property
     def mav(self):
@@ -65,6 +70,7 @@ class Gcs:
     def hello(self) -> None:
         self.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS,
                                 mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        self._last_beat = time.monotonic()
 
     def wait(self, types, timeout: float = 5.0, cond=lambda m: True):
         """The first message of one of ``types`` meeting ``cond`` within ``timeout``, else
@@ -72,12 +78,16 @@ class Gcs:
         types = {types} if isinstance(types, str) else set(types)
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
+            if self.beat_s is not None and time.monotonic() - self._last_beat >= self.beat_s:
+                self.hello()
             msg = self.conn.recv_msg()
             if msg is None:
                 self.conn.select(0.02)
                 continue
             kind = msg.get_type()
             self.counts[kind] += 1
+            if kind == "STATUSTEXT":
+                self.texts.append(msg.text)
             if kind in types and msg.get_srcSystem() == 1 and cond(msg):
                 return msg
         return None
@@ -373,6 +383,54 @@ def test_bad_traffic_does_not_hurt_and_legacy_protocol(tmp_path, box_plan):
     assert stats["truncated"] >= 2 and stats["bad_crc"] >= 1 and stats["bad_prefix"] >= 1
     assert stats["other_target"] >= 2 and stats["unexpected_items"] >= 1
     assert stats["handler_errors"] == 0
+
+
+def test_an_unflyable_upload_is_refused_and_the_stored_mission_kept(tmp_path, box_plan):
+    """Issue 12, defect 2: an upload the replay cannot read (a DO_SET_ROI whose ROI mode,
+    param1, is NaN, as QGC writes unused parameters), one with a waypoint 5 km away, one
+    with a latitude off the globe and a legacy item whose x does not fit MISSION_ITEM_INT:
+    each gets MISSION_ACK with its MAV_MISSION_RESULT and a STATUSTEXT saying why, and the
+    mission stored before stays stored (download gives it back, it is what would fly)."""
+    port = free_port()
+    vehicle = vehicle_for(box_plan, tmp_path / "flight", port)
+    running = Running(vehicle, timeout_s=60.0)
+    gcs = Gcs(port)
+    nan = float("nan")
+    good = plan_to_items(box_plan, HOME)
+    takeoff = good[0]
+    far = enu_to_geodetic(np.array([5000.0, 0.0, 5.0]), HOME)
+    bad = {
+        "unreadable": [takeoff, MissionItem(1, 2, 201, nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)],
+        "far": [takeoff, MissionItem(1, 3, 16, 0.0, 0.0, 0.0, nan, *far)],
+        "off the globe": [takeoff, MissionItem(1, 3, 16, 0.0, 0.0, 0.0, nan, 95.0, 8.5, 5.0)],
+    }
+    want = {"unreadable": (mavutil.mavlink.MAV_MISSION_INVALID, "item 1 unreadable"),
+            "far": (mavutil.mavlink.MAV_MISSION_INVALID, "item 1 is 5000 m from home"),
+            "off the globe": (mavutil.mavlink.MAV_MISSION_INVALID_PARAM5_X,
+                              "item 1 x out of range")}
+    try:
+        connect(gcs)
+        assert upload(gcs, good) == mavutil.mavlink.MAV_MISSION_ACCEPTED
+        for name, items in bad.items():
+            result, text = want[name]
+            assert upload(gcs, items) == result, name
+            assert gcs.wait("STATUSTEXT", 1.0, lambda m, t=text: t in m.text) is not None or \
+                any(text in t for t in gcs.texts), name
+        # a legacy MISSION_ITEM (float x) that MISSION_ITEM_INT could not carry back
+        gcs.mav.mission_count_send(1, 1, 2, 0)
+        assert gcs.wait("MISSION_REQUEST_INT", 3.0, lambda m: m.seq == 0) is not None
+        gcs.mav.mission_item_send(1, 1, 0, 2, 2000, 0, 1, 0.0, 0.0, 1.0, 0.0, 1e30, 0.0, nan, 0)
+        ack = gcs.wait("MISSION_ACK", 3.0)
+        assert ack is not None and ack.type == mavutil.mavlink.MAV_MISSION_INVALID_PARAM5_X
+        back = download(gcs)
+        assert len(back) == len(good) and all(map(same_wire, back, good))
+        steps = vehicle._checked_mission()[1]
+        assert sum(s.kind == "capture" for s in steps) == \
+            len(items_to_captures(good, HOME)[0])
+    finally:
+        gcs.close()
+        assert running.finish() is None
+    assert vehicle.stats["handler_errors"] == 0
 
 
 def test_signing_required(tmp_path, box_plan):

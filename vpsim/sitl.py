@@ -53,7 +53,12 @@ Mission protocol (https://mavlink.io/en/services/mission.html), mission type MIS
     Upload: MISSION_COUNT -> MISSION_REQUEST_INT per item (MISSION_ITEM_INT or the legacy
     MISSION_ITEM accepted), re-requested after ``item_timeout_s`` (1.5 s) up to
     ``item_retries`` (5) times and whenever an item comes out of order; MISSION_ACK at the
-    end. Download: MISSION_REQUEST_LIST -> MISSION_COUNT, MISSION_REQUEST_INT / MISSION_REQUEST
+    end: MAV_MISSION_ACCEPTED once the mission replays as flyable (below), else the
+    MAV_MISSION_RESULT saying why (MAV_MISSION_INVALID: an item the replay cannot read, a
+    position not finite or farther than ``MAX_RANGE_M`` from home; MAV_MISSION_INVALID_PARAM5_X
+    / PARAM6_Y: a latitude / longitude off the globe, or a legacy float x / y that
+    MISSION_ITEM_INT cannot carry), with a STATUSTEXT naming the item; the mission stored
+    before is kept. Download: MISSION_REQUEST_LIST -> MISSION_COUNT, MISSION_REQUEST_INT / MISSION_REQUEST
     answered with the items exactly as uploaded. MISSION_CLEAR_ALL, MISSION_SET_CURRENT.
     Fence and rally: empty; an upload of a non-empty one gets MAV_MISSION_UNSUPPORTED.
     Items are numbered from 0 (PX4's way); an item 0 that is a NAV_WAYPOINT at the launch point
@@ -348,6 +353,20 @@ def _setup_signing(mav: mavlink.MAVLink, key: bytes, link_id: int) -> None:
 
 # -- the mission as stored and as flown ---------------------------------------------------------
 
+class MissionRejected(Exception):
+    """A mission (or one of its items) the vehicle will not store: ``result`` the
+    MAV_MISSION_RESULT its MISSION_ACK carries, ``text`` why (short: it goes out as
+    STATUSTEXT after "mission rejected: ")."""
+
+    def __init__(self, result: int, text: str) -> None:
+        super().__init__(text)
+        self.result = result
+        self.text = text
+
+
+_INT32 = 2**31 - 1
+
+
 @dataclass(frozen=True)
 class StoredItem:
     """An uploaded item exactly as it came (x, y as the MISSION_ITEM_INT integers; the floats
@@ -367,6 +386,10 @@ class StoredItem:
 
     @classmethod
     def from_message(cls, msg) -> StoredItem:
+        """The item a MISSION_ITEM_INT or MISSION_ITEM carries; MissionRejected (with the
+        MAV_MISSION_INVALID_PARAM5_X / PARAM6_Y result) when its x or y cannot be flown or
+        sent back: a latitude off +-90 or a longitude off +-180 degrees of a positional item
+        in a global frame, or a legacy float that does not fit MISSION_ITEM_INT's int32."""
         legacy = msg.get_type() == "MISSION_ITEM"
         if legacy:
             scale = 1e7 if msg.frame in missions.GLOBAL_FRAMES else 1.0
@@ -374,10 +397,16 @@ class StoredItem:
             y = int(round(msg.y * scale)) if math.isfinite(msg.y) else 0
         else:
             x, y = int(msg.x), int(msg.y)
+        item = missions.item_from_message(msg)
+        located = msg.frame in missions.GLOBAL_FRAMES and missions.has_location(msg.command)
+        for name, wire, value, limit, result in (
+                ("x", x, item.x, 90.0, mavlink.MAV_MISSION_INVALID_PARAM5_X),
+                ("y", y, item.y, 180.0, mavlink.MAV_MISSION_INVALID_PARAM6_Y)):
+            if abs(wire) > _INT32 or (located and math.isfinite(value) and abs(value) > limit):
+                raise MissionRejected(result, f"item {msg.seq} {name} out of range")
         return cls(int(msg.seq), int(msg.frame), int(msg.command), int(msg.current),
                    int(msg.autocontinue), (msg.param1, msg.param2, msg.param3, msg.param4),
-                   x, y, float(msg.z), (msg.x, msg.y) if legacy else None,
-                   missions.item_from_message(msg))
+                   x, y, float(msg.z), (msg.x, msg.y) if legacy else None, item)
 
     def legacy_floats(self) -> tuple[float, float]:
         if self.legacy_xy is not None:
@@ -439,6 +468,20 @@ def mission_steps(items: list[missions.MissionItem], home: missions.Home
             steps.append(Step("speed", item.seq, np.zeros(3), np.zeros(3), float(item.param2)))
     steps.sort(key=lambda s: s.seq)  # stable: the replay's order within an item is kept
     return steps, notes
+
+
+def _first_unreadable(items: list[missions.MissionItem], home: missions.Home) -> int:
+    """The seq of the first item :func:`mission_steps` fails on (bisected: the replay reads
+    the items in order, so once a prefix fails every longer one does)."""
+    lo, hi = 0, len(items) - 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        try:
+            mission_steps(items[:mid + 1], home)
+            lo = mid + 1
+        except Exception:
+            hi = mid
+    return items[lo].seq
 
 
 # -- the flight ---------------------------------------------------------------------------------
@@ -629,6 +672,7 @@ class SitlVehicle:
         self.received: Counter = Counter()
         self.sent: Counter = Counter()
         self.items: list[StoredItem] = []
+        self._replayed: tuple[list[Step], list[str]] = ([], [])
         self.current_seq = 0
         self.mission_state = mavlink.MISSION_STATE_NO_MISSION
         self._upload: _Upload | None = None
@@ -1036,26 +1080,33 @@ class SitlVehicle:
             self._statustext(mavlink.MAV_SEVERITY_WARNING, "mission start denied: no mission")
             return DENIED, None
         snapshot = self._checked_mission()
-        if snapshot is None:
-            return DENIED, None
         first = params[0]
         start = int(first) if math.isfinite(first) and first >= 1 else self.current_seq
         self._request(("mission", start, snapshot), True)
         return ACCEPTED, None
 
     def _checked_mission(self) -> tuple | None:
-        """(items, steps, replay notes) of the stored mission, or None (with a STATUSTEXT)
-        when it cannot be flown: a replay failure, a position that is not finite or one
-        farther than ``MAX_RANGE_M`` from home."""
-        items = list(self.items)
+        """(items, steps, replay notes) of the stored mission (checked by :meth:`_replay`
+        when it was stored), None when there is none."""
+        if not self.items:
+            return None
+        return (self.items, *self._replayed)
+
+    def _replay(self, items: list[StoredItem]) -> tuple[list[Step], list[str]]:
+        """The steps and replay notes of a mission; MissionRejected when it cannot be flown:
+        the replay fails on an item, or gives a position that is not finite or one farther
+        than ``MAX_RANGE_M`` from home. An item 0 that is ArduPilot's home is not flown."""
         replay = [s.item for s in items]
         home_item = len(replay) > 1 and self._is_home_item(replay[0])
+        flown = replay[1:] if home_item else replay
         try:
-            steps, notes = mission_steps(replay[1:] if home_item else replay, self.home)
+            steps, notes = mission_steps(flown, self.home)
         except Exception as exc:  # a mission the replay cannot read
-            log.warning("mission rejected: the replay failed (%s)", exc)
-            self._statustext(mavlink.MAV_SEVERITY_ERROR, "mission rejected: unreadable")
-            return None
+            seq = _first_unreadable(flown, self.home)
+            log.warning("mission rejected: the replay fails on item %d (%s: %s)", seq,
+                        type(exc).__name__, exc)
+            raise MissionRejected(mavlink.MAV_MISSION_INVALID,
+                                  f"item {seq} unreadable") from exc
         for step in steps:
             if step.kind == "speed":
                 continue
@@ -1064,15 +1115,12 @@ class SitlVehicle:
             if bad or np.linalg.norm(step.position) > MAX_RANGE_M:
                 what = "has no finite position" if bad else \
                     f"is {np.linalg.norm(step.position):.0f} m from home"
-                log.warning("mission rejected: item %d %s", step.seq, what)
-                self._statustext(mavlink.MAV_SEVERITY_ERROR,
-                                 f"mission rejected: item {step.seq} {what}")
-                return None
+                raise MissionRejected(mavlink.MAV_MISSION_INVALID, f"item {step.seq} {what}")
         if home_item:
             notes = ["item 0: a waypoint at the launch point, read as the home position "
                      "(ArduPilot's convention), not flown", *notes]
             log.info("mission: %s", notes[0])
-        return items, steps, notes
+        return steps, notes
 
     def _is_home_item(self, item: missions.MissionItem) -> bool:
         """Whether item 0 is ArduPilot's home: a NAV_WAYPOINT with an AMSL altitude within
@@ -1213,14 +1261,23 @@ class SitlVehicle:
                       len(up.items))
             self._request_item()
             return
-        up.items.append(StoredItem.from_message(msg))
-        up.deadline = time.perf_counter() + self.item_timeout_s
-        up.retries = 0
-        if len(up.items) < up.count:
-            self._request_item()
+        try:
+            up.items.append(StoredItem.from_message(msg))
+            up.deadline = time.perf_counter() + self.item_timeout_s
+            up.retries = 0
+            if len(up.items) < up.count:
+                self._request_item()
+                return
+            self._upload = None
+            replayed = self._replay(up.items)
+        except MissionRejected as exc:
+            self._upload = None
+            log.warning("mission upload from %d/%d rejected: %s (the stored mission is kept)",
+                        *up.partner, exc.text)
+            self._statustext(mavlink.MAV_SEVERITY_ERROR, f"mission rejected: {exc.text}")
+            self._mission_ack(msg, exc.result)
             return
-        self._upload = None
-        self._store(up.items)
+        self._store(up.items, replayed)
         self._mission_ack(msg, mavlink.MAV_MISSION_ACCEPTED)
 
     def _upload_timeout(self) -> None:
@@ -1238,13 +1295,16 @@ class SitlVehicle:
         self.stats["item_rerequests"] += 1
         self._request_item()
 
-    def _store(self, items: list[StoredItem]) -> None:
+    def _store(self, items: list[StoredItem],
+               replayed: tuple[list[Step], list[str]] | None = None) -> None:
+        """Store a mission (its items and :meth:`_replay`'s steps and notes); [] clears."""
         self.items = list(items)
+        self._replayed = replayed or ([], [])
         self.current_seq = 0
         self.mission_state = (mavlink.MISSION_STATE_NOT_STARTED if items
                               else mavlink.MISSION_STATE_NO_MISSION)
         if items:
-            steps, notes = mission_steps([s.item for s in items], self.home)
+            steps, notes = replayed
             n = sum(s.kind == "capture" for s in steps)
             log.info("mission stored: %d items, %d captures%s", len(items), n,
                      f"; {len(notes)} items skipped by the replay" if notes else "")
