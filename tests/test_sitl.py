@@ -414,8 +414,7 @@ def test_an_unflyable_upload_is_refused_and_the_stored_mission_kept(tmp_path, bo
         for name, items in bad.items():
             result, text = want[name]
             assert upload(gcs, items) == result, name
-            assert gcs.wait("STATUSTEXT", 1.0, lambda m, t=text: t in m.text) is not None or \
-                any(text in t for t in gcs.texts), name
+            assert any(text in t for t in gcs.texts), name  # sent just before the ACK
         # a legacy MISSION_ITEM (float x) that MISSION_ITEM_INT could not carry back
         gcs.mav.mission_count_send(1, 1, 2, 0)
         assert gcs.wait("MISSION_REQUEST_INT", 3.0, lambda m: m.seq == 0) is not None
@@ -495,6 +494,47 @@ def test_port_in_use_and_addresses(tmp_path, box_plan, caplog):
     assert "not on loopback" in caplog.text
     with pytest.raises(InputError, match="scene folder has no camera"):
         sitl.resolve_target(box_plan / "scene")
+
+
+def _connected_clients() -> set[int]:
+    import pybullet
+
+    return {k for k in range(1024)
+            if pybullet.getConnectionInfo(physicsClientId=k)["isConnected"]}
+
+
+def test_a_failed_start_releases_the_socket_and_the_simulation(tmp_path, box_plan,
+                                                               monkeypatch):
+    """Issue 12, defect 5: whatever step of the constructor fails after the link is bound
+    and the PyBullet world is up (a launch point too far from home to fly any mission; a
+    failure in its very last step), no PyBullet client stays connected and the port is free
+    again (bound here right after)."""
+    before = _connected_clients()
+    port = free_port()
+    listen = f"udpin:127.0.0.1:{port}"
+    with monkeypatch.context() as patch:
+        patch.setattr(sitl, "MAX_RANGE_M", 0.01)
+        with pytest.raises(InputError, match="launch point is .* from the world origin"):
+            sitl.SitlVehicle(box_plan, tmp_path / "f", listen=listen, settings=FAST)
+    assert _connected_clients() == before
+    with monkeypatch.context() as patch:
+        def fail(*args, **kwargs):
+            raise RuntimeError("injected")
+
+        patch.setattr(sitl.missions, "enu_to_geodetic", fail)  # the constructor's last step
+        with pytest.raises(RuntimeError, match="injected"):
+            sitl.SitlVehicle(box_plan, tmp_path / "f", listen=listen, settings=FAST)
+    assert _connected_clients() == before
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as again:
+        again.bind(("127.0.0.1", port))  # free
+    # a corrupt plan.json fails after the bind, before the simulation
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "plan.json").write_text("{")
+    with pytest.raises(InputError):
+        sitl.SitlVehicle(bad, tmp_path / "f", listen=listen)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as again:
+        again.bind(("127.0.0.1", port))
 
 
 def test_signing_key_files(tmp_path):

@@ -55,15 +55,16 @@ Mission protocol (https://mavlink.io/en/services/mission.html), mission type MIS
     ``item_retries`` (5) times and whenever an item comes out of order; MISSION_ACK at the
     end: MAV_MISSION_ACCEPTED once the mission replays as flyable (below), else the
     MAV_MISSION_RESULT saying why (MAV_MISSION_INVALID: an item the replay cannot read, a
-    position not finite or farther than ``MAX_RANGE_M`` from home; MAV_MISSION_INVALID_PARAM5_X
-    / PARAM6_Y: a latitude / longitude off the globe, or a legacy float x / y that
-    MISSION_ITEM_INT cannot carry), with a STATUSTEXT naming the item; the mission stored
-    before is kept. Download: MISSION_REQUEST_LIST -> MISSION_COUNT, MISSION_REQUEST_INT / MISSION_REQUEST
-    answered with the items exactly as uploaded. MISSION_CLEAR_ALL, MISSION_SET_CURRENT.
-    Fence and rally: empty; an upload of a non-empty one gets MAV_MISSION_UNSUPPORTED.
-    Items are numbered from 0 (PX4's way); an item 0 that is a NAV_WAYPOINT at the launch point
-    (or home) with an AMSL altitude on the ground, as MAVProxy sends a WPL file's home line to
-    ArduPilot, is taken as the home position and not flown.
+    position not finite or farther than ``MAX_RANGE_M`` from home;
+    MAV_MISSION_INVALID_PARAM5_X / PARAM6_Y: a latitude / longitude off the globe, or a
+    legacy float x / y that MISSION_ITEM_INT cannot carry), with a STATUSTEXT naming the
+    item; the mission stored before is kept. Download: MISSION_REQUEST_LIST ->
+    MISSION_COUNT, MISSION_REQUEST_INT / MISSION_REQUEST answered with the items exactly as
+    uploaded. MISSION_CLEAR_ALL, MISSION_SET_CURRENT. Fence and rally: empty; an upload of a
+    non-empty one gets MAV_MISSION_UNSUPPORTED. Items are numbered from 0 (PX4's way); an
+    item 0 that is a NAV_WAYPOINT at the launch point (or home) with an AMSL altitude on the
+    ground, as MAVProxy sends a WPL file's home line to ArduPilot, is taken as the home
+    position and not flown.
 
 The flight
     The mission is replayed with :func:`vpsim.mission.items_to_captures` (positions, gimbal,
@@ -502,12 +503,12 @@ class SitlFlight(Mission):
         # where the climb from the launch point ends (route._climb_point for z = 0)
         self.climb = np.array([self.launch[0], self.launch[1],
                                max(self.min_altitude, self.margin)])
-        self._start_simulation(self.launch)
         self.look = np.array([1.0, 0.0, 0.0])
         self.stop: np.ndarray | None = None  # the point the camera holds (None: on the ground)
         self.legs: list[np.ndarray] = []
         self.leg_index = 0
         self.flight_wall_s = 0.0
+        self._start_simulation(self.launch)  # last: what it acquires, it releases on failure
 
     def camera_position(self) -> np.ndarray:
         rotation, translation = self.world.camera_pose()
@@ -642,31 +643,43 @@ class SitlVehicle:
         if signing_key is not None and len(signing_key) != 32:
             raise InputError(f"a signing key has 32 bytes, not {len(signing_key)}")
         plan_path = resolve_target(target)
+        self.settings = settings
+        self.params = params or QuadParams()
+        self.realtime = bool(realtime)
+        self.item_timeout_s = float(item_timeout_s)
+        self.item_retries = int(item_retries)
+        self.signing = signing_key is not None
+        self.flight: SitlFlight | None = None
         self.link = MavlinkLink(listen)
-        try:
-            self.plan = load_plan(plan_path, settings.image_scale)
-            self.out_dir = Path(out_dir)
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            self.settings = settings
-            self.params = params or QuadParams()
-            self.realtime = bool(realtime)
-            self.item_timeout_s = float(item_timeout_s)
-            self.item_retries = int(item_retries)
-            self.mav = mavlink.MAVLink(self.link, SYSTEM_ID, AUTOPILOT)
-            self.camera_mav = mavlink.MAVLink(self.link, SYSTEM_ID, CAMERA)
-            self.mav.robust_parsing = True
-            self.signing = signing_key is not None
-            if signing_key is not None:
-                _setup_signing(self.mav, bytes(signing_key), 1)
-                _setup_signing(self.camera_mav, bytes(signing_key), 1)
-            try:
-                self.flight = SitlFlight(self.plan, self.out_dir, settings, self.params,
-                                         self._on_step)
-            except ValueError as exc:  # no free launch point beside the target
-                raise InputError(f"no launch point: {exc}", self.plan.path) from exc
+        try:  # whatever fails from here on, the socket and the simulation are released
+            self._start(plan_path, Path(out_dir), signing_key)
         except BaseException:
-            self.link.close()
+            self.close()
             raise
+
+    def _start(self, plan_path: Path, out_dir: Path, signing_key: bytes | None) -> None:
+        """The rest of the constructor, once the link is bound: the plan, the flight folder,
+        the MAVLink endpoints, the simulation (:class:`SitlFlight`) and the vehicle state."""
+        self.plan = load_plan(plan_path, self.settings.image_scale)
+        self.out_dir = out_dir
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.mav = mavlink.MAVLink(self.link, SYSTEM_ID, AUTOPILOT)
+        self.camera_mav = mavlink.MAVLink(self.link, SYSTEM_ID, CAMERA)
+        self.mav.robust_parsing = True
+        if signing_key is not None:
+            _setup_signing(self.mav, bytes(signing_key), 1)
+            _setup_signing(self.camera_mav, bytes(signing_key), 1)
+        try:
+            self.flight = SitlFlight(self.plan, self.out_dir, self.settings, self.params,
+                                     self._on_step)
+        except ValueError as exc:  # no free launch point beside the target
+            raise InputError(f"no launch point: {exc}", self.plan.path) from exc
+        reach = float(np.linalg.norm(self.flight.launch[:2]))
+        if reach > MAX_RANGE_M:
+            raise InputError(f"the launch point is {reach:.0f} m from the world origin (home): "
+                             f"every mission would be refused (farther than {MAX_RANGE_M:g} m "
+                             f"from home); plan the scene centred, without keep_position",
+                             self.plan.path)
         self.stats: Counter = Counter()  # what was dropped or went wrong, by kind
         self.datagrams = 0
         self.received: Counter = Counter()
@@ -731,10 +744,11 @@ class SitlVehicle:
         launch = missions.enu_to_geodetic(self.flight.launch, self.home)
         log.info("sitl vehicle on %s (MAVLink 2, system %d, autopilot component %d, camera "
                  "component %d%s); home %s; launch point (%.2f, %.2f) m = %.7f, %.7f; images "
-                 "%dx%d; %s", listen, SYSTEM_ID, AUTOPILOT, CAMERA,
+                 "%dx%d; %s", self.link.listen, SYSTEM_ID, AUTOPILOT, CAMERA,
                  ", signing required" if self.signing else "", self.home.text(),
                  *self.flight.launch[:2], launch[0], launch[1], self.plan.intrinsics.width,
-                 self.plan.intrinsics.height, "real time" if realtime else "as fast as it can")
+                 self.plan.intrinsics.height,
+                 "real time" if self.realtime else "as fast as it can")
 
     # -- serving ---------------------------------------------------------------------------
 
@@ -776,9 +790,11 @@ class SitlVehicle:
         return self.captures_path
 
     def close(self) -> None:
-        """Release the socket and the simulation (idempotent)."""
+        """Release the socket and the simulation (idempotent; also of a vehicle whose
+        constructor failed half-way)."""
         self.link.close()
-        self.flight.close()
+        if self.flight is not None:
+            self.flight.close()
 
     def __enter__(self) -> SitlVehicle:
         return self
