@@ -56,3 +56,16 @@ def test_a_record_hashes_by_what_it_says_not_how_long_it_took(tmp_path: Path) ->
     plan["viewpoints"][0]["position"] = [1, 2, 4]
     path.write_text(json.dumps(plan))
     assert settings_hash(path, {"wind": 2}) != first
+
+
+def test_a_flight_flown_again_hashes_the_same(tmp_path: Path, box_plan: Path) -> None:
+    """captures.json of two flights of one plan differ only in how long they took (wall-clock
+    figures of the simulation and the renderer): the reconstruction's input hash is equal."""
+    from vpsim.fly import run_flight
+    from vpsim.settings import FlySettings
+
+    settings = FlySettings(image_scale=0.1, wind_mps=0.0, gust_mps=0.0)
+    first = run_flight(box_plan, tmp_path / "a", settings)
+    second = run_flight(box_plan, tmp_path / "b", settings)
+    assert first.read_bytes() != second.read_bytes()  # the timings differ ...
+    assert settings_hash(first) == settings_hash(second)  # ... and nothing else

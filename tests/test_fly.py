@@ -3,6 +3,7 @@ telemetry, bad plans, skipped and missed viewpoints, and a flight killed halfway
 
 import csv
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -173,3 +174,37 @@ def test_a_flight_killed_halfway_leaves_no_captures_json(tmp_path, plan_dir):
     assert subprocess.run(cmd, cwd=ROOT, capture_output=True).returncode == 0
     record = json.loads((out / "captures.json").read_text())
     assert record["summary"]["n_missed"] == 0
+
+
+def test_a_flight_that_cannot_write_its_images_stops_cleanly(tmp_path, capsys, box_plan,
+                                                             caplog, monkeypatch):
+    """A folder where an image cannot be written (here images/ is a file): `vpsim fly` exits
+    2 with one line naming it; the flight's progress bar and the simulation are closed."""
+    import pybullet
+    from tqdm import tqdm
+
+    from vpsim.fly import run_flight
+    from vpsim.settings import FlySettings
+
+    out = tmp_path / "flight"
+    out.mkdir()
+    (out / "images").write_text("a file, not a folder")
+    caplog.set_level(logging.INFO, logger="vpsim.progress")  # the bar is drawn ...
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)  # ... as on a terminal
+
+    def connected() -> int:
+        return sum(pybullet.isConnected(client) for client in range(64))
+
+    before = connected()
+    with pytest.raises(OSError) as caught:  # (its traceback holds the flight's frames)
+        run_flight(box_plan, out, FlySettings(image_scale=0.1))
+    assert not list(tqdm._instances)  # the bar was closed
+    assert connected() == before
+    del caught
+    assert not (out / "captures.json").exists()
+    monkeypatch.undo()
+    capsys.readouterr()
+    code = main(["-q", "fly", str(box_plan), "-o", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert f"cannot use {out / 'images'}: File exists" in err

@@ -147,17 +147,17 @@ def test_fewer_than_two_images_gives_none(flight, tmp_path):
 
 
 def test_cuda_patch_match_needs_cuda_and_masks_filter_points(flight, tmp_path):
-    """dense_cuda undistorts the views into out/mvs and hands them to COLMAP's PatchMatch,
-    which this CPU build refuses with a clear error (recorded by the reconstruct stage);
-    the mask filter it applies to fused points keeps the target and drops the rest."""
+    """dense_cuda undistorts the views into a temporary folder and hands them to COLMAP's
+    PatchMatch, which this CPU build refuses with a clear error (recorded by the reconstruct
+    stage), leaving nothing behind; the mask filter it applies to fused points keeps the
+    target and drops the rest."""
     work, mesh, captures = flight
     rec = _reconstruction(captures, mesh)
     masks = {Path(c["image"]).name: work / "flight" / c["mask"] for c in captures["captures"]}
     if not pycolmap.has_cuda:
         with pytest.raises(ValueError, match="CUDA"):
             dense_cuda(rec, work / "flight" / "images", masks, tmp_path, ReconSettings())
-        undistorted = list((tmp_path / "mvs" / "dense" / "images").glob("*.png"))
-        assert len(undistorted) == rec.num_reg_images()
+        assert not list(tmp_path.iterdir())  # no undistorted images or depth maps left
     on_target = np.asarray(trimesh.sample.sample_surface(mesh, 500, seed=0)[0])
     far = on_target + np.array([0.0, 0.0, 25.0])  # 25 m above: in no view's mask
     keep = points_in_masks(rec, np.vstack([on_target, far]), masks)

@@ -101,7 +101,17 @@ def settings_hash(*parts: Any) -> str:
 #: keys of stage records that say how long something took on this machine, not what it made
 #: (a capture's simulated "time_s" goes too: no stage downstream reads it)
 WALL_CLOCK_KEYS = frozenset({"timings_s", "times_s", "time_s", "wall_time_s", "realtime_factor",
-                             "simulation_realtime_factor", "visibility_pairs_per_s"})
+                             "simulation_realtime_factor", "simulation_wall_s", "render_wall_s",
+                             "visibility_pairs_per_s"})
+
+
+def without_wall_clock(obj: Any) -> Any:
+    """A JSON value (recursively) less its WALL_CLOCK_KEYS: what a record says it made."""
+    if isinstance(obj, dict):
+        return {k: without_wall_clock(v) for k, v in obj.items() if k not in WALL_CLOCK_KEYS}
+    if isinstance(obj, list):
+        return [without_wall_clock(v) for v in obj]
+    return obj
 
 
 def _content(path: Path) -> bytes:
@@ -114,15 +124,7 @@ def _content(path: Path) -> bytes:
         value = json.loads(data)
     except ValueError:
         return data
-
-    def strip(obj: Any) -> Any:
-        if isinstance(obj, dict):
-            return {k: strip(v) for k, v in obj.items() if k not in WALL_CLOCK_KEYS}
-        if isinstance(obj, list):
-            return [strip(v) for v in obj]
-        return obj
-
-    return json.dumps(strip(value), sort_keys=True).encode("utf-8")
+    return json.dumps(without_wall_clock(value), sort_keys=True).encode("utf-8")
 
 
 def current_record(json_path: Path, schema: str, input_hash: str) -> dict | None:

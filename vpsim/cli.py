@@ -561,6 +561,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("vpsim: interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:  # a file that cannot be read or written: full disk, permissions
+        where = f"cannot use {exc.filename}: " if exc.filename else ""
+        print(f"vpsim: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
     except Exception as exc:  # an internal failure: one line, the traceback with -v
         log.debug("internal error", exc_info=True)
         print(f"vpsim: internal error: {type(exc).__name__}: {exc} (run with -vv for the "

@@ -244,20 +244,19 @@ class Mission:
         flight_start = time.perf_counter()
         try:
             order = [int(i) for i in route.order]
-            bar = progress(len(order), "flight", "view")
-            for leg_index, leg in enumerate(route.legs[:-1]):
-                view = flyable[order[leg_index]]
-                ok = self._fly_leg(leg, view.direction, leg_index,
-                                   hold=True, timeout_extra=s.capture_timeout_s)
-                if ok:
-                    captures.append(self._capture(view))
-                else:
-                    log.warning("viewpoint %d missed: did not settle within the timeout",
-                                view.id)
-                    missed.append({"viewpoint_id": view.id,
-                                   "reason": f"did not settle within {s.capture_timeout_s} s"})
-                bar.update(1)
-            bar.close()
+            with progress(len(order), "flight", "view") as bar:
+                for leg_index, leg in enumerate(route.legs[:-1]):
+                    view = flyable[order[leg_index]]
+                    ok = self._fly_leg(leg, view.direction, leg_index,
+                                       hold=True, timeout_extra=s.capture_timeout_s)
+                    if ok:
+                        captures.append(self._capture(view))
+                    else:
+                        log.warning("viewpoint %d missed: did not settle within the timeout",
+                                    view.id)
+                        missed.append({"viewpoint_id": view.id, "reason":
+                                       f"did not settle within {s.capture_timeout_s} s"})
+                    bar.update(1)
             home = np.array(route.legs[-1], dtype=float)
             home[-1, 2] = max(home[-1, 2], LANDING_HEIGHT_M)
             self._fly_leg(home, None, len(route.legs) - 1, hold=False,

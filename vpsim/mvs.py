@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 import os
 import shutil
+import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -527,34 +528,37 @@ def _voxel_average(pts: np.ndarray, rgb: np.ndarray, voxel: float) -> tuple[np.n
 def dense_cuda(reconstruction: pycolmap.Reconstruction, image_dir: Path,
                mask_paths: dict[str, Path] | None, out_dir: Path,
                settings: ReconSettings) -> tuple[np.ndarray, np.ndarray] | None:
-    """COLMAP's own multi-view stereo (pycolmap built with CUDA): undistortion into
-    ``out_dir/mvs``, PatchMatch stereo with the geometric consistency pass, then stereo
-    fusion; fused points outside every view's target mask are dropped when masks are given.
+    """COLMAP's own multi-view stereo (pycolmap built with CUDA): undistortion, PatchMatch
+    stereo with the geometric consistency pass, then stereo fusion; fused points outside every
+    view's target mask are dropped when masks are given.
 
     Same contract as :func:`dense_cpu`. Without CUDA pycolmap raises ValueError ("requires CUDA
     or HIP"); the reconstruct stage records that under summary.json's dense error and keeps the
-    sparse points. ``out_dir/mvs`` (undistorted images, depth and normal maps) may be deleted
-    afterwards.
+    sparse points. The undistorted images, depth and normal maps live in a temporary folder
+    ``out_dir/.mvs.XXXX.part``, removed however this ends (a killed run's by the next run).
     """
     rec = reconstruction
     if rec.num_reg_images() < 2:
         return None
-    work = Path(out_dir) / "mvs"
-    if work.exists():
-        shutil.rmtree(work)
-    sparse = work / "sparse-input"
-    sparse.mkdir(parents=True)
-    rec.write(str(sparse))
-    dense_dir = work / "dense"
-    names = [rec.image(i).name for i in sorted(rec.reg_image_ids())]
-    pycolmap.undistort_images(dense_dir, sparse, Path(image_dir), image_names=names)
-    options = pycolmap.PatchMatchOptions()
-    options.max_image_size = settings.dense_max_image_size
-    options.geom_consistency = True
-    pycolmap.patch_match_stereo(dense_dir, options=options)
-    fusion = pycolmap.StereoFusionOptions()
-    fusion.max_image_size = settings.dense_max_image_size
-    fused = pycolmap.stereo_fusion(dense_dir / "fused.ply", dense_dir, options=fusion)
+    work = Path(tempfile.mkdtemp(prefix=".mvs.", suffix=".part", dir=out_dir))
+    try:
+        sparse = work / "sparse-input"
+        sparse.mkdir()
+        rec.write(str(sparse))
+        dense_dir = work / "dense"
+        names = [rec.image(i).name for i in sorted(rec.reg_image_ids())]
+        pycolmap.undistort_images(dense_dir, sparse, Path(image_dir), image_names=names)
+        log.debug("dense (CUDA): %d views undistorted", len(list((dense_dir / "images")
+                                                                .glob("*"))))
+        options = pycolmap.PatchMatchOptions()
+        options.max_image_size = settings.dense_max_image_size
+        options.geom_consistency = True
+        pycolmap.patch_match_stereo(dense_dir, options=options)
+        fusion = pycolmap.StereoFusionOptions()
+        fusion.max_image_size = settings.dense_max_image_size
+        fused = pycolmap.stereo_fusion(dense_dir / "fused.ply", dense_dir, options=fusion)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
     points = fused.points3D
     if not len(points):
         return None
