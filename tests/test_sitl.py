@@ -67,6 +67,10 @@ class Gcs:
     def mav(self):
         return self.conn.mav
 
+    def addressed(self, msg) -> bool:
+        """Whether ``msg`` is for this ground station (the vehicle sends to every peer)."""
+        return msg.target_component in (0, self.mav.srcComponent)
+
     def hello(self) -> None:
         self.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS,
                                 mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
@@ -148,7 +152,8 @@ def upload(gcs: Gcs, items, out_of_order: bool = False, ignore_seq: int | None =
     gcs.mav.mission_count_send(1, 1, len(items), 0)
     ignored = False
     for _ in range(4 * len(items) + 10):
-        msg = gcs.wait(("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"), 5.0)
+        msg = gcs.wait(("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"), 5.0,
+                       gcs.addressed)
         assert msg is not None, "the vehicle stopped asking for items"
         if msg.get_type() == "MISSION_ACK":
             return msg.type
@@ -428,6 +433,67 @@ def test_an_unflyable_upload_is_refused_and_the_stored_mission_kept(tmp_path, bo
             len(items_to_captures(good, HOME)[0])
     finally:
         gcs.close()
+        assert running.finish() is None
+    assert vehicle.stats["handler_errors"] == 0
+
+
+def partial_upload(gcs: Gcs, items, n: int) -> None:
+    """Start uploading ``items``, answer the requests for the first ``n``, then go quiet."""
+    gcs.mav.mission_count_send(1, 1, len(items), 0)
+    for seq in range(n):
+        msg = gcs.wait("MISSION_REQUEST_INT", 3.0, lambda m, s=seq: m.seq == s)
+        assert msg is not None, f"no request for item {seq}"
+        wire = item_to_wire(items[seq])
+        gcs.mav.mission_item_int_send(1, 1, *[wire[k] for k in (
+            "seq", "frame", "command", "current", "autocontinue", "param1", "param2",
+            "param3", "param4", "x", "y", "z", "mission_type")])
+    assert gcs.wait("MISSION_REQUEST_INT", 3.0, lambda m: m.seq == n) is not None
+
+
+def test_interrupted_uploads(tmp_path, box_plan):
+    """A ground station that stops half-way through an upload: the vehicle asks again, gives
+    up after its retries (MISSION_ACK OPERATION_CANCELLED), keeps the mission it had and
+    takes the next upload; another ground station is denied while the upload is pending. A
+    ground station that starts again mid-upload (a new MISSION_COUNT) restarts it at once."""
+    port = free_port()
+    timeout_s, retries = 0.3, 2
+    vehicle = vehicle_for(box_plan, tmp_path / "flight", port, item_timeout_s=timeout_s,
+                          item_retries=retries)
+    running = Running(vehicle, timeout_s=60.0)
+    gcs, other = Gcs(port), Gcs(port, component=191)
+    items = plan_to_items(box_plan, HOME)
+    first, second, third = items, items[:6], items[:4]
+    try:
+        connect(gcs)
+        connect(other)
+        assert upload(gcs, first) == mavutil.mavlink.MAV_MISSION_ACCEPTED
+        t0 = time.monotonic()
+        partial_upload(gcs, second, 3)
+        other.mav.mission_count_send(1, 1, len(third), 0)  # busy with gcs's upload
+        denied = other.wait("MISSION_ACK", 2.0, other.addressed)
+        assert denied is not None and denied.type == mavutil.mavlink.MAV_MISSION_DENIED
+        cancelled = gcs.wait("MISSION_ACK", 5.0, gcs.addressed)
+        waited = time.monotonic() - t0
+        assert cancelled is not None and \
+            cancelled.type == mavutil.mavlink.MAV_MISSION_OPERATION_CANCELLED
+        assert waited >= timeout_s * (retries + 1) - 0.05 and waited < 4.0
+        assert vehicle.stats["item_rerequests"] == retries
+        back = download(gcs)  # the mission stored before
+        assert len(back) == len(first) and all(map(same_wire, back, first))
+        assert upload(gcs, second) == mavutil.mavlink.MAV_MISSION_ACCEPTED
+        assert len(download(gcs)) == len(second)
+        # half-way through, the same ground station starts again: at once, no cancel
+        partial_upload(gcs, second, 2)
+        t0 = time.monotonic()
+        assert upload(gcs, third) == mavutil.mavlink.MAV_MISSION_ACCEPTED
+        assert time.monotonic() - t0 < timeout_s
+        back = download(gcs)
+        assert len(back) == len(third) and all(map(same_wire, back, third))
+        assert vehicle.stats["upload_restarts"] == 1
+        assert other.wait("MISSION_ACK", 0.5, other.addressed) is None  # no stray acks
+    finally:
+        gcs.close()
+        other.close()
         assert running.finish() is None
     assert vehicle.stats["handler_errors"] == 0
 

@@ -52,7 +52,10 @@ Commands (COMMAND_LONG and COMMAND_INT; every one is answered with COMMAND_ACK)
 Mission protocol (https://mavlink.io/en/services/mission.html), mission type MISSION
     Upload: MISSION_COUNT -> MISSION_REQUEST_INT per item (MISSION_ITEM_INT or the legacy
     MISSION_ITEM accepted), re-requested after ``item_timeout_s`` (1.5 s) up to
-    ``item_retries`` (5) times and whenever an item comes out of order; MISSION_ACK at the
+    ``item_retries`` (5) times and whenever an item comes out of order, abandoned after the
+    last retry (MISSION_ACK MAV_MISSION_OPERATION_CANCELLED); a new MISSION_COUNT from the
+    same ground station restarts it at once (as ArduPilot does), one from another is denied
+    (MAV_MISSION_DENIED) until the upload ends or is abandoned; MISSION_ACK at the
     end: MAV_MISSION_ACCEPTED once the mission replays as flyable (below), else the
     MAV_MISSION_RESULT saying why (MAV_MISSION_INVALID: an item the replay cannot read, a
     position not finite or farther than ``MAX_RANGE_M`` from home;
@@ -1258,6 +1261,10 @@ class SitlVehicle:
             self._store([])
             self._mission_ack(msg, mavlink.MAV_MISSION_ACCEPTED)
             return
+        if self._upload is not None:  # the same partner starts again (ArduPilot's way)
+            log.info("mission upload restarted by %d/%d after %d of %d items", *partner,
+                     len(self._upload.items), self._upload.count)
+            self.stats["upload_restarts"] += 1
         log.info("mission upload: %d items from %d/%d", msg.count, *partner)
         self._upload = _Upload(partner, int(msg.count), [],
                                time.perf_counter() + self.item_timeout_s)
