@@ -688,6 +688,113 @@ def test_unsafe_leg_is_flown_and_reported(tmp_path, box_plan):
     assert any("DO_JUMP" in note for note in record["sitl"]["replay_notes"])
 
 
+def _fly_until_silent(gcs: Gcs, box_plan, captures_first: int) -> list:
+    """Upload the box mission, arm, start; once ``captures_first`` images came, stop the
+    heartbeats. The mission's items."""
+    items = plan_to_items(box_plan, HOME)
+    connect(gcs)
+    assert upload(gcs, items) == mavutil.mavlink.MAV_MISSION_ACCEPTED
+    assert gcs.command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
+    assert gcs.command(mavutil.mavlink.MAV_CMD_MISSION_START).result == 0
+    for _ in range(captures_first):
+        assert gcs.wait("CAMERA_IMAGE_CAPTURED", 30.0) is not None
+    gcs.beat_s = None  # the ground station goes silent (it still listens)
+    return items
+
+
+@pytest.mark.parametrize("action", ["rtl", "land"])
+def test_lost_link_failsafe(tmp_path, box_plan, action):
+    """A ground station that stops sending HEARTBEAT mid-mission: after the link-loss
+    timeout (wall clock) the vehicle says so by STATUSTEXT, returns to launch (or lands where
+    it is), and writes a valid flight folder with the captures it took; captures.json
+    records the event (time, action, the item it was at) and why the rest were not flown."""
+    from vpsim.reconstruct import load_flight
+
+    port = free_port()
+    timeout = 1.0
+    vehicle = vehicle_for(box_plan, tmp_path / "flight", port,
+                          link_loss=sitl.LinkLoss(timeout, action))
+    running = Running(vehicle, timeout_s=90.0)
+    gcs = Gcs(port, beat_s=0.25)
+    try:
+        items = _fly_until_silent(gcs, box_plan, 1)
+        silent_from = gcs._last_beat
+        text = gcs.wait("STATUSTEXT", 10.0, lambda m: "data link lost" in m.text)
+        assert text is not None and text.severity == mavutil.mavlink.MAV_SEVERITY_CRITICAL
+        assert time.monotonic() - silent_from >= timeout
+        assert text.text == ("data link lost: returning to launch" if action == "rtl"
+                             else "data link lost: landing")
+        mode = sitl.RTL if action == "rtl" else sitl.LAND
+        assert gcs.wait("HEARTBEAT", 5.0, lambda m: m.get_srcComponent() == 1 and
+                        m.custom_mode == mode) is not None
+        assert gcs.wait("HEARTBEAT", 30.0, lambda m: m.get_srcComponent() == 1 and
+                        m.custom_mode == sitl.STANDBY) is not None
+        running.thread.join(30.0)
+    finally:
+        gcs.close()
+        path = running.finish()
+    record = json.loads(path.read_text())
+    shots = items_to_captures(items, HOME)[0]
+    (event,) = record["sitl"]["failsafe"]
+    assert event["event"] == "data link lost" and event["action"] == action
+    assert event["mode"] == "mission" and event["silent_s"] >= timeout
+    assert event["seq"] in {i.seq for i in items} and event["time_s"] > 0
+    assert record["sitl"]["link_loss"] == {"timeout_s": timeout, "action": action,
+                                           "clock": "wall"}
+    n = record["summary"]["n_captured"]
+    assert 1 <= n < len(shots) and n + record["summary"]["n_missed"] == len(shots)
+    assert all("data link lost" in m["reason"] for m in record["missed"])
+    flight = load_flight(path.parent)  # what vpsim reconstruct reads
+    assert len(flight.images) == n
+    telemetry = np.loadtxt(path.parent / "telemetry.csv", delimiter=",", skiprows=1)
+    end = telemetry[-1, 1:4]
+    from_launch = np.linalg.norm(end[:2] - vehicle.flight.launch[:2])
+    assert (from_launch < 0.3) if action == "rtl" else (from_launch > 0.5)
+    assert end[2] < 0.5
+
+
+def test_lost_link_continue_and_regained(tmp_path, box_plan):
+    """``continue``: the loss is said and recorded, the mission goes on; heartbeats again
+    before landing: "data link regained", recorded; every capture is taken."""
+    port = free_port()
+    vehicle = vehicle_for(box_plan, tmp_path / "flight", port,
+                          link_loss=sitl.LinkLoss(0.5, "continue"))
+    running = Running(vehicle, timeout_s=90.0)
+    gcs = Gcs(port, beat_s=0.2)
+    try:
+        items = _fly_until_silent(gcs, box_plan, 0)
+        lost = gcs.wait("STATUSTEXT", 10.0, lambda m: "data link lost" in m.text)
+        assert lost is not None and lost.text == "data link lost: continuing (mission)"
+        gcs.beat_s = 0.2
+        back = gcs.wait("STATUSTEXT", 5.0, lambda m: "data link regained" in m.text)
+        assert back is not None and back.text == "data link regained (mission)"
+        assert gcs.wait("HEARTBEAT", 60.0, lambda m: m.get_srcComponent() == 1 and
+                        m.custom_mode == sitl.STANDBY) is not None
+        running.thread.join(30.0)
+    finally:
+        gcs.close()
+        path = running.finish()
+    record = json.loads(path.read_text())
+    lost, regained = record["sitl"]["failsafe"]
+    assert lost["event"] == "data link lost" and lost["action"] == "continue"
+    assert regained["event"] == "data link regained" and "action" not in regained
+    assert regained["time_s"] >= lost["time_s"] and regained["silent_s"] >= 0.5
+    assert record["summary"]["n_captured"] == len(items_to_captures(items, HOME)[0])
+
+
+def test_link_loss_options_are_checked(tmp_path, box_plan, capsys):
+    from vpsim.cli import main
+
+    for flag, value, message in (("--link-loss-timeout", "0", "positive number of seconds"),
+                                 ("--link-loss-timeout", "nan", "positive number of seconds")):
+        assert main(["-q", "sitl", str(box_plan), "-o", str(tmp_path / "f"), flag, value,
+                     "--listen", f"udpin:127.0.0.1:{free_port()}"]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1
+    with pytest.raises(InputError, match="link-loss action must be one of rtl, land"):
+        sitl.LinkLoss(5.0, "hover").validate()
+
+
 def test_the_vpsim_sitl_command_flies_an_uploaded_mission(tmp_path, box_plan):
     """`vpsim sitl` as a user starts it (its own process): a ground station uploads, arms and
     starts; the command writes the flight folder and exits 0. A port in use exits 2."""
@@ -699,7 +806,8 @@ def test_the_vpsim_sitl_command_flies_an_uploaded_mission(tmp_path, box_plan):
     proc = subprocess.Popen(
         [sys.executable, "-m", "vpsim.cli", "-q", "sitl", str(box_plan), "-o", str(out),
          "--listen", f"udpin:127.0.0.1:{port}", "--home", "47.0,8.0,500", "--calm",
-         "--image-scale", "0.1", "--timeout", "120"],
+         "--image-scale", "0.1", "--timeout", "120", "--link-loss-timeout", "30",
+         "--link-loss-action", "land"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     gcs = Gcs(port)
     try:
@@ -731,4 +839,7 @@ def test_the_vpsim_sitl_command_flies_an_uploaded_mission(tmp_path, box_plan):
     n = len(items_to_captures(items, home)[0])
     assert proc.returncode == 0, stderr
     assert shots == n and f"sitl flight: {n} of {n} captures" in stdout
-    assert (out / "captures.json").is_file()
+    record = json.loads((out / "captures.json").read_text())
+    assert record["sitl"]["link_loss"] == {"timeout_s": 30.0, "action": "land",
+                                           "clock": "wall"}
+    assert record["sitl"]["failsafe"] == []

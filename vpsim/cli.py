@@ -259,6 +259,12 @@ def build_parser() -> argparse.ArgumentParser:
     sitl.add_argument("--timeout", type=float, metavar="S",
                       help="give up after this many seconds (default: wait for a mission)")
     sitl.add_argument("--seed", type=int, help="seed of wind gusts and telemetry noise")
+    sitl.add_argument("--link-loss-timeout", type=float, metavar="S",
+                      help="data-link-loss failsafe: seconds (wall clock) without a HEARTBEAT "
+                           "from the ground station that commands the flight (default 5)")
+    sitl.add_argument("--link-loss-action", choices=("rtl", "land", "continue"),
+                      help="what the failsafe does: return to launch (default), land where "
+                           "it is, or continue")
     _add_fly_options(sitl)
     return parser
 
@@ -457,13 +463,15 @@ def cmd_mission(args: argparse.Namespace) -> int:
 
 
 def cmd_sitl(args: argparse.Namespace) -> int:
-    from vpsim.sitl import read_signing_key, run_sitl
+    from vpsim.sitl import LinkLoss, read_signing_key, run_sitl
 
     key = read_signing_key(args.signing_key) if args.signing_key is not None else None
     settings = _override(fly_settings_from_args(args), {"seed": args.seed})
+    link_loss = _override(LinkLoss(), {"timeout_s": args.link_loss_timeout,
+                                       "action": args.link_loss_action}).validate()
     try:
         captures = run_sitl(args.target, args.output, args.listen, args.home, args.realtime,
-                            key, args.timeout, settings)
+                            key, args.timeout, settings, link_loss=link_loss)
     except TimeoutError as exc:
         print(f"vpsim: sitl: {exc}", file=sys.stderr)
         return 1

@@ -35,7 +35,7 @@ Identity and messages
     ATTITUDE at 10 Hz (MAV_CMD_SET_MESSAGE_INTERVAL changes them). Target ids 0 mean "any";
     messages for another system or component are counted and ignored. Custom modes
     (HEARTBEAT.custom_mode): 0 standby (on the ground), 1 take-off, 2 hold, 3 mission,
-    4 return to launch.
+    4 return to launch, 5 land (the link-loss failsafe's landing).
 
 Commands (COMMAND_LONG and COMMAND_INT; every one is answered with COMMAND_ACK)
     COMPONENT_ARM_DISARM (no disarming in the air), NAV_TAKEOFF (param7: altitude above the
@@ -85,6 +85,28 @@ The flight
     fast as it can, or paced to the wall clock with ``realtime``; holding after a take-off
     command is always paced (the vehicle waits for a person) and ends after
     ``HOLD_TIMEOUT_S`` with a return to launch. Viewpoint ids are the capture items' seq.
+
+Data-link loss (``LinkLoss``; PX4's COM_DL_LOSS_T and NAV_DLL_ACT)
+    The ground station whose command started the flight (take-off, mission start; a later
+    flight command hands control to its sender) is watched: ``timeout_s`` (5 s) without a
+    HEARTBEAT from it (same system and component) while flying, and the vehicle applies
+    ``action``: "rtl" (default, as PX4: return along the collision-free path and land), "land"
+    (straight down where it is; a descent through the target is flown and reported as any
+    unsafe leg) or "continue" (the mission, or the hold, goes on). It says so by STATUSTEXT
+    ("data link lost: returning to launch") and records the event in captures.json
+    (``sitl.failsafe``: event, simulated ``time_s``, wall-clock ``silent_s``, mode, the item
+    ``seq`` it was at, the action); the captures taken are written as after any flight, the
+    ones not flown listed as missed ("cut short (data link lost: ...)"). A HEARTBEAT from it
+    again before landing is announced ("data link regained") and recorded; the return or
+    landing goes on (a ground station may then command again: a mission cannot be restarted
+    from a return). During a return or landing a loss is only reported. A ground station that
+    never sent a HEARTBEAT is not watched (warned at take-off), as PX4 does.
+    The timeout is wall-clock time, not simulated time: the ground station sends its
+    heartbeats on the wall clock (1 Hz), and as fast as it can the simulation runs many
+    simulated seconds per wall second, so a simulated timeout would cut a healthy link. With
+    ``realtime`` both clocks agree; as fast as it can, the vehicle flies farther (in simulated
+    time) before it reacts than a real one would. Datagrams are read before the check, and
+    no loss is declared while unread ones may still hold the heartbeat.
 
 Signing
     With a 32-byte key, every message the vehicle sends is signed and only correctly signed
@@ -139,6 +161,9 @@ ITEM_TIMEOUT_S = 1.5
 ITEM_RETRIES = 5
 MAX_MISSION_ITEMS = 10_000
 HOLD_TIMEOUT_S = 600.0  # holding in the air this long (simulated, paced) returns to launch
+LINK_LOSS_TIMEOUT_S = 5.0  # PX4's COM_DL_LOSS_T default
+LINK_LOSS_ACTIONS = ("rtl", "land", "continue")
+MAX_GCS_TRACKED = 16  # ground stations whose last HEARTBEAT time is kept (the latest)
 MAX_TAKEOFF_M = 120.0
 MAX_RANGE_M = 2000.0  # a mission position farther than this from home is refused
 PEER_TIMEOUT_S = 60.0
@@ -147,9 +172,9 @@ SIGNING_EPOCH = 1420070400  # MAVLink signing timestamps count 10 us from 2015-0
 _PROBE = 1 << 24  # seq offset of the position probes inserted into the mission replay
 
 # custom modes (HEARTBEAT.custom_mode)
-STANDBY, TAKEOFF, HOLD, MISSION, RTL = 0, 1, 2, 3, 4
+STANDBY, TAKEOFF, HOLD, MISSION, RTL, LAND = 0, 1, 2, 3, 4, 5
 MODE_NAMES = {STANDBY: "standby", TAKEOFF: "take-off", HOLD: "hold", MISSION: "mission",
-              RTL: "return to launch"}
+              RTL: "return to launch", LAND: "land"}
 
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 DENIED = mavlink.MAV_RESULT_DENIED
@@ -619,6 +644,32 @@ class SitlFlight(Mission):
 
 # -- the vehicle --------------------------------------------------------------------------------
 
+@dataclass(frozen=True)
+class LinkLoss:
+    """The data-link-loss failsafe (PX4's COM_DL_LOSS_T and NAV_DLL_ACT): after
+    ``timeout_s`` seconds of wall-clock time without a HEARTBEAT from the ground station that
+    commands the flight, ``action``: "rtl" (return to launch and land), "land" (land straight
+    below) or "continue" (fly on)."""
+
+    timeout_s: float = LINK_LOSS_TIMEOUT_S
+    action: str = "rtl"
+
+    def validate(self) -> LinkLoss:
+        """This failsafe, or InputError naming the bad value."""
+        t = self.timeout_s
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not (
+                math.isfinite(t) and t > 0):
+            raise InputError(f"link-loss timeout must be a positive number of seconds, not "
+                             f"{t!r}")
+        if self.action not in LINK_LOSS_ACTIONS:
+            raise InputError(f"link-loss action must be one of {', '.join(LINK_LOSS_ACTIONS)}, "
+                             f"not {self.action!r}")
+        return self
+
+    def to_json(self) -> dict:
+        return {"timeout_s": float(self.timeout_s), "action": self.action, "clock": "wall"}
+
+
 @dataclass
 class _Upload:
     partner: tuple[int, int]
@@ -639,10 +690,11 @@ class SitlVehicle:
                  home: missions.Home | str | None = None, realtime: bool = False,
                  signing_key: bytes | None = None, settings: FlySettings | None = None,
                  params: QuadParams | None = None, item_timeout_s: float = ITEM_TIMEOUT_S,
-                 item_retries: int = ITEM_RETRIES) -> None:
+                 item_retries: int = ITEM_RETRIES, link_loss: LinkLoss | None = None) -> None:
         self.home = _home(home)
         settings = settings or FlySettings()
         settings.validate()
+        self.link_loss = (link_loss or LinkLoss()).validate()
         if signing_key is not None and len(signing_key) != 32:
             raise InputError(f"a signing key has 32 bytes, not {len(signing_key)}")
         plan_path = resolve_target(target)
@@ -704,6 +756,15 @@ class SitlVehicle:
         self._jump: int | None = None
         self._stop_requested = False
         self._deadline: float | None = None
+        # the data link: the last HEARTBEAT (perf_counter s) of the latest ground stations,
+        # the one whose command the flight follows, and this flight's link events
+        self._heartbeats: dict[tuple[int, int], float] = {}
+        self._commander: tuple[int, int] | None = None  # of the command being handled
+        self._controller: tuple[int, int] | None = None
+        self._link_lost = False
+        self._lost_since = 0.0
+        self._link_events: list[dict] = []
+        self._cut_short = ""  # why the mission ended early, for the captures not flown
         self._stepping = False
         self._pace = False
         self._pace_wall0 = self._pace_sim0 = 0.0
@@ -713,7 +774,7 @@ class SitlVehicle:
         self._intervals = {k: 1.0 / v for k, v in DEFAULT_STREAMS_HZ.items()}
         self._next_due = dict.fromkeys(self._intervals, 0.0)
         self._handlers: dict[str, Callable] = {
-            "HEARTBEAT": lambda msg: None,
+            "HEARTBEAT": self._on_heartbeat,
             "COMMAND_LONG": self._on_command_long,
             "COMMAND_INT": self._on_command_int,
             "MISSION_COUNT": self._on_mission_count,
@@ -817,7 +878,8 @@ class SitlVehicle:
         that are due; wait up to ``block_s`` for a datagram first."""
         if block_s > 0:
             self.link.wait(block_s)
-        for data, addr in self.link.receive():
+        datagrams = self.link.receive()
+        for data, addr in datagrams:
             for msg in self._parse(data, addr):
                 self._handle(msg)
         now = time.perf_counter()
@@ -826,6 +888,8 @@ class SitlVehicle:
         self._last_wall = now
         if self._upload is not None and now >= self._upload.deadline:
             self._upload_timeout()
+        if len(datagrams) < MAX_DATAGRAMS_PER_POLL:  # (else a heartbeat may wait unread)
+            self._check_link(now)
         self._send_streams()
 
     def _parse(self, data: bytes, addr: tuple) -> list:
@@ -931,7 +995,7 @@ class SitlVehicle:
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if self.armed:
             base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
-        if self.mode in (TAKEOFF, MISSION, RTL):
+        if self.mode in (TAKEOFF, MISSION, RTL, LAND):
             base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
         elif self.mode == HOLD:
             base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
@@ -956,6 +1020,7 @@ class SitlVehicle:
     def _send_extended_state(self) -> None:
         landed = (mavlink.MAV_LANDED_STATE_ON_GROUND if not self.in_air else
                   mavlink.MAV_LANDED_STATE_TAKEOFF if self.mode == TAKEOFF else
+                  mavlink.MAV_LANDED_STATE_LANDING if self.mode == LAND else
                   mavlink.MAV_LANDED_STATE_IN_AIR)
         self._send(self.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, landed))
 
@@ -1031,6 +1096,7 @@ class SitlVehicle:
                            float(msg.y), msg.z))
 
     def _command(self, msg, component: int, command: int, params: tuple) -> None:
+        self._commander = (msg.get_srcSystem(), msg.get_srcComponent())
         if component == CAMERA:
             result, after = self._camera_command(command, params)
         else:
@@ -1055,6 +1121,8 @@ class SitlVehicle:
         return UNSUPPORTED, None
 
     def _request(self, action: tuple, interrupt: bool) -> None:
+        """Queue a commanded flight action; the commanding ground station controls it."""
+        self._controller = self._commander
         self._pending = action
         if interrupt and self._stepping:
             self._interrupt = True
@@ -1086,7 +1154,7 @@ class SitlVehicle:
     def _cmd_mission_start(self, params: tuple) -> tuple[int, Callable | None]:
         if self.mode == MISSION:
             return ACCEPTED, None
-        if self.mode == RTL:
+        if self.mode in (RTL, LAND):
             return DENIED, None
         if self.captures_path is not None:
             self._statustext(mavlink.MAV_SEVERITY_WARNING,
@@ -1155,7 +1223,7 @@ class SitlVehicle:
         return bool(near < 2.0 and abs(enu[2]) < 2.0)
 
     def _cmd_rtl(self, params: tuple) -> tuple[int, Callable | None]:
-        if not self.in_air and not (self._stepping or self._pending):
+        if not self.in_air and not (self._stepping or self._pending) or self.mode == LAND:
             return DENIED, None
         if self.mode != RTL:
             self._request(("rtl",), True)
@@ -1415,6 +1483,58 @@ class SitlVehicle:
                 self._interrupt = True
         return self._interrupt and self._interruptible
 
+    # -- the data link -------------------------------------------------------------------
+
+    def _on_heartbeat(self, msg) -> None:
+        """Note the sender's HEARTBEAT (the latest ``MAX_GCS_TRACKED`` senders are kept); the
+        controlling ground station's ends a link loss."""
+        key = (msg.get_srcSystem(), msg.get_srcComponent())
+        now = time.perf_counter()
+        self._heartbeats.pop(key, None)
+        self._heartbeats[key] = now
+        while len(self._heartbeats) > MAX_GCS_TRACKED:
+            del self._heartbeats[next(iter(self._heartbeats))]
+        if self._link_lost and key == self._controller:
+            self._link_lost = False
+            self._link_event("regained", now - self._lost_since, None)
+            self._statustext(mavlink.MAV_SEVERITY_NOTICE,
+                             f"data link regained ({MODE_NAMES[self.mode]})")
+
+    def _check_link(self, now: float) -> None:
+        """The failsafe: while flying, ``link_loss.timeout_s`` wall seconds without a
+        HEARTBEAT from the controlling ground station apply ``link_loss.action`` (in
+        take-off, hold or mission; a return or landing goes on)."""
+        if not self._stepping or self._link_lost or self._controller is None:
+            return
+        last = self._heartbeats.get(self._controller)
+        if last is None or now - last <= self.link_loss.timeout_s:
+            return
+        self._link_lost = True
+        self._lost_since = last
+        action = self.link_loss.action if self.mode in (TAKEOFF, HOLD, MISSION) else "none"
+        if action in ("rtl", "land"):
+            self._pending = (action,)
+            self._interrupt = True
+            self._cut_short = "data link lost: " + ("return to launch" if action == "rtl"
+                                                    else "landed")
+        self._link_event("lost", now - last, action)
+        doing = {"rtl": "returning to launch", "land": "landing",
+                 "continue": f"continuing ({MODE_NAMES[self.mode]})",
+                 "none": f"already in {MODE_NAMES[self.mode]}"}[action]
+        log.warning("no HEARTBEAT from ground station %d/%d for %.1f s: data link lost, %s",
+                    *self._controller, now - last, doing)
+        self._statustext(mavlink.MAV_SEVERITY_CRITICAL, f"data link lost: {doing}")
+
+    def _link_event(self, event: str, silent_s: float, action: str | None) -> None:
+        """Record a link loss or its end for captures.json: simulated ``time_s``, the
+        wall-clock seconds ``silent_s`` since the last HEARTBEAT, mode and item."""
+        record = {"event": f"data link {event}", "time_s": self.flight.world.time_s,
+                  "silent_s": round(silent_s, 3), "mode": MODE_NAMES[self.mode],
+                  "seq": self.current_seq}
+        if action is not None:
+            record["action"] = action
+        self._link_events.append(record)
+
     def _set_pace(self, on: bool) -> None:
         self._pace = on
         self._pace_wall0 = time.perf_counter()
@@ -1437,6 +1557,15 @@ class SitlVehicle:
         self._stepping = True
         self.in_air = True
         self._flown = None
+        self._link_lost = False
+        self._link_events = []
+        self._cut_short = ""
+        if self._controller not in self._heartbeats:
+            log.warning("no HEARTBEAT heard from the ground station that commanded the flight "
+                        "(%s): the link-loss failsafe is off for this flight",
+                        self._controller)
+            self._statustext(mavlink.MAV_SEVERITY_WARNING,
+                             "no GCS heartbeat: link-loss failsafe off")
         wall_start = time.perf_counter()
         try:
             while action is not None:
@@ -1446,6 +1575,9 @@ class SitlVehicle:
                     action = self._mission(*action[1:])
                 elif action[0] == "hold":
                     action = self._hold()
+                elif action[0] == "land":
+                    self._land_here()
+                    action = None
                 else:
                     self._return_to_launch()
                     action = None
@@ -1491,12 +1623,20 @@ class SitlVehicle:
         self._statustext(mavlink.MAV_SEVERITY_INFO, "returning to launch")
         self._fly_and_check(self.flight.path_home(), None, False, None)
 
+    def _land_here(self) -> None:
+        """Land straight below the camera (the link-loss failsafe's "land")."""
+        self._set_mode(LAND, self.realtime, False)
+        here = self.flight.camera_position()
+        self._fly_and_check(np.array([here, [here[0], here[1], LANDING_HEIGHT_M]]), None,
+                            False, None, "landing leg")
+
     def _fly_and_check(self, path: np.ndarray, look: np.ndarray | None, hold: bool,
-                       seq: int | None) -> bool:
-        """Fly a leg, after checking it against the obstacle map (warnings recorded)."""
+                       seq: int | None, what: str | None = None) -> bool:
+        """Fly a leg (``what``, for the warnings: by default the leg to item ``seq``, or the
+        return leg), after checking it against the obstacle map (warnings recorded)."""
         clearance = self.flight.clearance(path)
         if clearance < self.flight.margin:
-            what = f"leg to item {seq}" if seq is not None else "return leg"
+            what = what or (f"leg to item {seq}" if seq is not None else "return leg")
             text = (f"{what} passes through the target" if clearance <= 0 else
                     f"{what} passes {clearance:.2f} m from the target (safety margin "
                     f"{self.flight.margin:.2f} m)")
@@ -1656,8 +1796,9 @@ class SitlVehicle:
                 skipped.append({"viewpoint_id": view.id,
                                 "reason": f"before the start item {flown['start_seq']}"})
             else:
+                why = f" ({self._cut_short})" if self._cut_short else ""
                 missed.append({"viewpoint_id": view.id,
-                               "reason": "not flown: the mission was cut short"})
+                               "reason": f"not flown: the mission was cut short{why}"})
         # duplicates (a jump back) keep the last capture of an item
         seen: dict[int, dict] = {}
         for record in captures:
@@ -1683,6 +1824,8 @@ class SitlVehicle:
             "messages_sent": dict(self.sent),
             "datagrams_received": self.datagrams,
             "dropped": dict(self.stats),
+            "link_loss": self.link_loss.to_json(),
+            "failsafe": list(self._link_events),
         }
         record["input_hash"] = artifacts.settings_hash(
             self.plan.path, [dataclasses.astuple(s.item) for s in items],
@@ -1726,7 +1869,8 @@ def _quaternion(m: np.ndarray) -> list[float]:
 def run_sitl(target: str | Path, out_dir: str | Path, listen: str = DEFAULT_LISTEN,
              home: missions.Home | str | None = None, realtime: bool = False,
              signing_key: bytes | None = None, timeout_s: float | None = None,
-             settings: FlySettings | None = None, linger_s: float = 3.0) -> Path:
+             settings: FlySettings | None = None, linger_s: float = 3.0,
+             link_loss: LinkLoss | None = None) -> Path:
     """Run the simulated vehicle for TARGET (a plan.json or a folder holding one) on
     ``listen`` until a mission has been flown; return the flight's captures.json path.
 
@@ -1734,8 +1878,10 @@ def run_sitl(target: str | Path, out_dir: str | Path, listen: str = DEFAULT_LIST
     ``DEFAULT_HOME``); ``realtime``: pace the flight to the wall clock; ``signing_key``: 32
     bytes (see :func:`read_signing_key`) to require MAVLink 2 signing; ``timeout_s``: give up
     after this many wall seconds (a flight in progress returns to launch and is written;
-    with no flight, TimeoutError). Bad input (a port in use, a bad plan) raises InputError."""
-    with SitlVehicle(target, out_dir, listen, home, realtime, signing_key, settings) as vehicle:
+    with no flight, TimeoutError); ``link_loss``: the data-link-loss failsafe (default: return
+    to launch after 5 s). Bad input (a port in use, a bad plan) raises InputError."""
+    with SitlVehicle(target, out_dir, listen, home, realtime, signing_key, settings,
+                     link_loss=link_loss) as vehicle:
         path = vehicle.serve(timeout_s, linger_s)
     if path is None:
         raise TimeoutError(f"no mission was flown within {timeout_s:g} s" if timeout_s
