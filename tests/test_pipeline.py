@@ -1,21 +1,24 @@
 """`vpsim run` end to end on a small statue (600 x 400 images): all five stages, the resolved
-config, the log, resuming after SIGINT and SIGKILL with the same result, a repeated run doing
-nothing, --force, --config, and bad settings."""
+config, the log, resuming after a SIGKILL in each stage (and a SIGINT) with the same result,
+a repeated run doing nothing, --force, --config, and bad settings."""
 
 import json
 import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+from fault_injection import ARTIFACTS, DAMAGES, damage_trial, run_trial, stage_seconds
 
 from vpsim.cli import main
+from vpsim.pipeline import STAGES
 
 SMALL = Path(__file__).parent / "data" / "small_statue.toml"
 STAGE_DIRS = ("scene", "plan", "flight", "recon", "eval")
+NO_DENSE = ("--dense", "off")
 RECORDS = ("scene/scene.json", "plan/plan.json", "flight/captures.json", "recon/summary.json",
            "eval/metrics.json")
 
@@ -29,17 +32,6 @@ def run_to_end(*argv: str, timeout: float = 400) -> tuple[int, str, str]:
     proc = vpsim_process(*argv)
     out, err = proc.communicate(timeout=timeout)
     return proc.returncode, out, err
-
-
-def stop_when(proc: subprocess.Popen, ready, sig: int, timeout: float = 300) -> None:
-    """Send ``sig`` to ``proc`` as soon as ``ready()`` holds (fail if it ends first)."""
-    deadline = time.monotonic() + timeout
-    while not ready():
-        assert proc.poll() is None, proc.communicate()
-        assert time.monotonic() < deadline, "the run never reached the point to stop it"
-        time.sleep(0.05)
-    proc.send_signal(sig)
-    proc.communicate(timeout=60)
 
 
 @pytest.fixture(scope="module")
@@ -112,36 +104,34 @@ def test_a_repeated_run_does_nothing_and_force_reruns_a_stage(finished):
     assert all((out / r).stat().st_mtime_ns == stamps[r] for r in RECORDS if r != "plan/plan.json")
 
 
-def test_a_run_killed_twice_resumes_to_the_same_result(finished, tmp_path):
-    out = tmp_path / "K"
-    images = out / "flight" / "images"
-    # SIGINT in the middle of the flight: exit 130, no flight record
-    proc = vpsim_process("run", str(SMALL), "-o", str(out))
-    stop_when(proc, lambda: images.is_dir() and len(list(images.glob("*.png"))) >= 3,
-              signal.SIGINT)
-    assert proc.returncode == 130
-    assert (out / "plan/plan.json").is_file() and not (out / "flight/captures.json").exists()
-    # SIGKILL in the middle of the reconstruction: no summary, no evaluation
-    proc = vpsim_process("run", str(SMALL), "-o", str(out))
-    stop_when(proc, lambda: (out / "recon" / "database.db").is_file(), signal.SIGKILL)
-    assert proc.returncode == -signal.SIGKILL
-    assert (out / "flight/captures.json").is_file()
-    assert not (out / "recon/summary.json").exists() and not (out / "eval").exists()
-    # started again, it does only what is left and ends where the uninterrupted run did
-    code, stdout, err = run_to_end("run", str(SMALL), "-o", str(out))
+@pytest.fixture(scope="module")
+def no_dense(tmp_path_factory):
+    """An uninterrupted run without dense stereo (the reference of the fault tests)."""
+    reference = tmp_path_factory.mktemp("nodense") / "reference"
+    code, _, err = run_to_end("run", str(SMALL), "-o", str(reference), *NO_DENSE)
     assert code == 0, err
-    assert "ran reconstruct, evaluate; up to date: scene, plan, fly" in stdout
-    assert not [p for p in out.rglob("*.part")], "temporary files left behind"
-    reference, _ = finished
-    for record in ("plan/plan.json", "flight/captures.json"):
-        a = json.loads((reference / record).read_text())
-        b = json.loads((out / record).read_text())
-        key = "viewpoints" if record.startswith("plan") else "captures"
-        assert a[key] == b[key], record
-    m, ref = _metrics(out), _metrics(reference)
-    assert m["registered_images"] == ref["registered_images"]
-    assert m["claimed_coverage"] == ref["claimed_coverage"]
-    assert m["completeness"] == pytest.approx(ref["completeness"], abs=0.01)
+    return reference
+
+
+def test_runs_killed_in_every_stage_resume_to_the_same_result(no_dense, tmp_path):
+    """SIGKILL at a seeded instant of each stage (and SIGINT in one), then a resume:
+    it completes, does only what was left, no final file is partial, and plan, captures and
+    images are those of an uninterrupted run, the same images register and completeness is
+    within half a point (tests/fault_injection.py; scripts/bench_faults.py does 30 kills).
+    Dense stereo off keeps it short: the kills still land in every step of the stage."""
+    reference = no_dense
+    seconds = stage_seconds(reference)
+    rng = np.random.default_rng(12)
+    plan = [(stage, signal.SIGKILL) for stage in STAGES] + [("evaluate", signal.SIGINT)]
+    for number, (stage, sig) in enumerate(plan):
+        delay = float(rng.uniform(0.1, 0.9)) * seconds[stage]
+        trial = run_trial(SMALL, reference, tmp_path / f"k{number}", stage, delay, sig,
+                          NO_DENSE)
+        what = f"{signal.Signals(sig).name} {delay:.2f} s into {stage}: {trial}"
+        assert trial.exit_code == (130 if sig == signal.SIGINT else -signal.SIGKILL), what
+        assert not trial.partial, what
+        assert trial.resume_code == 0 and trial.identical, what
+        assert not list((tmp_path / f"k{number}").rglob("*.part")), what
 
 
 def test_unknown_settings_keys_name_the_key_and_the_file(tmp_path, capsys):
@@ -199,3 +189,19 @@ def test_stale_temporaries_files_and_folders_are_cleaned_before_a_run(tmp_path):
     assert not list(tmp_path.rglob(".*.part"))
     assert (tmp_path / "flight" / "captures.json").read_text() == "{}"
     assert (tmp_path / "recon" / "sparse").is_dir()
+
+
+def test_every_damaged_artifact_is_made_again_or_named(no_dense, tmp_path):
+    """Each artifact a later stage reads, truncated, filled with garbage or deleted (in turn):
+    the next `vpsim run` has the stage that owns it make it again and ends as the
+    uninterrupted run did, or exits 2 with one line naming the file; never a traceback, never
+    a different result."""
+    rng = np.random.default_rng(5)
+    for number, artifact in enumerate(ARTIFACTS):
+        how = DAMAGES[number % len(DAMAGES)]
+        result = damage_trial(SMALL, no_dense, tmp_path / f"d{number}", artifact, how, rng,
+                              NO_DENSE)
+        assert result.ok, result
+        # the owner makes its artifacts again; config.json is refused (or rewritten)
+        assert result.outcome == ("refused" if artifact == "config.json" else "recomputed"), \
+            result

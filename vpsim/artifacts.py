@@ -1,17 +1,23 @@
-"""Atomic artifact writing: a half-written file never carries its final name."""
+"""Atomic artifact writing: a half-written file never carries its final name. A stage record
+lists the stage's other outputs with their content digests ("outputs"): a record whose outputs
+are missing or changed is not current (the stage makes them again), and a later stage reading
+them refuses damaged ones (``check_outputs``)."""
 
 from __future__ import annotations
 
 import hashlib
 import io
 import json
+import logging
 import os
 import secrets
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 # The file formats' schema names (design.md): each record says which format it is.
 SCENE_SCHEMA = "vpsim.scene/1"
@@ -127,16 +133,75 @@ def _content(path: Path) -> bytes:
     return json.dumps(without_wall_clock(value), sort_keys=True).encode("utf-8")
 
 
+def file_digest(path: Path) -> str:
+    """The content digest of a file (BLAKE2b, 128 bits, hex)."""
+    digest = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as handle:
+        while chunk := handle.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def output_digests(folder: Path, paths: Iterable[Path]) -> dict[str, str]:
+    """A record's "outputs": {path relative to ``folder`` (POSIX): content digest} of the
+    files ``paths`` (a folder stands for every file under it), sorted by path."""
+    folder = Path(folder)
+    files = []
+    for path in map(Path, paths):
+        files += sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    return {relative_path(p, folder): file_digest(p)
+            for p in sorted(files, key=lambda p: relative_path(p, folder))}
+
+
+def damaged_outputs(json_path: Path, record: dict) -> dict[str, str]:
+    """The outputs ``record`` (read from ``json_path``) lists that are not as they were when
+    it was written: {name: "missing" or "changed"}."""
+    listed = record.get("outputs") or {}
+    if not isinstance(listed, dict):
+        return {"outputs": "changed"}
+    damaged = {}
+    for name, digest in listed.items():
+        try:
+            if file_digest(Path(json_path).parent / name) != digest:
+                damaged[name] = "changed"
+        except FileNotFoundError:
+            damaged[name] = "missing"
+        except OSError:
+            damaged[name] = "changed"
+    return damaged
+
+
+def check_outputs(json_path: Path, record: dict, missing_ok: bool = False) -> None:
+    """Raise InputError naming the first output of ``record`` that changed since the record
+    was written (or is missing, unless ``missing_ok``: the caller names missing ones)."""
+    from vpsim.errors import InputError
+
+    damaged = {name: how for name, how in damaged_outputs(json_path, record).items()
+               if not (missing_ok and how == "missing")}
+    if damaged:
+        name, how = next(iter(damaged.items()))
+        more = f" (and {len(damaged) - 1} more)" if len(damaged) > 1 else ""
+        said = "is missing" if how == "missing" else "is damaged or changed"
+        raise InputError(f"{said} since {Path(json_path).name} was written{more}: make it "
+                         f"again with the stage that wrote it", Path(json_path).parent / name)
+
+
 def current_record(json_path: Path, schema: str, input_hash: str) -> dict | None:
-    """The JSON record at ``json_path`` when it has this schema and input hash, else None:
-    a stage whose record is current (and whose other outputs exist) can be skipped."""
+    """The JSON record at ``json_path`` when it has this schema and input hash and the outputs
+    it lists are intact, else None: a stage whose record is current can be skipped."""
     try:
         record = json.loads(Path(json_path).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-    if not isinstance(record, dict) or record.get("schema") != schema:
+    if not isinstance(record, dict) or record.get("schema") != schema or \
+            record.get("input_hash") != input_hash:
         return None
-    return record if record.get("input_hash") == input_hash else None
+    damaged = damaged_outputs(json_path, record)
+    if damaged:
+        log.warning("%s: %d of its outputs are missing or changed (%s): making them again",
+                    json_path, len(damaged), ", ".join(list(damaged)[:5]))
+        return None
+    return record
 
 
 def relative_path(path: Path, start: Path) -> str:

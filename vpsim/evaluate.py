@@ -316,9 +316,13 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
         counts = np.asarray(plan["patch_counts"], dtype=np.int64)
         mesh_path = plan_path.parent / plan["scene"]["mesh"]
         patches_path = plan_path.parent / plan["scene"]["patches"]
+        scene_path = plan_path.parent / str(plan["scene"].get("scene_json", "scene.json"))
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"plan.json lacks gamma, patch_counts or scene paths ({exc})",
                          plan_path) from exc
+    if scene_path.is_file():  # the meshes read below are as the scene stage wrote them
+        artifacts.check_outputs(scene_path, artifacts.read_record(scene_path,
+                                                                  artifacts.SCENE_SCHEMA))
     if not recon_dir.is_dir():
         raise InputError("no reconstruction folder", recon_dir)
     summary_path = recon_dir / "summary.json"
@@ -327,6 +331,7 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
     if summary.get("schema") != RECON_SCHEMA:
         raise InputError(f"schema is {summary.get('schema')!r}, expected {RECON_SCHEMA!r}",
                          summary_path)
+    artifacts.check_outputs(summary_path, summary)
     flight_dir = (recon_dir / summary["flight"]) if summary.get("flight") else None
     captures_path = flight_dir / "captures.json" if flight_dir else None
     points_path = recon_dir / "points.ply"
@@ -339,8 +344,7 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
         plan_path, mesh_path, patches_path, summary_path, points_path,
         captures_path if captures_path else None, *sparse_files,
         {"tau_m": tau_m, "samples": samples, "seed": seed}, EVAL_ALGORITHM_VERSION)
-    if artifacts.current_record(metrics_path, METRICS_SCHEMA, input_hash) and all(
-            (out_dir / name).is_file() for name in ("patches.csv", "report.html")):
+    if artifacts.current_record(metrics_path, METRICS_SCHEMA, input_hash) is not None:
         log.info("evaluation is up to date: %s", metrics_path)
         return metrics_path
 
@@ -359,6 +363,7 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
     captures = None
     if captures_path is not None and captures_path.is_file():
         captures = artifacts.read_record(captures_path, missing="no captures.json")
+        artifacts.check_outputs(captures_path, captures, missing_ok=True)
     elif captures_path is not None:
         log.warning("no flight record at %s: pose errors and capture failures are not reported",
                     captures_path)
@@ -567,6 +572,8 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
     timings["report"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - start
     metrics["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
+    metrics["outputs"] = artifacts.output_digests(out_dir, [out_dir / "patches.csv",
+                                                            out_dir / "report.html"])
     artifacts.write_json(metrics_path, metrics)
     log.info("evaluation: claimed %.1f %%, realised %.1f %%, completeness %.1f %%; %.1f s",
              100 * claimed_coverage, 100 * realised_coverage, 100 * completeness,

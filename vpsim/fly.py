@@ -112,9 +112,9 @@ def run_flight(plan_path: Path, out_dir: Path, settings: FlySettings,
                params: QuadParams | None = None) -> Path:
     """Fly the plan; write the flight folder into ``out_dir``; return captures.json's path.
 
-    Skipped when captures.json exists for the same plan and settings and its images and masks
-    are all there. Images are written one
-    by one (atomically), captures.json last, so a killed flight leaves no captures.json.
+    Skipped when captures.json exists for the same plan and settings and the files it lists
+    are as they were written (``flight_outputs``). Images are written one by one (atomically),
+    captures.json last, so a killed flight leaves no captures.json.
     """
     settings.validate()
     params = params or QuadParams()
@@ -123,10 +123,7 @@ def run_flight(plan_path: Path, out_dir: Path, settings: FlySettings,
     captures_path = out_dir / "captures.json"
     input_hash = artifacts.settings_hash(plan.path, dataclasses.asdict(settings),
                                          dataclasses.asdict(params), FLY_ALGORITHM_VERSION)
-    record = artifacts.current_record(captures_path, CAPTURES_SCHEMA, input_hash)
-    if record is not None and all(
-            (out_dir / c[key]).is_file() for c in record.get("captures", [])
-            for key in ("image", "mask") if c.get(key)):
+    if artifacts.current_record(captures_path, CAPTURES_SCHEMA, input_hash) is not None:
         log.info("flight is up to date: %s", captures_path)
         return captures_path
     wall_start = time.perf_counter()
@@ -136,8 +133,18 @@ def run_flight(plan_path: Path, out_dir: Path, settings: FlySettings,
     record["summary"]["wall_time_s"] = time.perf_counter() - wall_start
     record["summary"]["realtime_factor"] = (record["summary"]["sim_time_s"]
                                             / record["summary"]["wall_time_s"])
+    record["outputs"] = flight_outputs(out_dir, record)
     artifacts.write_json(captures_path, record)
     return captures_path
+
+
+def flight_outputs(out_dir: Path, record: dict) -> dict[str, str]:
+    """captures.json's "outputs" (see vpsim.artifacts): the digests of every image and mask
+    it lists and of the telemetry, route and route figure it names (those written)."""
+    names = [c[key] for c in record["captures"] for key in ("image", "mask") if c.get(key)]
+    names += [record[key] for key in ("telemetry", "route", "route_figure") if record.get(key)]
+    return artifacts.output_digests(out_dir, [out_dir / n for n in names
+                                              if (out_dir / n).is_file()])
 
 
 class Mission:

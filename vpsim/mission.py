@@ -979,8 +979,7 @@ def import_mission(mission_path: Path, scene_dir: Path, out_dir: Path, home: Hom
                                          scene.info.get("input_hash"),
                                          dataclasses.asdict(camera), dataclasses.asdict(settings),
                                          IMPORT_ALGORITHM_VERSION)
-    if artifacts.current_record(plan_path, artifacts.PLAN_SCHEMA, input_hash) and all(
-            (out_dir / name).is_file() for name in ("candidates.npz", "visibility.npz")):
+    if artifacts.current_record(plan_path, artifacts.PLAN_SCHEMA, input_hash) is not None:
         log.info("imported plan is up to date: %s", plan_path)
         return plan_path
     start = time.perf_counter()

@@ -392,8 +392,7 @@ def run_plan(scene_dir: Path, out_dir: Path, camera: CameraSettings,
     plan_path = out_dir / "plan.json"
     input_hash = artifacts.settings_hash(scene.info.get("input_hash"), dataclasses.asdict(camera),
                                          dataclasses.asdict(settings), PLAN_ALGORITHM_VERSION)
-    if artifacts.current_record(plan_path, PLAN_SCHEMA, input_hash) and all(
-            (out_dir / name).is_file() for name in ("candidates.npz", "visibility.npz")):
+    if artifacts.current_record(plan_path, PLAN_SCHEMA, input_hash) is not None:
         log.info("plan is up to date: %s", plan_path)
         return plan_path
     intrinsics = Intrinsics.from_settings(camera)
@@ -486,6 +485,8 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
         "warnings": result.warnings,
         "settings": dataclasses.asdict(settings),
         "viewpoints": viewpoints,
+        "outputs": artifacts.output_digests(out_dir, [out_dir / "candidates.npz",
+                                                      out_dir / "visibility.npz"]),
     }
     return artifacts.write_json(out_dir / "plan.json", plan)
 

@@ -51,6 +51,7 @@ MATCH_CHUNKS = 6  # matching runs in about this many calls, for its progress bar
 MIN_CHUNK_PAIRS = 25  # ... of at least this many pairs each (each call costs ~0.7 s)
 EXTRACTED_LINE = r"Processed file \[(\d+)/\d+\]"  # COLMAP's log line per image extracted
 CHUNK_FILE = ".pairs.chunk.txt"  # the pairs of the matching call in progress
+OUTPUTS = ("database.db", "pairs.txt", "sparse", "sparse.ply", "points.ply")  # in "outputs"
 
 DenseFn = Callable[..., "tuple[np.ndarray, np.ndarray] | None"]
 
@@ -93,6 +94,7 @@ def load_flight(flight_dir: Path) -> Flight:
     if not path.is_file():
         raise InputError("not a flight folder (no captures.json)", flight_dir)
     data = artifacts.read_record(path, CAPTURES_SCHEMA)
+    artifacts.check_outputs(path, data, missing_ok=True)  # missing images are named below
     root = path.parent
     try:
         camera = {k: float(data["camera"][k]) for k in ("fx", "fy", "cx", "cy")}
@@ -193,6 +195,7 @@ def load_reconstruction(recon_dir: Path):
     path = recon_dir / "summary.json"
     summary = artifacts.read_record(path, RECON_SCHEMA,
                                     missing="not a reconstruction folder (no summary.json)")
+    artifacts.check_outputs(path, summary)
     if summary.get("failure") or not (recon_dir / "sparse").is_dir():
         return summary, None
     return summary, pycolmap.Reconstruction(str(recon_dir / "sparse"))
@@ -273,6 +276,8 @@ class _Run:
                 return self._fail("no points triangulated from the telemetry poses", start)
         self._write_outputs(rec)
         self.timings["total"] = time.perf_counter() - start
+        self.summary["outputs"] = artifacts.output_digests(
+            self.out, [self.out / name for name in OUTPUTS if (self.out / name).exists()])
         artifacts.write_json(self.out / "summary.json", self.summary)
         log.info("reconstruction: %d of %d images registered, %d points, %.2f px; %.1f s",
                  self.summary["registered"], len(flight.images), self.summary["n_points"],

@@ -34,7 +34,9 @@ from scipy.sparse import csgraph
 
 from vpsim import artifacts, exterior, remesh, texture
 from vpsim.artifacts import (
+    check_outputs,
     current_record,
+    output_digests,
     read_record,
     relative_path,
     settings_hash,
@@ -141,6 +143,7 @@ def load_scene(path: Path) -> Scene:
     path = Path(path)
     json_path = path / "scene.json" if path.is_dir() else path
     info = read_record(json_path, SCENE_SCHEMA, missing="no scene.json (run the scene stage first)")
+    check_outputs(json_path, info)
     directory = json_path.parent
     meshes = []
     for key in ("target", "patches"):
@@ -691,7 +694,7 @@ def build_scene(
     missing = [name for _, name in references.missing]
     input_hash = settings_hash(mesh_path, *references.found, missing,
                                dataclasses.asdict(settings), SCENE_ALGORITHM_VERSION)
-    if _up_to_date(json_path, input_hash):
+    if current_record(json_path, SCENE_SCHEMA, input_hash) is not None:
         log.info("scene %s is up to date (input hash %s); skipped", out_dir, input_hash)
         return json_path
 
@@ -831,18 +834,10 @@ def build_scene(
         "preview": preview,
         "timings_s": timings,
     }
+    names = ["target.ply", "patches.ply", "render.obj", "render.mtl", "texture.png"]
+    info["outputs"] = output_digests(out_dir, [out_dir / n for n in names + [preview] if n])
     write_json(json_path, info)
     return json_path
-
-
-def _up_to_date(json_path: Path, input_hash: str) -> bool:
-    info = current_record(json_path, SCENE_SCHEMA, input_hash)
-    try:
-        names = [info["target"]["mesh"], info["patches"]["mesh"], info["render"]["mesh"],
-                 info["render"]["mtl"], info["render"]["texture"]]
-    except (KeyError, TypeError):
-        return False
-    return all((json_path.parent / n).is_file() for n in names)
 
 
 def _ply_bytes(mesh: trimesh.Trimesh) -> bytes:
