@@ -266,3 +266,19 @@ def test_a_route_that_cannot_be_planned_is_an_input_error_naming_the_plan(box_pl
     with pytest.raises(InputError, match="no route: safety margin") as caught:
         mission.route()
     assert str(plan.path) in str(caught.value)
+
+
+def test_a_damaged_image_is_flown_again_by_fly_and_named_by_reconstruct(tmp_path, capsys,
+                                                                        box_plan):
+    """The owner of an artifact makes it again; a command that only reads it names it."""
+    flight = tmp_path / "flight"
+    assert main(["-q", "fly", str(box_plan), "-o", str(flight), "--image-scale", "0.1"]) == 0
+    image = sorted((flight / "images").glob("*.png"))[0]
+    good = image.read_bytes()
+    image.write_bytes(good[: len(good) // 2])  # truncated
+    line = expect_bad_input(capsys, ["-q", "reconstruct", str(flight), "-o",
+                                     str(tmp_path / "recon")], image.name, "damaged")
+    assert str(image) in line
+    # vpsim fly flies again and the image is whole (the same bytes: the flight is seeded)
+    assert main(["-q", "fly", str(box_plan), "-o", str(flight), "--image-scale", "0.1"]) == 0
+    assert image.read_bytes() == good
