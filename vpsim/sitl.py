@@ -110,16 +110,31 @@ Data-link loss (``LinkLoss``; PX4's COM_DL_LOSS_T and NAV_DLL_ACT)
 
 Signing
     With a 32-byte key, every message the vehicle sends is signed and only correctly signed
-    messages are accepted (unsigned or wrongly signed ones are counted and dropped).
-    :func:`read_signing_key` reads the CLI's key file: 64 hex digits; or exactly 32 bytes (not
-    ending in a newline) as the raw key; or else a passphrase (the file's text without its
-    trailing newline) hashed with SHA-256, as MAVProxy's ``signing setup PASSPHRASE`` does.
+    messages are accepted (unsigned or wrongly signed ones, MAVLink 1 included, are counted
+    and dropped). Replays are refused: a signed packet must be newer than the last one of its
+    stream (link id, system, component), and a stream the vehicle has not heard yet must
+    start at most a minute behind its clock (the MAVLink signing rules). The signature is
+    checked before any of that state is touched (pymavlink's own check records the timestamp
+    of a forged packet first, which lets one forged packet lock a ground station out; see
+    ``_MAVLink``), so forged, tampered and replayed packets change nothing. Not covered: a
+    packet captured less than a minute before the vehicle started, from a stream it has not
+    heard since, is accepted once (the spec's window); without a key anyone who reaches the
+    port commands the vehicle. :func:`read_signing_key` reads the CLI's key file: 64 hex
+    digits; or exactly 32 bytes (not ending in a newline) as the raw key; or else a
+    passphrase (the file's text without its trailing newline) hashed with SHA-256, as
+    MAVProxy's ``signing setup PASSPHRASE`` does.
 
 Robustness
     Each UDP datagram is parsed on its own (a truncated packet cannot swallow the next one);
     bad prefixes, bad CRCs, truncated and unknown messages, bad signatures and messages for
     other targets are counted (``SitlVehicle.stats``, and in captures.json) and dropped; an
     exception in a handler is logged and counted, never fatal. Every wait is bounded in time.
+    Memory is bounded whatever arrives: the tables keyed by what a sender chooses hold at most
+    ``MAX_PEERS`` addresses (a sender of only badly signed packets never displaces a valid
+    one), ``MAX_GCS_TRACKED`` heartbeat senders, one counter per message type and, with
+    signing, authentic streams only. The socket asks for a ``RECEIVE_BUFFER_BYTES`` receive
+    buffer, so a burst waits rather than pushing the ground station's packets out.
+    tests/test_sitl_faults.py floods a flying vehicle with random and mutated packets.
 """
 
 from __future__ import annotations
@@ -127,6 +142,7 @@ from __future__ import annotations
 import dataclasses
 import errno
 import hashlib
+import hmac
 import ipaddress
 import logging
 import math
@@ -167,8 +183,11 @@ MAX_GCS_TRACKED = 16  # ground stations whose last HEARTBEAT time is kept (the l
 MAX_TAKEOFF_M = 120.0
 MAX_RANGE_M = 2000.0  # a mission position farther than this from home is refused
 PEER_TIMEOUT_S = 60.0
+MAX_PEERS = 8  # addresses (udpin) the vehicle sends to
+RECEIVE_BUFFER_BYTES = 4 << 20  # asked of the kernel (it may give less): a burst waits there
 MAX_DATAGRAMS_PER_POLL = 256
 SIGNING_EPOCH = 1420070400  # MAVLink signing timestamps count 10 us from 2015-01-01
+SIGNING_NEW_STREAM_LAG = 60 * 100_000  # a new stream may start a minute behind (10 us units)
 _PROBE = 1 << 24  # seq offset of the position probes inserted into the mission replay
 
 # custom modes (HEARTBEAT.custom_mode)
@@ -320,9 +339,11 @@ class MavlinkLink:
             raise InputError(f"cannot bind {ep.host}:{ep.port} ({exc.strerror})",
                              listen) from None
         self.sock.setblocking(False)
-        self.peers: dict[tuple, float] = {}
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+        # address -> (time last heard, monotonic s; whether it sent a valid message)
+        self.peers: dict[tuple, tuple[float, bool]] = {}
         if ep.mode == "udpout":
-            self.peers[self.address] = math.inf
+            self.peers[self.address] = (math.inf, True)
         self.bytes_sent = 0
         self.send_errors = 0
 
@@ -330,16 +351,31 @@ class MavlinkLink:
     def port(self) -> int:
         return int(self.sock.getsockname()[1])
 
-    def heard(self, addr: tuple) -> None:
-        """Remember ``addr`` as a peer (udpin)."""
-        if self.endpoint.mode == "udpin":
-            self.peers[addr] = time.monotonic()
+    def heard(self, addr: tuple, valid: bool = True) -> None:
+        """Remember ``addr`` as a peer (udpin; ``valid``: it sent a message the vehicle
+        accepts, not only a badly signed one). At most ``MAX_PEERS``: a newcomer displaces a
+        peer silent for ``PEER_TIMEOUT_S``, else the least recently heard of those that
+        sent nothing valid; an invalid newcomer never displaces a valid peer (so a flood
+        from many addresses cannot cut the ground station off its telemetry)."""
+        if self.endpoint.mode != "udpin":
+            return
+        now = time.monotonic()
+        if addr not in self.peers and len(self.peers) >= MAX_PEERS:
+            for old in [a for a, (t, _) in self.peers.items() if now - t >= PEER_TIMEOUT_S]:
+                del self.peers[old]
+            if len(self.peers) >= MAX_PEERS:
+                victims = [a for a, (_, ok) in self.peers.items() if not ok] or \
+                    (list(self.peers) if valid else [])
+                if not victims:
+                    return
+                del self.peers[min(victims, key=lambda a: self.peers[a][0])]
+        self.peers[addr] = (now, valid or self.peers.get(addr, (0.0, False))[1])
 
     def write(self, buf: bytes) -> None:
         now = time.monotonic()
-        live = [a for a, t in self.peers.items() if now - t < PEER_TIMEOUT_S]
+        live = [a for a, (t, _) in self.peers.items() if now - t < PEER_TIMEOUT_S]
         if not live and self.peers:  # keep the most recent one
-            live = [max(self.peers, key=self.peers.get)]
+            live = [max(self.peers, key=lambda a: self.peers[a][0])]
         for addr in live:
             try:
                 self.sock.sendto(buf, addr)
@@ -369,6 +405,34 @@ class MavlinkLink:
 
     def close(self) -> None:
         self.sock.close()
+
+
+class _MAVLink(mavlink.MAVLink):
+    """pymavlink's MAVLink (v2 common dialect) with a signature check that lets no forged
+    packet touch the replay protection. pymavlink 2.4.50 records a packet's timestamp for
+    its stream (link id, system, component) *before* it checks the signature: one forged
+    packet with a timestamp far ahead locks the real sender's stream out for good (its
+    timestamps are all "old" from then on), and forged packets of made-up streams fill the
+    table without bound. Here the signature is checked first (in constant time); only an
+    authentic packet is then held to the timestamp rules of the MAVLink signing spec (newer
+    than the last one of its stream; a new stream at most a minute behind the vehicle's
+    clock) and recorded."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        signing = self.signing
+        digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            return False
+        low, high = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        timestamp = low + (high << 32)  # 10 us since 2015-01-01
+        stream = (msgbuf[-13], srcSystem, srcComponent)
+        last = signing.stream_timestamps.get(stream)
+        if (timestamp <= last) if last is not None else \
+                (timestamp + SIGNING_NEW_STREAM_LAG < signing.timestamp):
+            return False  # a replay, or a new stream's packet from too long ago
+        signing.stream_timestamps[stream] = timestamp
+        signing.timestamp = max(signing.timestamp, timestamp)
+        return True
 
 
 def _setup_signing(mav: mavlink.MAVLink, key: bytes, link_id: int) -> None:
@@ -718,8 +782,8 @@ class SitlVehicle:
         self.plan = load_plan(plan_path, self.settings.image_scale)
         self.out_dir = out_dir
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.mav = mavlink.MAVLink(self.link, SYSTEM_ID, AUTOPILOT)
-        self.camera_mav = mavlink.MAVLink(self.link, SYSTEM_ID, CAMERA)
+        self.mav = _MAVLink(self.link, SYSTEM_ID, AUTOPILOT)
+        self.camera_mav = _MAVLink(self.link, SYSTEM_ID, CAMERA)
         self.mav.robust_parsing = True
         if signing_key is not None:
             _setup_signing(self.mav, bytes(signing_key), 1)
@@ -916,7 +980,7 @@ class SitlVehicle:
                        "bad_prefix" if "prefix" in reason else "bad_data")
                 self.stats[key] += 1
                 if key == "bad_signature":
-                    self.link.heard(addr)
+                    self.link.heard(addr, valid=False)
                 continue
             if kind.startswith("UNKNOWN") or msg.get_msgId() < 0:
                 self.stats["unknown_message"] += 1
@@ -1114,7 +1178,7 @@ class SitlVehicle:
     def _camera_command(self, command: int, params: tuple) -> tuple[int, Callable | None]:
         info = mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION
         if command == mavlink.MAV_CMD_REQUEST_CAMERA_INFORMATION or (
-                command == mavlink.MAV_CMD_REQUEST_MESSAGE and int(params[0]) == info):
+                command == mavlink.MAV_CMD_REQUEST_MESSAGE and _message_id(params[0]) == info):
             return ACCEPTED, self._send_camera_information
         if command in (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_IMAGE_START_CAPTURE):
             return DENIED, None  # images come from the mission's capture items
@@ -1237,7 +1301,7 @@ class SitlVehicle:
         return ACCEPTED, None
 
     def _cmd_request_message(self, params: tuple) -> tuple[int, Callable | None]:
-        msg_id = int(params[0]) if math.isfinite(params[0]) else -1
+        msg_id = _message_id(params[0])
         if msg_id == mavlink.MAVLINK_MSG_ID_CAMERA_INFORMATION:
             return ACCEPTED, self._send_camera_information
         if msg_id in DEFAULT_STREAMS_HZ or msg_id in (mavlink.MAVLINK_MSG_ID_HOME_POSITION,
@@ -1246,7 +1310,7 @@ class SitlVehicle:
         return DENIED, None
 
     def _cmd_set_interval(self, params: tuple) -> tuple[int, Callable | None]:
-        msg_id = int(params[0]) if math.isfinite(params[0]) else -1
+        msg_id = _message_id(params[0])
         if msg_id not in DEFAULT_STREAMS_HZ or not math.isfinite(params[1]):
             return DENIED, None
         interval_us = params[1]
@@ -1260,7 +1324,7 @@ class SitlVehicle:
         return ACCEPTED, None
 
     def _cmd_get_interval(self, params: tuple) -> tuple[int, Callable | None]:
-        msg_id = int(params[0]) if math.isfinite(params[0]) else -1
+        msg_id = _message_id(params[0])
         if msg_id not in DEFAULT_STREAMS_HZ:
             return DENIED, None
         interval = self._intervals[msg_id]
@@ -1843,6 +1907,11 @@ class SitlVehicle:
         log.info("wrote %s", path)
         self.captures_path = path
         self.done_at = time.perf_counter()
+
+
+def _message_id(param: float) -> int:
+    """The message id a command parameter names (-1 when it is not a finite number)."""
+    return int(param) if math.isfinite(param) else -1
 
 
 def _quaternion(m: np.ndarray) -> list[float]:
