@@ -181,15 +181,15 @@ class Fuzzer:
 
 
 def memory_tables(vehicle: sitl.SitlVehicle) -> dict[str, int]:
-    """The size of every dict, list, set and buffer the vehicle, its link and its MAVLink
-    parsers hold (name -> length)."""
+    """The size of every dict, list, set and buffer (what can grow) the vehicle, its link and
+    its MAVLink parsers hold (name -> length)."""
     out = {}
     owners = {"vehicle": vehicle, "link": vehicle.link, "mav": vehicle.mav,
               "mav.signing": vehicle.mav.signing, "camera_mav": vehicle.camera_mav,
               "camera_mav.signing": vehicle.camera_mav.signing}
     for owner, obj in owners.items():
         for name, value in vars(obj).items():
-            if isinstance(value, (dict, list, set, tuple, bytearray, bytes)):
+            if isinstance(value, (dict, list, set, bytearray)):
                 out[f"{owner}.{name}"] = len(value)
     return out
 
