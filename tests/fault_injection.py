@@ -205,11 +205,18 @@ def run_trial(scene: Path, reference: Path, out: Path, stage: str, delay_s: floa
               sig: int = signal.SIGKILL, extra: tuple[str, ...] = ()) -> Trial:
     """From the state the uninterrupted run ``reference`` (of ``scene``, with the command-line
     options ``extra``) had when ``stage`` began, rerun into ``out`` and kill it ``delay_s`` s
-    into ``stage``; check what it left, resume it and compare it with ``reference``."""
+    into ``stage`` (half as late, up to three times, when the run ends before: a stage can be
+    quicker than in the reference); check what it left, resume it and compare it with
+    ``reference``."""
     start = time.perf_counter()
-    trial = Trial(stage, delay_s, sig)
-    state_at_start_of(reference, out, stage)
-    trial.landed, trial.exit_code = kill_during(scene, out, stage, delay_s, sig, extra)
+    for _ in range(4):
+        trial = Trial(stage, delay_s, sig)
+        shutil.rmtree(out, ignore_errors=True)
+        state_at_start_of(reference, out, stage)
+        trial.landed, trial.exit_code = kill_during(scene, out, stage, delay_s, sig, extra)
+        if trial.landed is not None:
+            break
+        delay_s /= 2
     trial.partial = partial_files(out)
     proc = vpsim_run(scene, out, extra)
     stdout, stderr = proc.communicate(timeout=900)
