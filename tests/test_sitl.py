@@ -688,16 +688,21 @@ def test_unsafe_leg_is_flown_and_reported(tmp_path, box_plan):
     assert any("DO_JUMP" in note for note in record["sitl"]["replay_notes"])
 
 
-def _fly_until_silent(gcs: Gcs, box_plan, captures_first: int) -> list:
-    """Upload the box mission, arm, start; once ``captures_first`` images came, stop the
-    heartbeats. The mission's items."""
+LONG_HOLD_SEQ = 5  # the box mission's second waypoint (after the first capture, item 3)
+
+
+def _fly_until_silent(gcs: Gcs, box_plan) -> list:
+    """Upload the box mission with an hour's hold at its second waypoint (so that the loss
+    comes there however fast the machine flies), arm, start; after the first image, stop
+    the heartbeats. The mission's items."""
     items = plan_to_items(box_plan, HOME)
+    assert items[LONG_HOLD_SEQ].command == 16 and items[LONG_HOLD_SEQ - 2].command == 2000
+    items[LONG_HOLD_SEQ] = dataclasses.replace(items[LONG_HOLD_SEQ], param1=3600.0)
     connect(gcs)
     assert upload(gcs, items) == mavutil.mavlink.MAV_MISSION_ACCEPTED
     assert gcs.command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
     assert gcs.command(mavutil.mavlink.MAV_CMD_MISSION_START).result == 0
-    for _ in range(captures_first):
-        assert gcs.wait("CAMERA_IMAGE_CAPTURED", 30.0) is not None
+    assert gcs.wait("CAMERA_IMAGE_CAPTURED", 30.0) is not None
     gcs.beat_s = None  # the ground station goes silent (it still listens)
     return items
 
@@ -717,7 +722,7 @@ def test_lost_link_failsafe(tmp_path, box_plan, action):
     running = Running(vehicle, timeout_s=90.0)
     gcs = Gcs(port, beat_s=0.25)
     try:
-        items = _fly_until_silent(gcs, box_plan, 1)
+        items = _fly_until_silent(gcs, box_plan)
         silent_from = gcs._last_beat
         text = gcs.wait("STATUSTEXT", 10.0, lambda m: "data link lost" in m.text)
         assert text is not None and text.severity == mavutil.mavlink.MAV_SEVERITY_CRITICAL
@@ -738,11 +743,11 @@ def test_lost_link_failsafe(tmp_path, box_plan, action):
     (event,) = record["sitl"]["failsafe"]
     assert event["event"] == "data link lost" and event["action"] == action
     assert event["mode"] == "mission" and event["silent_s"] >= timeout
-    assert event["seq"] in {i.seq for i in items} and event["time_s"] > 0
+    assert event["seq"] == LONG_HOLD_SEQ and event["time_s"] > 0
     assert record["sitl"]["link_loss"] == {"timeout_s": timeout, "action": action,
                                            "clock": "wall"}
     n = record["summary"]["n_captured"]
-    assert 1 <= n < len(shots) and n + record["summary"]["n_missed"] == len(shots)
+    assert n == 1 and n + record["summary"]["n_missed"] == len(shots)
     assert all("data link lost" in m["reason"] for m in record["missed"])
     flight = load_flight(path.parent)  # what vpsim reconstruct reads
     assert len(flight.images) == n
@@ -755,19 +760,22 @@ def test_lost_link_failsafe(tmp_path, box_plan, action):
 
 def test_lost_link_continue_and_regained(tmp_path, box_plan):
     """``continue``: the loss is said and recorded, the mission goes on; heartbeats again
-    before landing: "data link regained", recorded; every capture is taken."""
+    before landing: "data link regained", recorded; the ground station, back, skips the
+    long hold and every capture is taken."""
     port = free_port()
     vehicle = vehicle_for(box_plan, tmp_path / "flight", port,
                           link_loss=sitl.LinkLoss(0.5, "continue"))
     running = Running(vehicle, timeout_s=90.0)
     gcs = Gcs(port, beat_s=0.2)
     try:
-        items = _fly_until_silent(gcs, box_plan, 0)
+        items = _fly_until_silent(gcs, box_plan)
         lost = gcs.wait("STATUSTEXT", 10.0, lambda m: "data link lost" in m.text)
         assert lost is not None and lost.text == "data link lost: continuing (mission)"
+        assert vehicle.mode == sitl.MISSION and vehicle.current_seq == LONG_HOLD_SEQ
         gcs.beat_s = 0.2
         back = gcs.wait("STATUSTEXT", 5.0, lambda m: "data link regained" in m.text)
         assert back is not None and back.text == "data link regained (mission)"
+        gcs.mav.mission_set_current_send(1, 1, LONG_HOLD_SEQ + 1)  # on to the capture
         assert gcs.wait("HEARTBEAT", 60.0, lambda m: m.get_srcComponent() == 1 and
                         m.custom_mode == sitl.STANDBY) is not None
         running.thread.join(30.0)
@@ -779,6 +787,7 @@ def test_lost_link_continue_and_regained(tmp_path, box_plan):
     assert lost["event"] == "data link lost" and lost["action"] == "continue"
     assert regained["event"] == "data link regained" and "action" not in regained
     assert regained["time_s"] >= lost["time_s"] and regained["silent_s"] >= 0.5
+    assert lost["seq"] == regained["seq"] == LONG_HOLD_SEQ
     assert record["summary"]["n_captured"] == len(items_to_captures(items, HOME)[0])
 
 

@@ -20,7 +20,7 @@ import struct
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -250,6 +250,11 @@ def run_fuzz(plan_dir: Path, out_dir: Path, packets: int, rate_hz: float, seed: 
     violations: list[str] = []
     try:
         items = plan_to_items(plan_dir, HOME)
+        # the last waypoint holds for an hour: the vehicle is still flying when the last
+        # packet goes, however fast it flies; then the ground station skips the rest of it
+        hold = max(a.seq for a, b in zip(items[:-1], items[1:], strict=True)
+                   if (a.command, b.command) == (16, 2000))  # the last capture's waypoint
+        items[hold] = replace(items[hold], param1=3600.0)
         connect(gcs)
         gcs.mav.mission_clear_all_send(1, 1, 0)  # recorded, replayed later: must do nothing
         assert gcs.wait("MISSION_ACK", 3.0, gcs.addressed) is not None
@@ -286,6 +291,7 @@ def run_fuzz(plan_dir: Path, out_dir: Path, packets: int, rate_hz: float, seed: 
         asked = answered = 0
         worst = 0.0
         modes = [vehicle.mode]
+        skipped = False
         deadline = time.monotonic() + time_limit_s
         seq = vehicle.current_seq
         while running.thread.is_alive() and time.monotonic() < deadline:
@@ -305,6 +311,9 @@ def run_fuzz(plan_dir: Path, out_dir: Path, packets: int, rate_hz: float, seed: 
                 break
             worst = max(worst, time.monotonic() - t)
             gcs.wait((), 0.1)  # listen a little between requests
+            if not sender.is_alive() and vehicle.current_seq == hold and not skipped:
+                gcs.mav.mission_set_current_send(1, 1, hold + 1)
+                skipped = True
             if vehicle.mode != modes[-1]:
                 modes.append(vehicle.mode)
             if vehicle.mode == sitl.MISSION and vehicle.current_seq < seq:
