@@ -469,3 +469,43 @@ def test_cli_export_then_import_and_bad_input_exit_2(box_plan, tmp_path, capsys)
                  str(imported)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "corrupt.plan" in err
+
+
+def test_the_replay_reads_any_item_without_failing():
+    """Seeded random missions of every command the replay knows (and some it does not), in
+    every frame, with NaN, infinite, huge and ordinary parameters (QGC writes unused ones as
+    NaN): the replay gives finite-or-noted shots and notes, never an exception."""
+    rng = np.random.default_rng(3)
+    commands = [v for k, v in vars(ms).items() if k.startswith("CMD_")] + [999, 31000]
+    frames = [v for k, v in vars(ms).items() if k.startswith("FRAME_")] + [1, 8, 42]
+    values = [float("nan"), float("inf"), -float("inf"), 0.0, 1.0, -1.0, 2.0, 3.0, 1e12,
+              -1e12, 47.4, 8.5, 400.0]
+    for _ in range(400):
+        items = []
+        for seq in range(int(rng.integers(1, 12))):
+            params = [values[i] if i < len(values) else float(rng.normal(0, 100))
+                      for i in rng.integers(0, len(values) + 3, 7)]
+            items.append(ms.MissionItem(seq, int(rng.choice(frames)), int(rng.choice(commands)),
+                                        *params))
+        shots, notes = ms.items_to_captures(items, HOME)
+        assert all(isinstance(note, str) for note in notes)
+        assert len(shots) <= len(items)
+
+
+def test_a_do_set_roi_with_null_parameters_is_a_location_roi(box_plan, tmp_path):
+    """QGC writes unused parameters as null: DO_SET_ROI (201) with a null ROI mode is read as
+    ArduPilot does, a location ROI, the same as DO_SET_ROI_LOCATION."""
+    plan = json.loads((DATA / "qgc_survey.plan").read_text())
+    roi = next(it for it in plan["mission"]["items"] if it.get("command") == 195)
+    roi["command"], roi["params"][:4] = 201, [None, None, None, None]
+    path = tmp_path / "roi.plan"
+    path.write_text(json.dumps(plan))
+    reference = ms.items_to_captures(*_items_and_home(DATA / "qgc_survey.plan"))[0]
+    shots = ms.items_to_captures(*_items_and_home(path))[0]
+    assert [s.position.tolist() for s in shots] == [s.position.tolist() for s in reference]
+    assert ms.import_mission(path, box_plan / "scene", tmp_path / "plan").is_file()
+
+
+def _items_and_home(path):
+    mission = ms.read_mission_file(path)
+    return mission.items, mission.home

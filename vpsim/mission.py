@@ -551,8 +551,15 @@ def items_to_captures(items: list[MissionItem], home: Home, waypoint_yaw: bool =
             point = position.copy()
             point[2] = float(geodetic_to_enu(np.array([*enu_to_geodetic(point, home)[:2], rel]),
                                              home)[2])
-            return point
-        return geodetic_to_enu(np.array([item.x, item.y, rel]), home)
+        elif abs(item.x) > 90 or abs(item.y) > 180:
+            note(item, f"latitude {item.x:g}, longitude {item.y:g} is off the globe")
+            return None
+        else:
+            point = geodetic_to_enu(np.array([item.x, item.y, rel]), home)
+        if not np.all(np.isfinite(point)):
+            note(item, f"altitude {rel:g} m gives no finite position")
+            return None
+        return point
 
     def shoot(item: MissionItem) -> None:
         if roi is not None and np.linalg.norm(roi - position) > 1e-9:
@@ -616,7 +623,8 @@ def items_to_captures(items: list[MissionItem], home: Home, waypoint_yaw: bool =
                 note(item, f"mount mode {mode} is not supported (only MAVLINK_TARGETING, "
                            f"NEUTRAL, RETRACT)")
         elif c in (CMD_DO_SET_ROI_LOCATION, CMD_DO_SET_ROI):
-            mode = MAV_ROI_LOCATION if c == CMD_DO_SET_ROI_LOCATION else int(item.param1)
+            mode = int(item.param1) if c == CMD_DO_SET_ROI and math.isfinite(item.param1) \
+                else MAV_ROI_LOCATION  # (NaN: unused, as ArduPilot reads DO_SET_ROI)
             if mode == MAV_ROI_NONE:
                 roi = None
             elif mode == MAV_ROI_LOCATION:
