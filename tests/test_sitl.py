@@ -294,6 +294,13 @@ def test_mission_upload_fly_capture_download(tmp_path, box_plan):
         assert (path.parent / name).is_file(), name
     flight = load_flight(path.parent)
     assert len(flight.images) == len(shots)
+    # the record lists its files with their digests, as vpsim fly's does: a damaged image is
+    # named by the reconstruction (a flight folder has one format whoever wrote it)
+    assert {f"images/{im.name}" for im in flight.images} <= set(record["outputs"])
+    image = flight.images[0].image
+    image.write_bytes(image.read_bytes()[:100])
+    with pytest.raises(InputError, match="damaged"):
+        load_flight(path.parent)
     log.warning("sitl mission: vehicle start-up + flight %.1f s wall (upload %.2f s, "
                 "flight %.1f s, %.0f s simulated); ground station got %s",
                 time.perf_counter() - start, upload_s, flight_s,

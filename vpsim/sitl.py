@@ -161,7 +161,14 @@ from vpsim import __version__, artifacts
 from vpsim import mission as missions
 from vpsim.control import QuadParams, QuadState
 from vpsim.errors import InputError
-from vpsim.fly import LANDING_HEIGHT_M, LoadedPlan, Mission, PlannedView, load_plan
+from vpsim.fly import (
+    LANDING_HEIGHT_M,
+    LoadedPlan,
+    Mission,
+    PlannedView,
+    flight_outputs,
+    load_plan,
+)
 from vpsim.route import Route, polyline_length, route_figure, takeoff_point
 from vpsim.settings import FlySettings
 
@@ -1899,6 +1906,7 @@ class SitlVehicle:
         wall = max(self.flight.flight_wall_s, 1e-9)
         record["summary"]["wall_time_s"] = wall
         record["summary"]["realtime_factor"] = record["summary"]["sim_time_s"] / wall
+        record["outputs"] = flight_outputs(self.out_dir, record)
         path = artifacts.write_json(self.out_dir / "captures.json", record)
         s = record["summary"]
         log.info("flight: %d of %d captures (%d missed, %d skipped); %.0f s simulated in "
