@@ -96,6 +96,11 @@ class Gcs:
                 return msg
         return None
 
+    def wait_mode(self, mode: int, timeout: float) -> bool:
+        """Whether the autopilot's HEARTBEAT reports custom mode ``mode`` within ``timeout``."""
+        return self.wait("HEARTBEAT", timeout, lambda m: m.get_srcComponent() == 1 and
+                         m.custom_mode == mode) is not None
+
     def command(self, command: int, *params: float, component: int = 1, timeout=3.0):
         params = list(params) + [0.0] * (7 - len(params))
         self.mav.command_long_send(1, component, command, 0, *params)
@@ -646,8 +651,7 @@ def test_start_later_and_return_to_launch_midway(tmp_path, box_plan):
             images.append(msg)
         assert gcs.command(mavutil.mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH).result == \
             mavutil.mavlink.MAV_RESULT_ACCEPTED
-        assert gcs.wait("HEARTBEAT", 30.0, lambda m: m.get_srcComponent() == 1 and
-                        m.custom_mode == sitl.STANDBY) is not None
+        assert gcs.wait_mode(sitl.STANDBY, 30.0)
         running.thread.join(30.0)
     finally:
         gcs.close()
@@ -737,10 +741,8 @@ def test_lost_link_failsafe(tmp_path, box_plan, action):
         assert text.text == ("data link lost: returning to launch" if action == "rtl"
                              else "data link lost: landing")
         mode = sitl.RTL if action == "rtl" else sitl.LAND
-        assert gcs.wait("HEARTBEAT", 5.0, lambda m: m.get_srcComponent() == 1 and
-                        m.custom_mode == mode) is not None
-        assert gcs.wait("HEARTBEAT", 30.0, lambda m: m.get_srcComponent() == 1 and
-                        m.custom_mode == sitl.STANDBY) is not None
+        assert gcs.wait_mode(mode, 5.0)
+        assert gcs.wait_mode(sitl.STANDBY, 30.0)
         running.thread.join(30.0)
     finally:
         gcs.close()
@@ -783,8 +785,7 @@ def test_lost_link_continue_and_regained(tmp_path, box_plan):
         back = gcs.wait("STATUSTEXT", 5.0, lambda m: "data link regained" in m.text)
         assert back is not None and back.text == "data link regained (mission)"
         gcs.mav.mission_set_current_send(1, 1, LONG_HOLD_SEQ + 1)  # on to the capture
-        assert gcs.wait("HEARTBEAT", 60.0, lambda m: m.get_srcComponent() == 1 and
-                        m.custom_mode == sitl.STANDBY) is not None
+        assert gcs.wait_mode(sitl.STANDBY, 60.0)
         running.thread.join(30.0)
     finally:
         gcs.close()
