@@ -403,11 +403,12 @@ def test_bad_traffic_does_not_hurt_and_legacy_protocol(tmp_path, box_plan):
 
 
 def test_an_unflyable_upload_is_refused_and_the_stored_mission_kept(tmp_path, box_plan):
-    """Issue 12, defect 2: an upload the replay cannot read (a DO_SET_ROI whose ROI mode,
-    param1, is NaN, as QGC writes unused parameters), one with a waypoint 5 km away, one
-    with a latitude off the globe and a legacy item whose x does not fit MISSION_ITEM_INT:
-    each gets MISSION_ACK with its MAV_MISSION_RESULT and a STATUSTEXT saying why, and the
-    mission stored before stays stored (download gives it back, it is what would fly)."""
+    """Issue 12, defect 2: an upload with a waypoint 5 km away, one with a latitude off the
+    globe and a legacy item whose x does not fit MISSION_ITEM_INT: each gets MISSION_ACK with
+    its MAV_MISSION_RESULT and a STATUSTEXT saying why, and the mission stored before stays
+    stored (download gives it back, it is what would fly). A DO_SET_ROI whose ROI mode
+    (param1) is NaN, as QGC writes unused parameters, once left the upload unacknowledged (the
+    replay failed before the ACK): it is a location ROI, and the upload is accepted."""
     port = free_port()
     vehicle = vehicle_for(box_plan, tmp_path / "flight", port)
     running = Running(vehicle, timeout_s=60.0)
@@ -417,12 +418,10 @@ def test_an_unflyable_upload_is_refused_and_the_stored_mission_kept(tmp_path, bo
     takeoff = good[0]
     far = enu_to_geodetic(np.array([5000.0, 0.0, 5.0]), HOME)
     bad = {
-        "unreadable": [takeoff, MissionItem(1, 2, 201, nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)],
         "far": [takeoff, MissionItem(1, 3, 16, 0.0, 0.0, 0.0, nan, *far)],
         "off the globe": [takeoff, MissionItem(1, 3, 16, 0.0, 0.0, 0.0, nan, 95.0, 8.5, 5.0)],
     }
-    want = {"unreadable": (mavutil.mavlink.MAV_MISSION_INVALID, "item 1 unreadable"),
-            "far": (mavutil.mavlink.MAV_MISSION_INVALID, "item 1 is 5000 m from home"),
+    want = {"far": (mavutil.mavlink.MAV_MISSION_INVALID, "item 1 is 5000 m from home"),
             "off the globe": (mavutil.mavlink.MAV_MISSION_INVALID_PARAM5_X,
                               "item 1 x out of range")}
     try:
@@ -443,6 +442,10 @@ def test_an_unflyable_upload_is_refused_and_the_stored_mission_kept(tmp_path, bo
         steps = vehicle._checked_mission()[1]
         assert sum(s.kind == "capture" for s in steps) == \
             len(items_to_captures(good, HOME)[0])
+        roi = MissionItem(1, 2, 201, nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        with_roi = [dataclasses.replace(item, seq=k) for k, item in
+                    enumerate([takeoff, roi, *good[1:]])]
+        assert upload(gcs, with_roi) == mavutil.mavlink.MAV_MISSION_ACCEPTED
     finally:
         gcs.close()
         assert running.finish() is None
