@@ -1,6 +1,6 @@
 """Hostile MAVLink against the simulated vehicle: 100,000 random and mutated packets from a
-second socket while a mission flies (tests/test_sitl_faults.py's ``run_fuzz`` at scale), with
-signing on and off.
+second socket while a mission flies (``run_fuzz`` of tests/mavlink/test_sitl_faults.py at
+scale), with signing on and off.
 
     python scripts/bench_fuzz.py [--packets 100000] [--rate 2000] [--seed 0]
                                  [--signing on|off|both] [--fast] [--work DIR]
@@ -25,7 +25,7 @@ from pathlib import Path
 import trimesh
 from bench_common import ROOT, vpsim
 
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "tests" / "mavlink"))
 from test_sitl_faults import FuzzResult, run_fuzz  # noqa: E402
 
 

@@ -33,10 +33,10 @@ sys.path.insert(0, str(ROOT))
 
 from bench_common import vpsim  # noqa: E402
 
-from vpsim.cover import greedy_multicover, patch_counts  # noqa: E402
-from vpsim.plan import load_visibility, run_plan  # noqa: E402
-from vpsim.scene import build_scene  # noqa: E402
-from vpsim.settings import apply_variant, load_scene_file  # noqa: E402
+from vpsim.core.settings import apply_variant, load_scene_file  # noqa: E402
+from vpsim.plan.cover import greedy_multicover, patch_counts  # noqa: E402
+from vpsim.plan.stage import load_visibility, run_plan  # noqa: E402
+from vpsim.scene.stage import build_scene  # noqa: E402
 
 TABLES = {
     "tower": ["50m-90deg", "50m-80deg", "100m-90deg", "100m-80deg"],  # Table I -> III

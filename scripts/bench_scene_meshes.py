@@ -69,8 +69,8 @@ def write_mesh(name: str, folder: Path) -> tuple[Path, dict]:
 
 def run_one(name: str, work: Path, patches: int | None) -> dict:
     """Build one scene (this process) and return its figures."""
-    from vpsim.scene import build_scene
-    from vpsim.settings import SceneSettings, load_scene_file
+    from vpsim.core.settings import SceneSettings, load_scene_file
+    from vpsim.scene.stage import build_scene
 
     folder = work / name
     folder.mkdir(parents=True, exist_ok=True)

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vpsim.artifacts import without_wall_clock
+from vpsim.core.artifacts import without_wall_clock
 from vpsim.pipeline import FOLDERS, RECORDS, STAGES
 
 STAGE_START = re.compile(r"stage \d/\d: (\w+)$")

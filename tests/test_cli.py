@@ -44,7 +44,7 @@ def test_plan_writes_the_documented_artifacts(tmp_path, capsys, box_obj):
                             "--fod", "0.5,4", "--max-incidence", "80", *FAST)
     assert code == 0, err
     plan = json.loads((out / "plan.json").read_text())
-    assert plan["schema"] == "vpsim.plan/1" and plan["method"] == "sampling"
+    assert plan["schema"] == "vpsim.plan.stage/1" and plan["method"] == "sampling"
     assert plan["gamma"] == 2 and plan["constraints"]["fod_max_m"] == 4.0
     assert {"width", "height", "fx", "fy", "cx", "cy"} <= set(plan["camera"])
     assert (out / plan["scene"]["patches"]).is_file() and (out / plan["scene"]["mesh"]).is_file()
@@ -179,7 +179,7 @@ def test_evaluate_without_a_plan(tmp_path, capsys):
 
 def test_scenes_lists_the_builtin_scenes_with_their_descriptions(capsys):
     from vpsim.cli import builtin_scenes
-    from vpsim.settings import load_scene_file
+    from vpsim.core.settings import load_scene_file
 
     code, out, err = run(capsys, "scenes")
     assert code == 0, err
@@ -256,10 +256,10 @@ def test_a_plan_with_impossible_constraints_names_plan_json(tmp_path, capsys, bo
 
 
 def test_a_route_that_cannot_be_planned_is_an_input_error_naming_the_plan(box_plan):
-    from vpsim.control import QuadParams
-    from vpsim.errors import InputError
-    from vpsim.fly import Mission, load_plan
-    from vpsim.settings import FlySettings
+    from vpsim.core.errors import InputError
+    from vpsim.core.settings import FlySettings
+    from vpsim.fly.control import QuadParams
+    from vpsim.fly.stage import Mission, load_plan
 
     plan = load_plan(box_plan)
     mission = Mission(plan, box_plan, FlySettings(safety_margin_m=float("nan")), QuadParams())

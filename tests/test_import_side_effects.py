@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from vpsim import artifacts
+from vpsim.core import artifacts
 
 PROBE = """
 import json, os, pkgutil, importlib, sys

@@ -14,9 +14,8 @@ from importlib import resources
 from pathlib import Path
 
 from vpsim import __version__
-from vpsim.errors import InputError
-from vpsim.pipeline import STAGES
-from vpsim.settings import (
+from vpsim.core.errors import InputError
+from vpsim.core.settings import (
     METHODS,
     UP_AXES,
     CameraSettings,
@@ -29,6 +28,7 @@ from vpsim.settings import (
     load_run_config,
     load_scene_file,
 )
+from vpsim.pipeline import STAGES
 
 log = logging.getLogger("vpsim")
 
@@ -280,8 +280,7 @@ def recon_settings_from_args(args: argparse.Namespace,
 
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
-    from vpsim.pipeline import dense_backend
-    from vpsim.reconstruct import ReconstructionFailed, run_reconstruction
+    from vpsim.recon.stage import ReconstructionFailed, dense_backend, run_reconstruction
 
     settings, dense = dense_backend(recon_settings_from_args(args))
     try:
@@ -305,7 +304,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from vpsim.evaluate import run_evaluation
+    from vpsim.eval.stage import run_evaluation
 
     plan = args.plan / "plan.json" if args.plan.is_dir() else args.plan
     metrics_path = run_evaluation(plan, args.recon, args.output, args.tau)
@@ -342,7 +341,7 @@ def fly_settings_from_args(args: argparse.Namespace,
 
 
 def cmd_fly(args: argparse.Namespace) -> int:
-    from vpsim.fly import run_flight
+    from vpsim.fly.stage import run_flight
 
     settings = _override(fly_settings_from_args(args), {"seed": args.seed})
     captures = run_flight(args.plan, args.output, settings)
@@ -420,8 +419,8 @@ def _override(obj, given: dict, reset: tuple[str, ...] = ()):
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from vpsim.plan import run_plan
-    from vpsim.scene import build_scene
+    from vpsim.plan.stage import run_plan
+    from vpsim.scene.stage import build_scene
 
     scene_file = resolve_target(args.target)
     scene_settings, camera, plan_settings = settings_from_args(args, scene_file)
@@ -448,7 +447,7 @@ def _summarise_plan(plan_json: Path) -> None:
 
 
 def cmd_mission(args: argparse.Namespace) -> int:
-    from vpsim.mission import export_mission, import_mission_for_target, parse_home
+    from vpsim.mavlink.mission import export_mission, import_mission_for_target, parse_home
 
     home = parse_home(args.home) if args.home else None
     if args.mission_command == "export":
@@ -463,7 +462,7 @@ def cmd_mission(args: argparse.Namespace) -> int:
 
 
 def cmd_sitl(args: argparse.Namespace) -> int:
-    from vpsim.sitl import LinkLoss, read_signing_key, run_sitl
+    from vpsim.mavlink.sitl import LinkLoss, read_signing_key, run_sitl
 
     key = read_signing_key(args.signing_key) if args.signing_key is not None else None
     settings = _override(fly_settings_from_args(args), {"seed": args.seed})
@@ -559,7 +558,7 @@ def main(argv: list[str] | None = None) -> int:
     console.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
     logging.basicConfig(level=level, handlers=[console], force=True)
     logging.getLogger("vpsim").setLevel(level)
-    logging.getLogger("vpsim.progress").setLevel(logging.WARNING if args.quiet
+    logging.getLogger("vpsim.core.progress").setLevel(logging.WARNING if args.quiet
                                                  else logging.NOTSET)
     try:
         return COMMANDS[args.command](args)

@@ -3,7 +3,7 @@
 ``run_pipeline(config, DIR)`` writes DIR/config.json (the resolved settings of every stage)
 and runs the stages into DIR/{scene,plan,flight,recon,eval}. Every stage records a content
 hash of its inputs and settings beside its output and skips itself when that record is current,
-and every file is written atomically (vpsim.artifacts), so a run that was killed resumes where
+and every file is written atomically (vpsim.core.artifacts), so a run that was killed resumes where
 it stopped and a finished run repeated does nothing. ``force`` reruns one stage, by removing
 its record first; the stages after it rerun when what it made changed (hashes cover content,
 not how long it took).
@@ -12,7 +12,6 @@ not how long it took).
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import fcntl
 import logging
 import shutil
@@ -21,9 +20,9 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from vpsim import artifacts
-from vpsim.errors import InputError
-from vpsim.settings import ReconSettings, SceneFile
+from vpsim.core import artifacts
+from vpsim.core.errors import InputError
+from vpsim.core.settings import SceneFile
 
 log = logging.getLogger(__name__)
 
@@ -92,17 +91,19 @@ def _exclusive(out_dir: Path) -> Iterator[None]:
 
 
 def _run_stages(config: SceneFile, out_dir: Path, force: str | None) -> RunResult:
-    from vpsim.evaluate import run_evaluation
-    from vpsim.fly import run_flight
-    from vpsim.plan import run_plan
-    from vpsim.reconstruct import ReconstructionFailed, run_reconstruction
-    from vpsim.scene import build_scene
+    from vpsim.eval.stage import run_evaluation
+    from vpsim.fly.stage import run_flight
+    from vpsim.plan.stage import run_plan
+    from vpsim.recon.stage import ReconstructionFailed, run_reconstruction
+    from vpsim.scene.stage import build_scene
 
     artifacts.write_json(out_dir / "config.json", config.to_json(out_dir))
     if force is not None:
         stage_record(out_dir, force).unlink(missing_ok=True)
     folder = {stage: out_dir / name for stage, name in FOLDERS.items()}
     result = RunResult(out_dir)
+    from vpsim.recon.stage import dense_backend
+
     recon_settings, dense = dense_backend(config.reconstruct)
 
     def reconstruct() -> Path:
@@ -141,27 +142,6 @@ def _run_stages(config: SceneFile, out_dir: Path, force: str | None) -> RunResul
             if stage == "reconstruct":
                 _fold_colmap_log(folder["reconstruct"] / "colmap.log")
     return result
-
-
-def dense_backend(settings: ReconSettings) -> tuple[ReconSettings, object]:
-    """Resolve ``dense``: the settings with the method actually used, and the dense stereo
-    function (COLMAP's CUDA PatchMatch when pycolmap has CUDA, else the CPU multi-view stereo
-    on OpenCV) or None for off."""
-    choice = settings.dense
-    if choice == "off":
-        return settings, None
-    import pycolmap
-
-    if choice == "cuda" and not pycolmap.has_cuda:
-        raise InputError("dense = cuda: this pycolmap was built without CUDA (install "
-                         "pycolmap-cuda12 on a machine with an NVIDIA GPU), use dense = cpu")
-    if choice == "cuda" or (choice == "auto" and pycolmap.has_cuda):
-        from vpsim.mvs import dense_cuda
-
-        return dataclasses.replace(settings, dense="cuda"), dense_cuda
-    from vpsim.mvs import dense_cpu
-
-    return dataclasses.replace(settings, dense="cpu"), dense_cpu
 
 
 def _stamp(path: Path) -> tuple[int, int] | None:

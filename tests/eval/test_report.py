@@ -1,0 +1,173 @@
+"""The evaluation report opens in a real headless browser (Debian's chromium) and shows its
+figures and headline."""
+
+from __future__ import annotations
+
+import base64
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from vpsim.core.settings import SceneSettings
+from vpsim.eval.report import pct, pct_pair
+from vpsim.eval.stage import run_evaluation
+from vpsim.scene.stage import build_scene, load_scene
+
+CHROMIUM = next((p for p in (shutil.which(n) for n in ("chromium", "chromium-browser",
+                                                        "google-chrome")) if p), None)
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def browser(tmp: Path, *args: str) -> subprocess.CompletedProcess:
+    if CHROMIUM is None:
+        pytest.skip("no chromium binary (apt-get install chromium) to open the report in")
+    command = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+               "--no-first-run", "--disable-background-networking",
+               "--disable-component-update", "--disable-sync", f"--user-data-dir={tmp}", *args]
+    return subprocess.run(command, capture_output=True, text=True, timeout=120, check=True)
+
+
+@pytest.fixture(scope="module")
+def evaluation(tmp_path_factory) -> dict[str, Path]:
+    """A box scene, a plan, a two-image flight (one image unregistered), a half-reconstructed
+    recon and a failed one, both evaluated."""
+    root = tmp_path_factory.mktemp("report")
+    mesh_path = root / "box.ply"
+    mesh_path.write_bytes(trimesh.creation.box([1.0, 1.0, 1.0]).export(file_type="ply"))
+    build_scene(mesh_path, root / "scene", SceneSettings(patches=200, texture_size=256))
+    scene = load_scene(root / "scene")
+    counts = np.where(scene.patch_centroids[:, 1] < 0.2, 3, 1)
+    viewpoints = [{"id": i, "position": [2.0 * np.cos(a), 2.0 * np.sin(a), 0.8],
+                   "direction": [-np.cos(a), -np.sin(a), -0.2]}
+                  for i, a in enumerate(np.linspace(0, 2 * np.pi, 6, endpoint=False))]
+    plan = {"schema": "vpsim.plan.stage/1", "method": "sampling", "gamma": 2,
+            "scene": {"name": "box", "mesh": "../scene/target.ply",
+                      "patches": "../scene/patches.ply"},
+            "patch_counts": counts.tolist(), "viewpoints": viewpoints}
+    (root / "plan").mkdir()
+    (root / "plan" / "plan.json").write_text(json.dumps(plan))
+
+    flight = root / "flight"
+    (flight / "images").mkdir(parents=True)
+    captures = []
+    for i in range(2):
+        image = np.full((48, 64, 3), 40 + 100 * i, np.uint8)
+        cv2.circle(image, (32, 24), 12, (0, 0, 255), -1)
+        cv2.imwrite(str(flight / "images" / f"vp_{i:04d}.png"), image)
+        position = np.array(viewpoints[i]["position"])
+        captures.append({"viewpoint_id": i, "image": f"images/vp_{i:04d}.png",
+                         "actual": {"position": position.tolist(),
+                                    "cam_from_world": {"R": np.eye(3).tolist(),
+                                                       "t": (-position).tolist()}}})
+    (flight / "captures.json").write_text(json.dumps({
+        "schema": "vpsim.captures/1", "captures": captures, "route": "route.json",
+        "missed": [{"viewpoint_id": 4, "reason": "did not settle within the timeout"}],
+        "skipped": [{"viewpoint_id": 5, "reason": "inside an obstacle"}]}))
+    legs = [[viewpoints[i]["position"], [0.0, 0.0, 1.6], viewpoints[i + 1]["position"]]
+            for i in range(5)]
+    (flight / "route.json").write_text(json.dumps({"takeoff": [-1.5, 0.0, 0.0],
+                                                   "legs": legs, "length_m": 12.3}))
+
+    points, _ = trimesh.sample.sample_surface(scene.target, 80_000, seed=1)
+    points = points[(points[:, 0] < 0.1) & (points[:, 2] > 1e-6)]
+    out: dict[str, Path] = {}
+    for name, failure in (("ok", None), ("failed", "only 2 of 32 images registered")):
+        recon = root / f"recon_{name}"
+        recon.mkdir()
+        if failure is None:
+            (recon / "points.ply").write_bytes(trimesh.PointCloud(points).export(file_type="ply"))
+        registered = ["vp_0000.png"] if failure is None else []
+        (recon / "summary.json").write_text(json.dumps({
+            "schema": "vpsim.recon/1", "flight": "../flight", "n_images": 2,
+            "registered": len(registered), "registered_names": registered,
+            "unregistered_names": [n for n in ("vp_0000.png", "vp_0001.png")
+                                   if n not in registered],
+            "missing_images": [], "failure": failure}))
+        run_evaluation(root / "plan" / "plan.json", recon, root / f"eval_{name}", 0.02,
+                       samples=20_000)
+        out[name] = root / f"eval_{name}" / "report.html"
+    return out
+
+
+def data_images(dom: str) -> list[tuple[str, bytes]]:
+    found = re.findall(r'<img[^>]*src="data:(image/[a-z]+);base64,([A-Za-z0-9+/=]+)"', dom)
+    return [(mime, base64.b64decode(b64)) for mime, b64 in found]
+
+
+def test_report_renders_in_a_browser(evaluation: dict[str, Path], tmp_path: Path) -> None:
+    report = evaluation["ok"]
+    shot = tmp_path / "report.png"
+    browser(tmp_path / "profile", f"--screenshot={shot}", "--window-size=1280,4000",
+            report.as_uri())
+    image = cv2.imread(str(shot))
+    assert image is not None and image.shape[:2] == (4000, 1280)
+    assert image.std() > 20  # not a blank page
+    assert image[:1500].std() > 20  # figures near the top, too
+
+    dom = browser(tmp_path / "profile2", "--dump-dom", report.as_uri()).stdout
+    images = data_images(dom)
+    pngs = [data for mime, data in images if mime == "image/png"]
+    assert len(pngs) >= 6  # three patch maps, histograms, curve, route
+    assert all(data.startswith(PNG_MAGIC) for data in pngs)
+    assert all(cv2.imdecode(np.frombuffer(d, np.uint8), cv2.IMREAD_COLOR) is not None
+               for d in pngs)
+    jpegs = [data for mime, data in images if mime == "image/jpeg"]
+    assert len(jpegs) == 1  # the one unregistered image's thumbnail
+    assert "vp_0001.png" in dom
+    for alt in ("claimed views per patch", "realised share per patch",
+                "claimed but not realised", "viewpoints and route",
+                "precision completeness F-score vs tau"):
+        assert f'alt="{alt}"' in dom
+    text = re.sub(r"<[^>]+>", "", dom)
+    assert re.search(r"The plan claims [\d.]+ % of the \d+ patches are seen by at least 2 "
+                     r"viewpoints; the reconstruction realised [\d.]+ %", text)
+    assert "claimed patches were not realised" in text
+    assert "did not settle within the timeout" in text and "inside an obstacle" in text
+    assert 'id="failure"' not in dom
+    assert "<script" not in dom.lower() and "http://" not in dom and "https://" not in dom
+
+
+def test_failed_reconstruction_is_reported_at_the_top(evaluation: dict[str, Path],
+                                                      tmp_path: Path) -> None:
+    report = evaluation["failed"]
+    dom = browser(tmp_path / "profile", "--dump-dom", report.as_uri()).stdout
+    failure = dom.find('id="failure"')
+    assert 0 < failure < dom.find('id="headline"')
+    assert "The reconstruction failed: only 2 of 32 images registered" in dom
+    assert "realised 0.0 % of them" in dom
+    assert len(data_images(dom)) >= 4
+    shot = tmp_path / "failed.png"
+    browser(tmp_path / "profile2", f"--screenshot={shot}", "--window-size=1280,1200",
+            report.as_uri())
+    image = cv2.imread(str(shot))
+    top = image[:400].reshape(-1, 3).astype(int)
+    red = (top[:, 2] > 150) & (top[:, 1] < 80) & (top[:, 0] < 80)  # BGR: strong red text/border
+    assert red.sum() > 200
+
+
+def test_percentages_never_round_a_shortfall_away() -> None:
+    assert pct(0.9996) == "99.96 %"
+    assert pct(1.0) == "100.0 %"
+    assert pct(0.0004) == "0.04 %"
+    assert pct(0.0) == "0.0 %"
+    assert pct_pair(0.9612, 0.9608) == ("96.12 %", "96.08 %")
+
+
+def test_surface_note_says_how_the_patches_were_made_and_what_was_dropped() -> None:
+    from vpsim.eval.report import _surface_note
+
+    proxy = {"path": "proxy", "distance_to_target_m": {"median": 0.026, "p90": 0.03, "max": 0.05},
+             "hidden_faces": 4263, "hidden_area_m2": 3.135, "hidden_enclosed_faces": 4263,
+             "hidden_below_ground_faces": 0, "target_faces": 9000}
+    note = _surface_note(proxy, 2498)
+    assert "2498 patches on a closed proxy" in note and "2.6 cm off the mesh" in note
+    assert "4263 of 9000 faces" in note and "3.135 m" in note and "4263 enclosed" in note
+    clean = _surface_note({"path": "direct", "hidden_faces": 0}, 2421)
+    assert "2421 patches." in clean and "proxy" not in clean and "never" not in clean

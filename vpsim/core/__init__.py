@@ -1,0 +1,2 @@
+"""What every stage shares: errors, atomic artifacts and hashes, settings, progress bars and
+the camera model."""

@@ -1,0 +1,128 @@
+"""Pinhole camera model (Section III-C): intrinsics, zero-roll orientation, projection (Eq. 5).
+
+Conventions (shared/design.md): camera frame is OpenCV's (x right, y down, z forward); a pose is
+``cam_from_world`` (R, t) with ``X_cam = R @ X_world + t``; pixel (0, 0) is the centre of the
+top-left pixel, so the image spans [-0.5, W - 0.5] x [-0.5, H - 0.5].
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from vpsim.core.settings import CameraSettings
+
+FULL_FRAME_WIDTH_MM = 36.0
+WORLD_UP = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels, skew 0."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @classmethod
+    def from_settings(cls, camera: CameraSettings) -> Intrinsics:
+        """Explicit fx, fy (cx, cy default to the image centre) or a 35 mm-equivalent focal."""
+        cx = camera.cx if camera.cx is not None else (camera.width - 1) / 2.0
+        cy = camera.cy if camera.cy is not None else (camera.height - 1) / 2.0
+        if camera.fx is not None and camera.fy is not None:
+            return cls(camera.width, camera.height, float(camera.fx), float(camera.fy), cx, cy)
+        f = float(camera.focal_35mm) / FULL_FRAME_WIDTH_MM * camera.width
+        return cls(camera.width, camera.height, f, f, cx, cy)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """K, shape (3, 3)."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def half_fov_rad(self) -> tuple[float, float]:
+        """Half the horizontal and vertical field of view (radians), for a centred camera."""
+        return (float(np.arctan2(self.width / 2.0, self.fx)),
+                float(np.arctan2(self.height / 2.0, self.fy)))
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    def in_image(self, uv: np.ndarray) -> np.ndarray:
+        """Whether pixel coordinates (..., 2) fall inside the image (pixel edges included)."""
+        return ((uv[..., 0] >= -0.5) & (uv[..., 0] <= self.width - 0.5)
+                & (uv[..., 1] >= -0.5) & (uv[..., 1] <= self.height - 0.5))
+
+
+def look_rotations(directions: np.ndarray) -> np.ndarray:
+    """``cam_from_world`` rotations (M, 3, 3) looking along unit ``directions`` (M, 3), zero roll.
+
+    The camera's image-up (-y) is as close to world +Z as the direction allows; looking straight
+    up or down, image-up is world +Y.
+    """
+    z = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
+    up = np.broadcast_to(WORLD_UP, z.shape).copy()
+    vertical = np.abs(z[:, 2]) > 1.0 - 1e-9
+    up[vertical] = (0.0, 1.0, 0.0)
+    image_up = up - np.sum(up * z, axis=1, keepdims=True) * z
+    image_up /= np.linalg.norm(image_up, axis=1, keepdims=True)
+    y = -image_up
+    x = np.cross(y, z)
+    return np.stack([x, y, z], axis=1)
+
+
+def poses(positions: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``cam_from_world`` (R (M, 3, 3), t (M, 3)) for cameras at ``positions`` (M, 3) in metres."""
+    rotations = look_rotations(directions)
+    translations = -np.einsum("mij,mj->mi", rotations, positions)
+    return rotations, translations
+
+
+def project(points: np.ndarray, rotations: np.ndarray, translations: np.ndarray,
+            intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Project world points (N, 3) into M cameras (Eq. 5: u = K E p).
+
+    Returns pixel coordinates (M, N, 2) and depths along the optical axis (M, N) in metres;
+    points behind the camera have depth <= 0 and meaningless pixel coordinates.
+    """
+    cam = np.einsum("mij,nj->mni", rotations, points) + translations[:, None, :]
+    depth = cam[..., 2]
+    safe = np.where(np.abs(depth) > 1e-12, depth, 1e-12)
+    u = intrinsics.fx * cam[..., 0] / safe + intrinsics.cx
+    v = intrinsics.fy * cam[..., 1] / safe + intrinsics.cy
+    return np.stack([u, v], axis=-1), depth
+
+
+def silhouette(vertices: np.ndarray, faces: np.ndarray, intrinsics: Intrinsics,
+               rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """The pixels (H, W) bool whose centre lies in (or on the edge of) one of the triangles
+    (vertices (V, 3) m, faces (F, 3)) projected through K and ``cam_from_world``: the mask an
+    exact renderer gives. Triangles reaching behind the camera are left out."""
+    uv, depth = project(np.asarray(vertices, float), rotation[None], translation[None],
+                        intrinsics)
+    faces = np.asarray(faces)
+    faces = faces[np.all(depth[0][faces] > 0, axis=1)]
+    return fill_triangles(uv[0], faces, intrinsics.width, intrinsics.height)
+
+
+def fill_triangles(uv: np.ndarray, faces: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Pixels (height, width) bool whose centre lies in (or on the edge of) a triangle with
+    pixel-coordinate corners ``uv[faces]`` (uv (V, 2), faces (F, 3))."""
+    tri = np.asarray(uv, float)[np.asarray(faces)]  # (F, 3, 2)
+    out = np.zeros((height, width), dtype=bool)
+    lo = np.clip(np.ceil(tri.min(axis=1)), 0, [width, height]).astype(int)
+    hi = np.clip(np.floor(tri.max(axis=1)), -1, [width - 1, height - 1]).astype(int)
+    for f in np.flatnonzero(np.all(hi >= lo, axis=1)):
+        (x0, y0), (x1, y1) = lo[f], hi[f]
+        py, px = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+        a, b, c = tri[f]
+        e = [(q[0] - p[0]) * (py - p[1]) - (q[1] - p[1]) * (px - p[0])
+             for p, q in ((a, b), (b, c), (c, a))]
+        inside = (((e[0] >= 0) & (e[1] >= 0) & (e[2] >= 0))
+                  | ((e[0] <= 0) & (e[1] <= 0) & (e[2] <= 0)))
+        out[y0:y1 + 1, x0:x1 + 1] |= inside
+    return out

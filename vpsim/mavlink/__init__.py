@@ -1,0 +1,1 @@
+"""MAVLink: mission files out and in (``mission``) and the simulated vehicle (``sitl``)."""

@@ -1,0 +1,599 @@
+"""Dense reconstruction (multi-view stereo) on the CPU with OpenCV.
+
+pycolmap's PatchMatch stereo needs CUDA (:func:`dense_cuda` runs it where pycolmap has CUDA), so
+the CPU path (:func:`dense_cpu`) is pairwise rectified stereo:
+
+1. neighbours: for every reference view, the (up to 6) views that share the most sparse points
+   at a usable triangulation angle (5-55 degrees at the scene) with a baseline across both
+   optical axes;
+2. pairwise stereo: rectify the pair (``cv2.initUndistortRectifyMap`` + ``cv2.remap``, with the
+   camera's distortion where it has some), semi-global matching (``cv2.StereoSGBM``) over the
+   disparity range that the sparse points imply, a left-right consistency check, then
+   disparity -> depth along the reference camera's rays;
+3. masks: only depths inside the (slightly dilated) target mask of the reference view;
+4. fusion: per reference view the median of the neighbours' consistent depths; a pixel survives
+   only if its 3D point re-projects into >= 1 other view whose depth map agrees within 1 %;
+   the survivors, averaged with the agreeing views' points, are subsampled to a voxel grid.
+
+Conventions: OpenCV pixels (centre of the top-left pixel at (0, 0)) inside this module; COLMAP's
+principal point is 0.5 px larger and is converted on the way in. Poses are COLMAP's
+``cam_from_world``; world units are metres.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from vpsim.core.progress import progress
+from vpsim.core.settings import ReconSettings
+
+log = logging.getLogger(__name__)
+
+# Neighbour selection.
+MAX_NEIGHBOURS = 6  # stereo partners per reference view (4: -0.6 points of completeness)
+MIN_ANGLE = np.radians(5.0)  # triangulation angle at the scene, lower and upper bound
+MAX_ANGLE = np.radians(55.0)
+BEST_ANGLE = np.radians(20.0)  # preferred angle (accuracy against matching difficulty)
+MIN_ACROSS = 0.3  # sine of the angle between the baseline and either optical axis
+MIN_SHARED = 10  # shared sparse points for a view to count as overlapping
+MAX_CHECK_VIEWS = 20  # views used for the multi-view geometric consistency check
+
+# Semi-global matching.
+BLOCK_SIZE = 5
+UNIQUENESS = 10
+SPECKLE_WINDOW = 100
+SPECKLE_RANGE = 2  # disparity units (OpenCV multiplies by 16)
+LR_MAX_DIFF = 1.0  # px, left-right consistency
+DISPARITY_MARGIN = 0.15  # relative widening of the sparse points' disparity range
+MAX_DISPARITIES = 256
+
+# Fusion.
+MASK_DILATION = 4  # px
+MERGE_TOLERANCE = 0.01  # relative depth agreement between pairs of one reference view
+CHECK_TOLERANCE = 0.01  # relative depth agreement between views
+MIN_CONSISTENT = 1  # other views that must agree (2 loses ~10 % completeness on gamma=2 plans)
+VOXEL_FRACTION = 1e-3  # voxel edge as a fraction of the sparse scene's diagonal
+
+
+@dataclass
+class _View:
+    image_id: int
+    name: str
+    K: np.ndarray  # (3, 3) OpenCV convention, at the working scale
+    dist: np.ndarray | None  # OpenCV distortion coefficients, None when undistorted
+    R: np.ndarray  # cam_from_world rotation
+    t: np.ndarray
+    centre: np.ndarray  # camera centre in the world
+    image: np.ndarray  # (H, W, 3) uint8 BGR at the working scale
+    mask: np.ndarray | None  # (H, W) bool, dilated target mask, or None
+    point_ids: np.ndarray  # indices into the sparse point array of points it observes
+    rays: np.ndarray | None = None  # (H, W, 2) float32 undistorted normalised coordinates
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.image.shape[1], self.image.shape[0]
+
+    def to_cam(self, X: np.ndarray) -> np.ndarray:
+        return X @ self.R.T + self.t
+
+    def project(self, Xc: np.ndarray) -> np.ndarray:
+        """Pixel coordinates of camera-frame points (N, 3) (z > 0 assumed)."""
+        if self.dist is None:
+            uv = Xc[:, :2] / Xc[:, 2:3]
+            return uv * (self.K[0, 0], self.K[1, 1]) + (self.K[0, 2], self.K[1, 2])
+        uv, _ = cv2.projectPoints(Xc.reshape(-1, 1, 3).astype(np.float64), np.zeros(3),
+                                  np.zeros(3), self.K, self.dist)
+        return uv.reshape(-1, 2)
+
+    def ray_grid(self) -> np.ndarray:
+        if self.rays is None:
+            w, h = self.size
+            u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+            if self.dist is None:
+                xn = (u - self.K[0, 2]) / self.K[0, 0]
+                yn = (v - self.K[1, 2]) / self.K[1, 1]
+                self.rays = np.stack([xn, yn], axis=-1).astype(np.float32)
+            else:
+                pix = np.stack([u.ravel(), v.ravel()], axis=-1).reshape(-1, 1, 2)
+                und = cv2.undistortPoints(pix.astype(np.float64), self.K, self.dist)
+                self.rays = und.reshape(h, w, 2).astype(np.float32)
+        return self.rays
+
+
+def _camera_intrinsics(camera: pycolmap.Camera) -> tuple[np.ndarray, np.ndarray | None]:
+    """OpenCV K (pixel centres at integers) and distortion coefficients of a COLMAP camera."""
+    name = camera.model.name
+    p = np.asarray(camera.params, dtype=np.float64)
+    if name in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+        fx = fy = p[0]
+        cx, cy = p[1], p[2]
+        k = {"SIMPLE_PINHOLE": [], "SIMPLE_RADIAL": [p[3]], "RADIAL": [p[3], p[4]]}[name]
+        dist = np.array((list(k) + [0.0, 0.0, 0.0, 0.0])[:4]) if k else None
+        if name == "RADIAL":
+            dist = np.array([p[3], p[4], 0.0, 0.0])
+    elif name in ("PINHOLE", "OPENCV", "FULL_OPENCV"):
+        fx, fy, cx, cy = p[:4]
+        dist = np.array(p[4:], dtype=np.float64) if name != "PINHOLE" else None
+    else:
+        raise ValueError(f"dense_cpu does not support the {name} camera model")
+    if dist is not None and not np.any(dist):
+        dist = None
+    K = np.array([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]])
+    return K, dist
+
+
+def _load_views(rec: pycolmap.Reconstruction, image_dir: Path,
+                mask_paths: dict[str, Path] | None, settings: ReconSettings,
+                point_index: dict[int, int]) -> list[_View]:
+    views = []
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
+                                       (2 * MASK_DILATION + 1, 2 * MASK_DILATION + 1))
+    for image_id in sorted(rec.reg_image_ids()):
+        im = rec.image(image_id)
+        path = Path(image_dir) / im.name
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            log.warning("dense: cannot read %s, skipping it", path)
+            continue
+        cam = rec.camera(im.camera_id)
+        K, dist = _camera_intrinsics(cam)
+        h0, w0 = img.shape[:2]
+        if (w0, h0) != (cam.width, cam.height):
+            K[:2] *= np.array([[w0 / cam.width], [h0 / cam.height]])
+        scale = min(1.0, settings.dense_max_image_size / max(w0, h0))
+        if scale < 1.0:
+            w, h = max(1, round(w0 * scale)), max(1, round(h0 * scale))
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+            sx, sy = w / w0, h / h0
+            K = K.copy()
+            K[0, 0] *= sx
+            K[1, 1] *= sy
+            K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+            K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+        mask = None
+        if mask_paths is not None and settings.use_masks:
+            mpath = mask_paths.get(im.name)
+            m = cv2.imread(str(mpath), cv2.IMREAD_GRAYSCALE) if mpath is not None else None
+            if m is None:
+                log.warning("dense: no mask for %s, using the whole image", im.name)
+            else:
+                m = cv2.resize((m > 0).astype(np.uint8), img.shape[1::-1],
+                               interpolation=cv2.INTER_NEAREST)
+                mask = cv2.dilate(m, kernel) > 0
+        pose = im.cam_from_world()
+        R = np.asarray(pose.rotation.matrix(), dtype=np.float64)
+        t = np.asarray(pose.translation, dtype=np.float64)
+        ids = [point_index[p.point3D_id] for p in im.points2D
+               if p.has_point3D() and p.point3D_id in point_index]
+        views.append(_View(image_id, im.name, K, dist, R, t, -R.T @ t, img, mask,
+                           np.unique(np.asarray(ids, dtype=np.int64))))
+    return views
+
+
+def _scene_depths(view: _View, xyz: np.ndarray) -> np.ndarray:
+    """Depths of the sparse points the view observes (all points in front of it if none)."""
+    ids = view.point_ids
+    pts = xyz[ids] if len(ids) >= 10 else xyz
+    z = view.to_cam(pts)[:, 2]
+    if len(ids) < 10:
+        Xc = view.to_cam(pts)
+        ok = Xc[:, 2] > 0
+        if ok.any():
+            uv = view.project(Xc[ok])
+            w, h = view.size
+            inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+            z = Xc[ok][inside, 2]
+        else:
+            z = z[:0]
+    return z[z > 0]
+
+
+def _select_neighbours(views: list[_View], xyz: np.ndarray, max_angle: float = MAX_ANGLE,
+                       min_across: float = MIN_ACROSS) -> list[list[int]]:
+    """Indices of the best stereo partners of each view."""
+    n = len(views)
+    shared = np.zeros((n, n), dtype=np.int64)
+    sets = [set(v.point_ids.tolist()) for v in views]
+    for i in range(n):
+        for j in range(i + 1, n):
+            shared[i, j] = shared[j, i] = len(sets[i] & sets[j])
+    out = []
+    for i, ref in enumerate(views):
+        ids = ref.point_ids
+        depths = _scene_depths(ref, xyz)
+        axis = ref.R[2]
+        if len(depths) == 0:
+            out.append([])
+            continue
+        scores = []
+        for j, other in enumerate(views):
+            if j == i:
+                continue
+            common = np.fromiter(sets[i] & sets[j], dtype=np.int64) if shared[i, j] else ids[:0]
+            if len(common) >= MIN_SHARED:
+                to_ref = ref.centre - xyz[common]
+                to_other = other.centre - xyz[common]
+                cosang = np.sum(to_ref * to_other, axis=1) / (
+                    np.linalg.norm(to_ref, axis=1) * np.linalg.norm(to_other, axis=1))
+                angle = float(np.median(np.arccos(np.clip(cosang, -1.0, 1.0))))
+            else:
+                # no shared tracks: judge by the point at the median depth on the optical axis
+                scene = ref.centre + float(np.median(depths)) * axis
+                a, b = ref.centre - scene, other.centre - scene
+                angle = float(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)),
+                                                -1.0, 1.0)))
+                if other.R[2] @ axis < np.cos(np.radians(60.0)):
+                    continue
+            if not MIN_ANGLE <= angle <= max_angle:
+                continue
+            # rectification needs a baseline across both optical axes, not along them
+            b = (other.centre - ref.centre) / max(np.linalg.norm(other.centre - ref.centre), 1e-12)
+            along = max(abs(b @ axis), abs(b @ other.R[2]))
+            across = np.sqrt(max(0.0, 1.0 - along ** 2))
+            if across < min_across:
+                continue
+            weight = across * np.exp(-0.5 * ((angle - BEST_ANGLE) / np.radians(15.0)) ** 2)
+            overlap = shared[i, j] if len(ids) >= 10 else 1.0
+            scores.append((overlap * weight, j))
+        scores.sort(reverse=True)
+        out.append([j for _, j in scores[:MAX_NEIGHBOURS]])
+    return out
+
+
+def _sgbm(num_disp: int) -> cv2.StereoSGBM:
+    return cv2.StereoSGBM.create(
+        minDisparity=0, numDisparities=num_disp, blockSize=BLOCK_SIZE,
+        P1=8 * 3 * BLOCK_SIZE ** 2, P2=32 * 3 * BLOCK_SIZE ** 2, disp12MaxDiff=-1,
+        preFilterCap=63, uniquenessRatio=UNIQUENESS, speckleWindowSize=SPECKLE_WINDOW,
+        speckleRange=SPECKLE_RANGE, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+
+
+def _pair_depth(ref: _View, other: _View, xyz: np.ndarray) -> np.ndarray | None:
+    """Depth map (H, W) float32 of `ref` from stereo with `other`; NaN where unknown."""
+    baseline = other.centre - ref.centre
+    B = float(np.linalg.norm(baseline))
+    if B <= 0:
+        return None
+    x = baseline / B
+    z = ref.R[2] + other.R[2]
+    z = z - (z @ x) * x
+    if np.linalg.norm(z) < 1e-6:
+        return None
+    z /= np.linalg.norm(z)
+    y = np.cross(z, x)
+    R_rect = np.stack([x, y, z])  # world -> rectified frame
+    R_ref = R_rect @ ref.R.T  # reference camera frame -> rectified frame
+    R_oth = R_rect @ other.R.T
+    f = float(np.mean([ref.K[0, 0], ref.K[1, 1], other.K[0, 0], other.K[1, 1]]))
+
+    # disparity range from the sparse points in front of both rectified cameras
+    depths = _scene_depths(ref, xyz)
+    if len(depths) == 0:
+        return None
+    ids = ref.point_ids if len(ref.point_ids) >= 10 else np.arange(len(xyz))
+    P = (xyz[ids] - ref.centre) @ R_rect.T
+    P = P[P[:, 2] > 0]
+    if len(P) == 0:
+        return None
+    disp = f * B / P[:, 2]
+    d_lo, d_hi = np.percentile(disp, [1, 99])
+    d_lo *= 1.0 - DISPARITY_MARGIN
+    d_hi *= 1.0 + DISPARITY_MARGIN
+    d0 = int(np.floor(d_lo))
+    num_disp = int(np.ceil((d_hi - d0) / 16.0)) * 16
+    num_disp = min(max(num_disp, 16), MAX_DISPARITIES)
+
+    # region of interest: the (masked) reference image, in rectified coordinates
+    w, h = ref.size
+    if ref.mask is not None:
+        ys, xs = np.nonzero(ref.mask)
+        if len(xs) == 0:
+            return None
+        x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    else:
+        x0, x1, y0, y1 = 0, w, 0, h
+    s = np.linspace(0.0, 1.0, 17)
+    border = np.concatenate([
+        np.stack([x0 + s * (x1 - x0), np.full_like(s, y0)], 1),
+        np.stack([x0 + s * (x1 - x0), np.full_like(s, y1)], 1),
+        np.stack([np.full_like(s, x0), y0 + s * (y1 - y0)], 1),
+        np.stack([np.full_like(s, x1), y0 + s * (y1 - y0)], 1)])
+    norm = cv2.undistortPoints(border.reshape(-1, 1, 2), ref.K, ref.dist, R=R_ref).reshape(-1, 2)
+    u_lo, v_lo = norm.min(0) * f
+    u_hi, v_hi = norm.max(0) * f
+    width = int(np.ceil(u_hi - u_lo)) + 2
+    height = int(np.ceil(v_hi - v_lo)) + 2
+    if width * height > 6 * w * h:
+        log.debug("dense: pair %s-%s rectifies too obliquely, skipped", ref.name, other.name)
+        return None
+    cx_l = -u_lo + num_disp + 1
+    cy = -v_lo + 1
+    canvas = (width + 2 * num_disp, height)
+    P_l = np.array([[f, 0, cx_l, 0], [0, f, cy, 0], [0, 0, 1, 0]])
+    P_r = np.array([[f, 0, cx_l + d0, 0], [0, f, cy, 0], [0, 0, 1, 0]])
+    map_l = cv2.initUndistortRectifyMap(ref.K, ref.dist, R_ref, P_l, canvas, cv2.CV_32FC1)
+    map_r = cv2.initUndistortRectifyMap(other.K, other.dist, R_oth, P_r, canvas, cv2.CV_32FC1)
+    left = cv2.remap(ref.image, *map_l, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    right = cv2.remap(other.image, *map_r, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+    matcher = _sgbm(num_disp)
+    disp_l = matcher.compute(left, right).astype(np.float32) / 16.0
+    disp_r = matcher.compute(right[:, ::-1].copy(), left[:, ::-1].copy())
+    disp_r = (disp_r.astype(np.float32) / 16.0)[:, ::-1]
+    valid = disp_l >= 0
+    # left-right check: the right view's disparity at the matched pixel must agree
+    cols = np.arange(canvas[0], dtype=np.float32)[None, :] - disp_l
+    rows = np.broadcast_to(np.arange(canvas[1], dtype=np.float32)[:, None], disp_l.shape)
+    back = cv2.remap(disp_r, np.ascontiguousarray(cols), np.ascontiguousarray(rows),
+                     cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+    valid &= (back >= 0) & (np.abs(back - disp_l) <= LR_MAX_DIFF)
+    valid[:, :num_disp] = False
+    disp_l = np.where(valid, disp_l + d0, 0.0).astype(np.float32)
+
+    # back into the reference image: sample the disparity at each reference pixel
+    rays = ref.ray_grid()  # undistorted normalised coordinates
+    ray3 = np.concatenate([rays, np.ones((h, w, 1), np.float32)], axis=-1)
+    rr = ray3 @ R_ref.T.astype(np.float32)  # rays in the rectified frame
+    qz = rr[..., 2]
+    behind = qz <= 1e-6  # rays parallel to or behind the rectified image plane: no disparity
+    qz_safe = np.where(behind, 1.0, qz)
+    qu = np.where(behind, -1.0, f * rr[..., 0] / qz_safe + cx_l).astype(np.float32)
+    qv = np.where(behind, -1.0, f * rr[..., 1] / qz_safe + cy).astype(np.float32)
+    d_lin = cv2.remap(disp_l, qu, qv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    ok = cv2.remap(valid.astype(np.float32), qu, qv, cv2.INTER_LINEAR,
+                   borderMode=cv2.BORDER_CONSTANT) > 0.999
+    d_near = cv2.remap(disp_l, qu, qv, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+    ok &= (qz > 0) & (d_lin > 0) & (np.abs(d_lin - d_near) < 1.0)
+    if ref.mask is not None:
+        ok &= ref.mask
+    # rectified depth Z = f B / d along the ray; reference depth = Z * (ray z / rectified z)
+    depth = np.full((h, w), np.nan, np.float32)
+    depth[ok] = (f * B / d_lin[ok]) / qz[ok]
+    return depth
+
+
+def _merge(stack: list[np.ndarray]) -> np.ndarray:
+    """Median of the consistent pairwise depths of one reference view."""
+    D = np.stack(stack)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels
+        med = np.nanmedian(D, axis=0)
+        agree = np.abs(D - med) <= MERGE_TOLERANCE * med
+        n_valid = np.sum(np.isfinite(D), axis=0)
+        n_agree = np.sum(agree, axis=0)
+        out = np.where(agree, D, 0.0).sum(0) / np.maximum(n_agree, 1)
+    keep = (n_agree >= 1) & ((n_valid == 1) | (n_agree >= 2))
+    return np.where(keep, out, np.nan).astype(np.float32)
+
+
+def _sample(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear depth at pixel positions (N, 2); NaN unless all four neighbours are known."""
+    h, w = depth.shape
+    u, v = uv[:, 0], uv[:, 1]
+    out = np.full(len(uv), np.nan, np.float32)
+    inside = (u >= 0) & (v >= 0) & (u <= w - 1.001) & (v <= h - 1.001)
+    u, v = u[inside], v[inside]
+    i0, j0 = np.floor(v).astype(np.int64), np.floor(u).astype(np.int64)
+    a, b = (v - i0).astype(np.float32), (u - j0).astype(np.float32)
+    d00, d01 = depth[i0, j0], depth[i0, j0 + 1]
+    d10, d11 = depth[i0 + 1, j0], depth[i0 + 1, j0 + 1]
+    val = (1 - a) * ((1 - b) * d00 + b * d01) + a * ((1 - b) * d10 + b * d11)
+    out[inside] = val  # NaN propagates from any unknown neighbour
+    return out
+
+
+def _save_depth(path: Path, depth: np.ndarray) -> None:
+    tmp = path.with_name(path.name + ".tmp.npy")
+    np.save(tmp, np.nan_to_num(depth, nan=0.0).astype(np.float32))
+    os.replace(tmp, path)
+
+
+def dense_cpu(reconstruction: pycolmap.Reconstruction, image_dir: Path,
+              mask_paths: dict[str, Path] | None, out_dir: Path,
+              settings: ReconSettings) -> tuple[np.ndarray, np.ndarray] | None:
+    """Multi-view stereo on the CPU.
+
+    Returns (points (N, 3) float64 world metres, colours (N, 3) uint8 RGB), or None when nothing
+    could be densified (fewer than two registered images, no overlap, no consistent depth).
+    ``image_dir / image.name`` is each registered image's file; ``mask_paths`` maps image names
+    to mask PNGs (non-zero = target) or is None. The fused depth map of every reference view
+    is written to ``out_dir/depth/<image stem>.npy`` (float32 metres along the camera's z axis at
+    the working resolution, 0 = unknown); the folder may be deleted afterwards.
+    """
+    rec = reconstruction
+    if rec.num_reg_images() < 2:
+        log.warning("dense: %d registered image(s), nothing to densify", rec.num_reg_images())
+        return None
+    point_ids = sorted(rec.point3D_ids())
+    point_index = {pid: k for k, pid in enumerate(point_ids)}
+    xyz = (np.array([rec.point3D(p).xyz for p in point_ids], dtype=np.float64)
+           if point_ids else np.zeros((0, 3)))
+    if len(xyz) == 0:
+        log.warning("dense: the sparse model has no points")
+        return None
+    views = _load_views(rec, Path(image_dir), mask_paths, settings, point_index)
+    if len(views) < 2:
+        return None
+    neighbours = _select_neighbours(views, xyz)
+    depth_dir = Path(out_dir) / "depth"
+    depth_dir.mkdir(parents=True, exist_ok=True)
+
+    def work(i: int) -> np.ndarray | None:
+        pairs = (_pair_depth(views[i], views[j], xyz) for j in neighbours[i])
+        stack = [d for d in pairs if d is not None]
+        if not stack:
+            return None
+        merged = _merge(stack)
+        _save_depth(depth_dir / (Path(views[i].name).stem + ".npy"), merged)
+        return merged
+
+    depths = [work(i) for i in _ticking(range(len(views)), "dense stereo")]
+    all_pts, all_rgb = _fuse(views, depths)
+    if not all_pts:
+        log.warning("dense: no depth survived the consistency checks")
+        return None
+    pts = np.concatenate(all_pts)
+    rgb = np.concatenate(all_rgb)
+    lo, hi = np.percentile(xyz, [1, 99], axis=0)
+    voxel = VOXEL_FRACTION * float(np.linalg.norm(hi - lo))
+    if voxel > 0:
+        pts, rgb = _voxel_average(pts, rgb, voxel)
+    log.info("dense: %d points from %d views", len(pts), len(views))
+    return pts.astype(np.float64), rgb.astype(np.uint8)
+
+
+
+def _fuse(views: list[_View], depths: list[np.ndarray | None],
+          min_consistent: int = MIN_CONSISTENT) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Multi-view geometric consistency: world points and RGB colours kept per reference view."""
+    n = len(views)
+    overlap = np.zeros((n, n))
+    sets = [set(v.point_ids.tolist()) for v in views]
+    for i in range(n):
+        for j in range(n):
+            if i != j:
+                overlap[i, j] = len(sets[i] & sets[j])
+    all_pts, all_rgb = [], []
+    for i, ref in enumerate(_ticking(views, "dense fusion")):
+        D = depths[i]
+        if D is None:
+            continue
+        rows, cols = np.nonzero(np.isfinite(D))
+        if len(rows) == 0:
+            continue
+        z = D[rows, cols].astype(np.float64)
+        ray = ref.ray_grid()[rows, cols].astype(np.float64)
+        Xc = np.concatenate([ray * z[:, None], z[:, None]], axis=1)
+        X = (Xc - ref.t) @ ref.R  # world
+        order = np.argsort(-overlap[i])
+        others = [j for j in order[:MAX_CHECK_VIEWS]
+                  if j != i and depths[j] is not None and overlap[i, j] >= MIN_SHARED]
+        if len(others) < min_consistent:
+            others = [j for j in order if j != i and depths[j] is not None][:MAX_CHECK_VIEWS]
+        count = np.zeros(len(X), np.int32)
+        acc = X.copy()
+        for j in others:
+            vj = views[j]
+            Xj = vj.to_cam(X)
+            front = Xj[:, 2] > 1e-6
+            uv = np.full((len(X), 2), -1.0)
+            uv[front] = vj.project(Xj[front])
+            dj = _sample(depths[j], uv)
+            agree = np.abs(dj - Xj[:, 2]) <= CHECK_TOLERANCE * Xj[:, 2]
+            if not agree.any():
+                continue
+            # the agreeing view's own point: its depth along its ray through the projection
+            scale = (dj[agree] / Xj[agree, 2])[:, None]
+            acc[agree] += (Xj[agree] * scale - vj.t) @ vj.R
+            count[agree] += 1
+        keep = count >= min_consistent
+        if not keep.any():
+            continue
+        all_pts.append(acc[keep] / (count[keep] + 1)[:, None])
+        all_rgb.append(ref.image[rows[keep], cols[keep], ::-1])
+    return all_pts, all_rgb
+
+def _ticking(items, desc: str):
+    """``items`` (a sized iterable of views), ticking a progress bar."""
+    with progress(len(items), desc, "view") as bar:
+        for item in items:
+            yield item
+            bar.update(1)
+
+
+def _voxel_average(pts: np.ndarray, rgb: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    keys = np.floor((pts - pts.min(0)) / voxel).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
+    m = len(counts)
+    out = np.zeros((m, 3))
+    col = np.zeros((m, 3))
+    np.add.at(out, inverse, pts)
+    np.add.at(col, inverse, rgb.astype(np.float64))
+    out /= counts[:, None]
+    col /= counts[:, None]
+    return out, np.clip(np.round(col), 0, 255).astype(np.uint8)
+
+
+def dense_cuda(reconstruction: pycolmap.Reconstruction, image_dir: Path,
+               mask_paths: dict[str, Path] | None, out_dir: Path,
+               settings: ReconSettings) -> tuple[np.ndarray, np.ndarray] | None:
+    """COLMAP's own multi-view stereo (pycolmap built with CUDA): undistortion, PatchMatch
+    stereo with the geometric consistency pass, then stereo fusion; fused points outside every
+    view's target mask are dropped when masks are given.
+
+    Same contract as :func:`dense_cpu`. Without CUDA pycolmap raises ValueError ("requires CUDA
+    or HIP"); the reconstruct stage records that under summary.json's dense error and keeps the
+    sparse points. The undistorted images, depth and normal maps live in a temporary folder
+    ``out_dir/.mvs.XXXX.part``, removed however this ends (a killed run's by the next run).
+    """
+    rec = reconstruction
+    if rec.num_reg_images() < 2:
+        return None
+    work = Path(tempfile.mkdtemp(prefix=".mvs.", suffix=".part", dir=out_dir))
+    try:
+        sparse = work / "sparse-input"
+        sparse.mkdir()
+        rec.write(str(sparse))
+        dense_dir = work / "dense"
+        names = [rec.image(i).name for i in sorted(rec.reg_image_ids())]
+        pycolmap.undistort_images(dense_dir, sparse, Path(image_dir), image_names=names)
+        log.debug("dense (CUDA): %d views undistorted", len(list((dense_dir / "images")
+                                                                .glob("*"))))
+        options = pycolmap.PatchMatchOptions()
+        options.max_image_size = settings.dense_max_image_size
+        options.geom_consistency = True
+        pycolmap.patch_match_stereo(dense_dir, options=options)
+        fusion = pycolmap.StereoFusionOptions()
+        fusion.max_image_size = settings.dense_max_image_size
+        fused = pycolmap.stereo_fusion(dense_dir / "fused.ply", dense_dir, options=fusion)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    points = fused.points3D
+    if not len(points):
+        return None
+    xyz = np.array([p.xyz for p in points.values()], dtype=np.float64)
+    rgb = np.array([p.color for p in points.values()], dtype=np.uint8)
+    if mask_paths and settings.use_masks:
+        keep = points_in_masks(rec, xyz, mask_paths)
+        xyz, rgb = xyz[keep], rgb[keep]
+    log.info("dense (CUDA PatchMatch): %d points from %d views", len(xyz), len(names))
+    return xyz, rgb
+
+
+def points_in_masks(rec: pycolmap.Reconstruction, xyz: np.ndarray,
+                      mask_paths: dict[str, Path]) -> np.ndarray:
+    """(N,) bool: world points (N, 3) that project inside the target mask of at least one
+    registered view that sees them in front of it."""
+    keep = np.zeros(len(xyz), dtype=bool)
+    for image_id in rec.reg_image_ids():
+        im = rec.image(image_id)
+        path = mask_paths.get(im.name)
+        mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path is not None else None
+        if mask is None:
+            continue
+        K, dist = _camera_intrinsics(rec.camera(im.camera_id))
+        pose = im.cam_from_world()
+        R = np.asarray(pose.rotation.matrix())
+        t = np.asarray(pose.translation).reshape(3)
+        Xc = xyz @ R.T + t
+        front = Xc[:, 2] > 1e-6
+        uv, _ = cv2.projectPoints(Xc[front].reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K,
+                                  dist if dist is not None else np.zeros(4))
+        uv = np.round(uv.reshape(-1, 2)).astype(np.int64)
+        h, w = mask.shape
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        hit = np.zeros(int(front.sum()), dtype=bool)
+        hit[inside] = mask[uv[inside, 1], uv[inside, 0]] > 0
+        keep[np.flatnonzero(front)[hit]] = True
+    return keep
