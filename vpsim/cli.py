@@ -306,8 +306,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from vpsim.eval.stage import run_evaluation
 
-    plan = args.plan / "plan.json" if args.plan.is_dir() else args.plan
-    metrics_path = run_evaluation(plan, args.recon, args.output, args.tau)
+    metrics_path = run_evaluation(args.plan, args.recon, args.output, args.tau)
     m = json.loads(metrics_path.read_text())
     patches = m["patches"]
     print(f"claimed coverage {100 * m['claimed_coverage']:.1f} %, realised "

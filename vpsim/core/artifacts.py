@@ -204,6 +204,25 @@ def current_record(json_path: Path, schema: str, input_hash: str) -> dict | None
     return record
 
 
+def plan_json_path(target: str | Path) -> Path:
+    """The plan.json a command is pointed at: the file itself, ``TARGET/plan.json`` or
+    ``TARGET/plan/plan.json`` (a ``vpsim run`` folder); a folder with neither is taken as
+    ``TARGET/plan.json`` (the reader then says it is missing), except a scene folder, which
+    raises InputError (it has no camera)."""
+    from vpsim.core.errors import InputError
+
+    path = Path(target)
+    if not path.is_dir():
+        return path
+    for candidate in (path / "plan.json", path / "plan" / "plan.json"):
+        if candidate.is_file():
+            return candidate
+    if (path / "scene.json").is_file():
+        raise InputError("a scene folder has no camera: give the plan folder (plan.json) made "
+                         "on this scene", path)
+    return path / "plan.json"
+
+
 def relative_path(path: Path, start: Path) -> str:
     """``path`` relative to the folder ``start``, POSIX style (how JSON files name files)."""
     return Path(os.path.relpath(Path(path).resolve(), Path(start).resolve())).as_posix()

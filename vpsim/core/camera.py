@@ -58,6 +58,11 @@ class Intrinsics:
                 & (uv[..., 1] >= -0.5) & (uv[..., 1] <= self.height - 0.5))
 
 
+def camera_centre(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """The camera centre (3,) in the world of a pose ``cam_from_world`` = (R (3, 3), t (3,))."""
+    return -np.asarray(rotation).T @ np.asarray(translation).reshape(3)
+
+
 def look_rotations(directions: np.ndarray) -> np.ndarray:
     """``cam_from_world`` rotations (M, 3, 3) looking along unit ``directions`` (M, 3), zero roll.
 

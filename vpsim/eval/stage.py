@@ -275,9 +275,8 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
     """
     start = time.perf_counter()
     timings: dict[str, float] = {}
-    plan_path, recon_dir, out_dir = Path(plan_path), Path(recon_dir), Path(out_dir)
-    if plan_path.is_dir():
-        plan_path = plan_path / "plan.json"
+    plan_path = artifacts.plan_json_path(plan_path)
+    recon_dir, out_dir = Path(recon_dir), Path(out_dir)
     plan = artifacts.read_record(plan_path, artifacts.PLAN_SCHEMA,
                                  missing="no plan.json (run the plan stage first)")
     try:

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from vpsim.core import artifacts
-from vpsim.core.camera import Intrinsics
+from vpsim.core.camera import Intrinsics, camera_centre
 from vpsim.core.errors import InputError
 from vpsim.core.progress import progress
 from vpsim.core.settings import FlySettings
@@ -81,9 +81,7 @@ def scaled_intrinsics(camera: dict, scale: float) -> Intrinsics:
 
 def load_plan(path: Path, image_scale: float = 1.0) -> LoadedPlan:
     """Read and check plan.json and the scene it names; bad files raise InputError."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "plan.json"
+    path = artifacts.plan_json_path(path)
     data = artifacts.read_record(path, artifacts.PLAN_SCHEMA)
     try:
         camera = data["camera"]
@@ -319,7 +317,7 @@ class Mission:
         s = self.settings
         state = self.world.state()
         rotation, translation = self.world.camera_pose()
-        position = -rotation.T @ translation
+        position = camera_centre(rotation, translation)
         axis_error = np.degrees(np.arccos(np.clip(rotation[2] @ direction, -1.0, 1.0)))
         return (np.linalg.norm(position - camera_position) <= s.settle_position_m
                 and np.linalg.norm(state.velocity) <= s.settle_velocity_mps
@@ -338,7 +336,7 @@ class Mission:
         artifacts.write_bytes(self.out_dir / "images" / name, _png(frame.rgb[:, :, ::-1]))
         artifacts.write_bytes(self.out_dir / "masks" / name,
                               _png(frame.mask.astype(np.uint8) * 255))
-        position = -rotation.T @ translation
+        position = camera_centre(rotation, translation)
         tel_position = position + self.rng.normal(
             0.0, [s.gnss_noise_m, s.gnss_noise_m, s.gnss_vertical_noise_m])
         tel_rotation = _perturb(rotation, np.radians(s.attitude_noise_deg), self.rng)

@@ -924,9 +924,7 @@ def export_mission(plan_path: Path, out: Path, home: Home, fmt: str = "plan",
 def settings_from_plan(plan_path: Path) -> tuple[CameraSettings, PlanSettings]:
     """The camera (its exact K) and plan settings a plan.json was made with, e.g. to score an
     imported mission like that plan."""
-    plan_path = Path(plan_path)
-    if plan_path.is_dir():
-        plan_path = plan_path / "plan.json"
+    plan_path = artifacts.plan_json_path(plan_path)
     data = artifacts.read_record(plan_path, artifacts.PLAN_SCHEMA)
     try:
         cam = data["camera"]

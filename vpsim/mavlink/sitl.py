@@ -159,6 +159,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from vpsim import __version__
 from vpsim.core import artifacts
+from vpsim.core.camera import camera_centre
 from vpsim.core.errors import InputError
 from vpsim.core.settings import FlySettings
 from vpsim.fly.control import QuadParams, QuadState
@@ -262,20 +263,12 @@ def read_signing_key(path: str | Path) -> bytes:
 
 
 def resolve_target(target: str | Path) -> Path:
-    """The plan.json of a TARGET: the file itself, ``TARGET/plan.json`` or
-    ``TARGET/plan/plan.json`` (a ``vpsim run`` folder); anything else raises InputError."""
-    path = Path(target)
-    if path.is_file():
-        return path
-    if path.is_dir():
-        for candidate in (path / "plan.json", path / "plan" / "plan.json"):
-            if candidate.is_file():
-                return candidate
-        if (path / "scene.json").is_file():
-            raise InputError("a scene folder has no camera: give the plan folder (plan.json) "
-                             "made on this scene", path)
-        raise InputError("no plan.json in this folder (nor in its plan/)", path)
-    raise InputError("no such file or folder", path)
+    """The plan.json of a TARGET (``artifacts.plan_json_path``); none raises InputError."""
+    path = artifacts.plan_json_path(target)
+    if not path.is_file():
+        raise InputError("no such file or folder" if not Path(target).exists() else
+                         "no plan.json in this folder (nor in its plan/)", Path(target))
+    return path
 
 
 def _home(home: missions.Home | str | None) -> missions.Home:
@@ -612,7 +605,7 @@ class SitlFlight(Mission):
 
     def camera_position(self) -> np.ndarray:
         rotation, translation = self.world.camera_pose()
-        return -rotation.T @ translation
+        return camera_centre(rotation, translation)
 
     def cover(self, points: np.ndarray) -> None:
         """Make the obstacle map cover ``points`` (K, 3) with room for detours (rebuilt over

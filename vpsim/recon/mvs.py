@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 import pycolmap
 
+from vpsim.core.camera import camera_centre
 from vpsim.core.progress import progress
 from vpsim.core.settings import ReconSettings
 
@@ -175,7 +176,7 @@ def _load_views(rec: pycolmap.Reconstruction, image_dir: Path,
         t = np.asarray(pose.translation, dtype=np.float64)
         ids = [point_index[p.point3D_id] for p in im.points2D
                if p.has_point3D() and p.point3D_id in point_index]
-        views.append(_View(image_id, im.name, K, dist, R, t, -R.T @ t, img, mask,
+        views.append(_View(image_id, im.name, K, dist, R, t, camera_centre(R, t), img, mask,
                            np.unique(np.asarray(ids, dtype=np.int64))))
     return views
 

@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, BinaryIO
 import numpy as np
 
 from vpsim.core import artifacts
+from vpsim.core.camera import camera_centre
 from vpsim.core.errors import InputError
 from vpsim.core.progress import progress
 from vpsim.core.settings import ReconSettings
@@ -110,7 +111,7 @@ def load_flight(flight_dir: Path) -> Flight:
             tel = capture["telemetry"]
             rotation = np.asarray(tel["cam_from_world"]["R"], float).reshape(3, 3)
             translation = np.asarray(tel["cam_from_world"]["t"], float).reshape(3)
-            position = np.asarray(tel.get("position", -rotation.T @ translation), float)
+            position = np.asarray(tel.get("position", camera_centre(rotation, translation)), float)
             mask = capture.get("mask")
             entries.append((root / capture["image"], root / mask if mask else None,
                             position.reshape(3), rotation, translation))
