@@ -5,9 +5,7 @@ matching in chunks against pycolmap's exhaustive matching, and the log-following
 
 import io
 import json
-import os
 import shutil
-import sys
 import threading
 import time
 from pathlib import Path
@@ -30,7 +28,6 @@ from vpsim.recon.stage import (
     load_reconstruction,
     ransac_sim3,
     read_points_ply,
-    redirect_native_output,
     refine_sim3_with_attitudes,
     run_reconstruction,
     spatial_pairs,
@@ -203,18 +200,6 @@ def test_log_progress_follows_the_lines_appended_to_a_log(tmp_path):
         raise RuntimeError("the native call failed")
     assert bar.n == 3  # the lines written before it failed, read as it stopped
     assert not any(t.name.startswith("log progress") for t in threading.enumerate())
-
-
-def test_native_output_goes_to_the_log_and_python_stderr_does_not(tmp_path, capfd,
-                                                                  monkeypatch):
-    path = tmp_path / "native.log"
-    with open(2, "w", closefd=False) as stderr:  # Python's stderr on fd 2, as in a terminal
-        monkeypatch.setattr(sys, "stderr", stderr)
-        with redirect_native_output(path):
-            os.write(2, b"native\n")
-            print("a progress bar", file=sys.stderr, flush=True)
-    assert path.read_text() == "native\n"
-    assert "a progress bar" in capfd.readouterr().err
 
 
 @pytest.fixture(scope="module")

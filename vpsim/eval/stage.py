@@ -44,6 +44,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from vpsim.core import artifacts
+from vpsim.core.arrays import concat_ranges
 from vpsim.core.errors import InputError
 from vpsim.recon.stage import load_sparse_model, read_points_ply
 from vpsim.scene.exterior import random_points
@@ -115,7 +116,7 @@ class SurfaceIndex:
         corner = faces.ravel()
         lengths = starts[corner + 1] - starts[corner]
         pair_face = np.repeat(np.repeat(np.arange(n), 3), lengths)
-        pair_other = owner[_ranges(starts[corner], lengths)]
+        pair_other = owner[concat_ranges(starts[corner], starts[corner + 1])]
         key = np.unique(pair_face.astype(np.int64) * n + pair_other)
         self.ring = key % n
         self.ring_ptr = np.searchsorted(key // n, np.arange(n + 1))
@@ -137,7 +138,8 @@ class SurfaceIndex:
             if ring:
                 lengths = self.ring_ptr[f + 1] - self.ring_ptr[f]
                 rows = np.repeat(np.arange(len(p)), lengths)
-                d2, f2 = self._best(p, rows, self.ring[_ranges(self.ring_ptr[f], lengths)])
+                neighbours = self.ring[concat_ranges(self.ring_ptr[f], self.ring_ptr[f + 1])]
+                d2, f2 = self._best(p, rows, neighbours)
                 better = d2 < d
                 d[better], f[better] = d2[better], f2[better]
             dist[s:s + len(p)], face[s:s + len(p)] = d, f
@@ -154,15 +156,6 @@ class SurfaceIndex:
         face = np.full(len(p), -1, dtype=np.int64)
         face[rows[hit]] = cols[hit]
         return best, face
-
-
-def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
-    """Concatenated aranges [starts[i], starts[i] + lengths[i])."""
-    total = int(lengths.sum())
-    if total == 0:
-        return np.zeros(0, dtype=np.int64)
-    offsets = np.repeat(starts - np.cumsum(np.r_[0, lengths[:-1]]), lengths)
-    return np.arange(total) + offsets
 
 
 def point_to_mesh_distance(points: np.ndarray, target: trimesh.Trimesh) -> np.ndarray:

@@ -30,12 +30,14 @@ from __future__ import annotations
 import functools
 import logging
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
+
+from vpsim.core.arrays import concat_ranges
+from vpsim.core.native import native_output_to
 
 log = logging.getLogger(__name__)
 
@@ -239,7 +241,7 @@ class CoverProblem:
     def patch_entries(self, patches: np.ndarray) -> np.ndarray:
         """The entries (CSC positions) of ``patches`` (K,), grouped by patch in that order."""
         patches = np.asarray(patches, dtype=np.int64)
-        return _ranges(self.csc.indptr[patches], self.csc.indptr[patches + 1])
+        return concat_ranges(self.csc.indptr[patches], self.csc.indptr[patches + 1])
 
     def _all_partners(self) -> np.ndarray:
         """(nnz,) whether each entry has a valid partner among all candidates seeing its patch.
@@ -300,7 +302,7 @@ class CoverProblem:
         bool, only at ``patches`` (K,) when given. Costs the selected rows' lengths."""
         rows = np.flatnonzero(mask)
         indptr = self.csr.indptr
-        entries = self.row_entries[_ranges(indptr[rows], indptr[rows + 1])]
+        entries = self.row_entries[concat_ranges(indptr[rows], indptr[rows + 1])]
         if patches is not None:
             keep = np.zeros(self.shape[1], dtype=bool)
             keep[patches] = True
@@ -348,17 +350,6 @@ class CoverProblem:
         counts = self.counts(rows)
         views = self.view_counts(rows) if self.paired else None
         return CoverResult(rows, counts, self.coverable, self.gamma, self.requirement, views)
-
-
-def _ranges(starts: np.ndarray, stops: np.ndarray) -> np.ndarray:
-    """Concatenation of ``arange(start, stop)`` for each pair, (sum of lengths,) int64."""
-    starts = np.asarray(starts, dtype=np.int64)
-    lengths = np.asarray(stops, dtype=np.int64) - starts
-    total = int(lengths.sum())
-    if total == 0:
-        return np.zeros(0, dtype=np.int64)
-    offsets = np.repeat(starts - (np.cumsum(lengths) - lengths), lengths)
-    return offsets + np.arange(total, dtype=np.int64)
 
 
 # -- the selection state: requirement counts kept incrementally ------------------------------
@@ -523,7 +514,7 @@ class Tally:
         p = self.problem
         rows = np.flatnonzero(self.mask)
         indptr = p.csr.indptr
-        entries = p.row_entries[_ranges(indptr[rows], indptr[rows + 1])]
+        entries = p.row_entries[concat_ranges(indptr[rows], indptr[rows + 1])]
         owner = np.repeat(np.arange(len(rows)), np.diff(indptr)[rows])
         patch = p.entry_patch[entries]
         if p.paired:
@@ -597,7 +588,7 @@ def _row_gains(tally: Tally, rows: np.ndarray, is_open: np.ndarray) -> np.ndarra
     the open patches (``is_open`` (N,) bool)."""
     p = tally.problem
     indptr = p.csr.indptr
-    entries = p.row_entries[_ranges(indptr[rows], indptr[rows + 1])]
+    entries = p.row_entries[concat_ranges(indptr[rows], indptr[rows + 1])]
     owner = np.repeat(np.arange(len(rows)), np.diff(indptr)[rows])
     keep = is_open[p.entry_patch[entries]]
     entries, owner = entries[keep], owner[keep]
@@ -787,7 +778,7 @@ def improve_cover(problem: CoverProblem, selected: np.ndarray, rounds: int = 300
         tally.checkpoint()
         for row in out:
             tally.remove(int(row))
-        region = np.unique(problem.csr.indices[_ranges(problem.csr.indptr[out],
+        region = np.unique(problem.csr.indices[concat_ranges(problem.csr.indptr[out],
                                                        problem.csr.indptr[out + 1])])
         banned = tally.mask.copy()
         banned[seed_row] = True
@@ -822,7 +813,7 @@ def _shared_patches(problem: CoverProblem, rows: np.ndarray, row: int) -> np.nda
     indptr = problem.csr.indptr
     mark = np.zeros(problem.shape[1], dtype=bool)
     mark[problem.row_patches(row)] = True
-    seen = mark[problem.csr.indices[_ranges(indptr[rows], indptr[rows + 1])]]
+    seen = mark[problem.csr.indices[concat_ranges(indptr[rows], indptr[rows + 1])]]
     owner = np.repeat(np.arange(len(rows)), np.diff(indptr)[rows])
     return np.bincount(owner[seen], minlength=len(rows))
 
@@ -1175,18 +1166,8 @@ def _new_highs(highspy):
     if _HIGHS_BANNER_SHOWN:
         return highspy.Highs()
     _HIGHS_BANNER_SHOWN = True
-    try:
-        sys.stdout.flush()
-        saved = os.dup(1)
-    except (OSError, ValueError, AttributeError):
+    with native_output_to(os.devnull, (1,)):
         return highspy.Highs()
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 1)
-            return highspy.Highs()
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
 
 
 def _solve(highspy, lp, x0: np.ndarray | None, time_limit_s: float, seed: int,

@@ -20,7 +20,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from vpsim.plan.cover import CoverProblem, _ranges
+from vpsim.core.arrays import concat_ranges
+from vpsim.plan.cover import CoverProblem
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +103,7 @@ def candidate_shared(problem: CoverProblem, rows: np.ndarray,
     seen = np.zeros(problem.shape[1], dtype=bool)
     seen[problem.entry_patch[sel]] = True
     indptr = problem.csr.indptr
-    span = _ranges(indptr[among], indptr[among + 1])
+    span = concat_ranges(indptr[among], indptr[among + 1])
     entries = problem.row_entries[span]
     owner = np.repeat(np.arange(c), np.diff(indptr)[among])
     keep = seen[problem.entry_patch[entries]]

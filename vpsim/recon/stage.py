@@ -22,7 +22,6 @@ import logging
 import os
 import re
 import shutil
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -35,6 +34,7 @@ import numpy as np
 from vpsim.core import artifacts
 from vpsim.core.camera import camera_centre
 from vpsim.core.errors import InputError
+from vpsim.core.native import native_output_to
 from vpsim.core.progress import progress
 from vpsim.core.settings import ReconSettings
 
@@ -643,7 +643,7 @@ class _Run:
     @contextlib.contextmanager
     def _colmap_log(self) -> Iterator[None]:
         """Send COLMAP's (glog's) output on fds 1 and 2 to colmap.log during the block."""
-        with redirect_native_output(self.log_path):
+        with native_output_to(self.log_path, keep_python_stderr=True):
             yield
 
 
@@ -655,33 +655,6 @@ def _dense_method(dense: DenseFn, settings: ReconSettings) -> str:
         return settings.dense
     name = getattr(dense, "__name__", "")
     return "cuda" if "cuda" in name else "cpu"
-
-
-@contextlib.contextmanager
-def redirect_native_output(path: Path) -> Iterator[None]:
-    """Append everything written to file descriptors 1 and 2 (C++ code included) to ``path``
-    during the block; Python's ``sys.stderr`` (progress bars made in the block) still writes to
-    the original stderr."""
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(Exception):
-            stream.flush()
-    saved = []
-    with open(path, "ab") as handle:
-        try:
-            for fd in (1, 2):
-                saved.append((fd, os.dup(fd)))
-                os.dup2(handle.fileno(), fd)
-            encoding = getattr(sys.stderr, "encoding", None) or "utf-8"
-            with (open(dict(saved)[2], "w", encoding=encoding, errors="replace",
-                       closefd=False) as stderr, contextlib.redirect_stderr(stderr)):
-                yield
-        finally:
-            for stream in (sys.stdout, sys.stderr):
-                with contextlib.suppress(Exception):
-                    stream.flush()
-            for fd, copy in saved:
-                os.dup2(copy, fd)
-                os.close(copy)
 
 
 @contextlib.contextmanager

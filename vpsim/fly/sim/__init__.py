@@ -7,26 +7,11 @@
 """
 
 import os
-import sys
 
+from vpsim.core.native import native_output_to
 
-def _import_pybullet_quietly() -> None:
-    """Import pybullet with file descriptor 2 muted: its C code prints a "pybullet build time"
-    banner on stderr at import, noise in every vpsim command's output."""
-    if "pybullet" in sys.modules:
-        return
-    sys.stderr.flush()
-    saved = os.dup(2)
-    try:
-        with open(os.devnull, "wb") as null:
-            os.dup2(null.fileno(), 2)
-            import pybullet  # noqa: F401
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-
-
-_import_pybullet_quietly()
+with native_output_to(os.devnull, (2,)):  # its C code prints a build-time banner at import
+    import pybullet  # noqa: F401
 
 from vpsim.fly.sim.vehicle import write_urdf  # noqa: E402
 from vpsim.fly.sim.world import SimWorld  # noqa: E402
