@@ -44,7 +44,7 @@ def test_plan_writes_the_documented_artifacts(tmp_path, capsys, box_obj):
                             "--fod", "0.5,4", "--max-incidence", "80", *FAST)
     assert code == 0, err
     plan = json.loads((out / "plan.json").read_text())
-    assert plan["schema"] == "vpsim.plan.stage/1" and plan["method"] == "sampling"
+    assert plan["schema"] == "vpsim.plan/1" and plan["method"] == "sampling"
     assert plan["gamma"] == 2 and plan["constraints"]["fod_max_m"] == 4.0
     assert {"width", "height", "fx", "fy", "cx", "cy"} <= set(plan["camera"])
     assert (out / plan["scene"]["patches"]).is_file() and (out / plan["scene"]["mesh"]).is_file()

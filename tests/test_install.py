@@ -147,7 +147,7 @@ def test_plan_statue_from_a_folder_outside_the_checkout(venv):
                 env=venv["env"])
     assert done.returncode == 0, done.stdout + done.stderr
     plan = json.loads((venv["cwd"] / "out" / "plan.json").read_text())
-    assert plan["schema"] == "vpsim.plan.stage/1" and plan["viewpoints"]
+    assert plan["schema"] == "vpsim.plan/1" and plan["viewpoints"]
     assert plan["n_viewpoints"] == len(plan["viewpoints"])
     scene = json.loads((venv["cwd"] / "out" / "scene" / "scene.json").read_text())
     assert scene["name"] == "statue", scene.get("name")

@@ -44,7 +44,7 @@ def test_a_record_hashes_by_what_it_says_not_how_long_it_took(tmp_path: Path) ->
     `--force plan` does not re-fly an identical plan); a changed viewpoint does."""
     import json
 
-    plan = {"schema": "vpsim.plan.stage/1", "viewpoints": [{"id": 0, "position": [1, 2, 3]}],
+    plan = {"schema": "vpsim.plan/1", "viewpoints": [{"id": 0, "position": [1, 2, 3]}],
             "timings_s": {"total": 2.1}, "details": {"cover": {"times_s": {"greedy": 0.4}}}}
     path = tmp_path / "plan.json"
     path.write_text(json.dumps(plan))

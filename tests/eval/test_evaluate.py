@@ -177,7 +177,7 @@ def box_scene(tmp_path_factory) -> Path:
 
 
 def make_plan(root: Path, scene_dir: Path, counts: np.ndarray, gamma: int = 2) -> Path:
-    plan = {"schema": "vpsim.plan.stage/1", "method": "sampling", "gamma": gamma, "seed": 0,
+    plan = {"schema": "vpsim.plan/1", "method": "sampling", "gamma": gamma, "seed": 0,
             "scene": {"name": "box", "mesh": str(scene_dir / "target.ply"),
                       "patches": str(scene_dir / "patches.ply"), "n_patches": len(counts)},
             "coverage": float(np.mean(counts >= gamma)), "patch_counts": counts.tolist(),

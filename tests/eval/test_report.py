@@ -47,7 +47,7 @@ def evaluation(tmp_path_factory) -> dict[str, Path]:
     viewpoints = [{"id": i, "position": [2.0 * np.cos(a), 2.0 * np.sin(a), 0.8],
                    "direction": [-np.cos(a), -np.sin(a), -0.2]}
                   for i, a in enumerate(np.linspace(0, 2 * np.pi, 6, endpoint=False))]
-    plan = {"schema": "vpsim.plan.stage/1", "method": "sampling", "gamma": 2,
+    plan = {"schema": "vpsim.plan/1", "method": "sampling", "gamma": 2,
             "scene": {"name": "box", "mesh": "../scene/target.ply",
                       "patches": "../scene/patches.ply"},
             "patch_counts": counts.tolist(), "viewpoints": viewpoints}

@@ -145,7 +145,7 @@ def test_a_viewpoint_that_never_settles_is_missed_not_hung(tmp_path, capsys, pla
     (None, "no such file"),
     ("{not json", "expected a plan.json"),
     ('{"schema": "vpsim.captures/1"}', "got a flight's captures.json"),
-    ('{"schema": "vpsim.plan.stage/1", "viewpoints": []}', "lacks"),
+    ('{"schema": "vpsim.plan/1", "viewpoints": []}', "lacks"),
 ])
 def test_bad_plans_exit_2_with_one_line(tmp_path, capsys, content, needle):
     path = tmp_path / "plan.json"

@@ -275,7 +275,7 @@ def test_export_import_round_trip(exported, box_plan, tmp_path, fmt):
     out = tmp_path / "imported"
     plan_json = ms.import_mission(path, box_plan / "scene", out, None, camera, settings)
     new = json.loads(plan_json.read_text())
-    assert new["schema"] == "vpsim.plan.stage/1" and new["method"] == "imported"
+    assert new["schema"] == "vpsim.plan/1" and new["method"] == "imported"
     assert new["n_viewpoints"] == len(views) and new["camera"] == plan["camera"]
     assert (out / "candidates.npz").is_file() and (out / "visibility.npz").is_file()
     worst_position = worst_angle = 0.0

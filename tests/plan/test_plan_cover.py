@@ -55,7 +55,7 @@ def test_ilp_plan_records_the_cover_block(ilp_plan):
     assert cover["ilp"]["lp_bound"] <= cover["count"] + 1e-6  # the solved model's own LP
     assert cover["count_final"] == plan["n_viewpoints"] >= cover["count"]
     # the documented fields are still there and mean what they meant
-    assert plan["schema"] == "vpsim.plan.stage/1" and plan["gamma"] == 2
+    assert plan["schema"] == "vpsim.plan/1" and plan["gamma"] == 2
     counts = np.array(plan["patch_counts"])
     assert plan["coverage"] == pytest.approx(np.mean(counts >= plan["gamma"]))
     assert plan["requirement"]["kind"] == "triangulation"

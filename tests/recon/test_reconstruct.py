@@ -279,7 +279,7 @@ def test_not_a_flight_raises_input_error(tmp_path):
     with pytest.raises(InputError, match="captures.json") as info:
         run_reconstruction(tmp_path, tmp_path / "out", ReconSettings())
     assert str(tmp_path) in str(info.value)
-    (tmp_path / "captures.json").write_text('{"schema": "vpsim.plan.stage/1"}')
+    (tmp_path / "captures.json").write_text('{"schema": "vpsim.plan/1"}')
     with pytest.raises(InputError, match="expected a flight's captures.json .*, got a plan.json"):
         run_reconstruction(tmp_path, tmp_path / "out", ReconSettings())
     (tmp_path / "captures.json").write_text("{not json")

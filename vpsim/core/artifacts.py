@@ -20,8 +20,8 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 # The file formats' schema names (design.md): each record says which format it is.
-SCENE_SCHEMA = "vpsim.scene.stage/1"
-PLAN_SCHEMA = "vpsim.plan.stage/1"
+SCENE_SCHEMA = "vpsim.scene/1"
+PLAN_SCHEMA = "vpsim.plan/1"
 CAPTURES_SCHEMA = "vpsim.captures/1"
 RECON_SCHEMA = "vpsim.recon/1"
 METRICS_SCHEMA = "vpsim.metrics/1"

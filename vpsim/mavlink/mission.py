@@ -7,7 +7,7 @@ Export (``plan_to_items``, ``export_mission``) turns plan.json into the *flown* 
 0.8 x FOD min) as a list of MAVLink mission items, and writes it as a QGroundControl ``.plan``
 (JSON) or a ``QGC WPL 110`` waypoint file. Import (``read_mission``, ``items_to_captures``,
 ``import_mission``) replays a mission file item by item, rebuilds the capture viewpoints and
-writes a plan.json (schema ``vpsim.plan.stage/1``, method ``"imported"``) scored with the planner's
+writes a plan.json (schema ``vpsim.plan/1``, method ``"imported"``) scored with the planner's
 own visibility model, so that ``vpsim fly`` and ``vpsim evaluate`` take a hand-made or
 ground-station-made mission like any plan.
 
