@@ -230,6 +230,12 @@ class FuzzResult:
         return self.captures is not None and self.n_captured == self.n_planned > 0
 
 
+#: how long the valid ground station waits for each answer (s). The vehicle answers between
+#: control steps; it does not while it writes the flight folder after landing (~1 s) or
+#: replans a leg, which on a loaded 2-core machine took longer than 2 s once in CI
+REPLY_S = 10.0
+
+
 def run_fuzz(plan_dir: Path, out_dir: Path, packets: int, rate_hz: float, seed: int = 0,
              signing: bool = True, realtime: bool = False,
              time_limit_s: float = 120.0) -> FuzzResult:
@@ -295,15 +301,22 @@ def run_fuzz(plan_dir: Path, out_dir: Path, packets: int, rate_hz: float, seed: 
         deadline = time.monotonic() + time_limit_s
         seq = vehicle.current_seq
         while running.thread.is_alive() and time.monotonic() < deadline:
+            # the fuzz over, skip the rest of the hold at once: a vehicle flying faster than
+            # real time sends its streams on the simulated clock, so a long hold floods the
+            # ground station with telemetry it then reads behind
+            if not sender.is_alive() and vehicle.current_seq == hold and not skipped:
+                gcs.mav.mission_set_current_send(1, 1, hold + 1)
+                skipped = True
             asked += 1
             t = time.monotonic()
             if asked % 2:  # TIMESYNC, its answer told by the nonce
                 nonce = 10**15 + asked
                 gcs.mav.timesync_send(0, nonce)
-                reply = gcs.wait("TIMESYNC", 2.0, lambda m, n=nonce: m.ts1 == n)
+                reply = gcs.wait("TIMESYNC", REPLY_S, lambda m, n=nonce: m.ts1 == n)
             else:
                 gcs.mav.param_request_read_send(1, 1, b"SYSID_THISMAV", -1)
-                reply = gcs.wait("PARAM_VALUE", 2.0, lambda m: m.param_id == "SYSID_THISMAV")
+                reply = gcs.wait("PARAM_VALUE", REPLY_S,
+                                 lambda m: m.param_id == "SYSID_THISMAV")
             if reply is not None:
                 answered += 1
             elif not running.thread.is_alive():  # asked as the vehicle shut down
@@ -311,9 +324,6 @@ def run_fuzz(plan_dir: Path, out_dir: Path, packets: int, rate_hz: float, seed: 
                 break
             worst = max(worst, time.monotonic() - t)
             gcs.wait((), 0.1)  # listen a little between requests
-            if not sender.is_alive() and vehicle.current_seq == hold and not skipped:
-                gcs.mav.mission_set_current_send(1, 1, hold + 1)
-                skipped = True
             if vehicle.mode != modes[-1]:
                 modes.append(vehicle.mode)
             if vehicle.mode == sitl.MISSION and vehicle.current_seq < seq:
@@ -354,8 +364,7 @@ def _check(result: FuzzResult, packets: int) -> None:
     assert sum(v for k, v in result.sent.items() if k != "not_sent") == packets
     assert result.completed, (result.n_captured, result.n_planned)
     assert result.violations == []
-    assert result.answered == result.asked > 5  # each within 2 s (writing the flight folder
-    #                                             after landing takes ~1 s, fuzz or not)
+    assert result.answered == result.asked > 5  # each within REPLY_S
     assert result.dropped.get("handler_errors", 0) == 0
     assert result.dropped.get("send_errors", 0) == 0
     bound = len(mavlink.mavlink_map)  # a table per message type at most
