@@ -300,23 +300,36 @@ def run_fuzz(plan_dir: Path, out_dir: Path, packets: int, rate_hz: float, seed: 
         skipped = False
         deadline = time.monotonic() + time_limit_s
         seq = vehicle.current_seq
-        while running.thread.is_alive() and time.monotonic() < deadline:
-            # the fuzz over, skip the rest of the hold at once: a vehicle flying faster than
-            # real time sends its streams on the simulated clock, so a long hold floods the
-            # ground station with telemetry it then reads behind
+
+        def skip_the_hold() -> None:
+            """The fuzz over, skip the rest of the hold at once."""
+            nonlocal skipped
             if not sender.is_alive() and vehicle.current_seq == hold and not skipped:
                 gcs.mav.mission_set_current_send(1, 1, hold + 1)
                 skipped = True
+
+        def answer(kind: str, cond) -> object | None:
+            """The first ``kind`` meeting ``cond`` within REPLY_S, the hold skipped meanwhile
+            as soon as it may be."""
+            until = time.monotonic() + REPLY_S
+            while time.monotonic() < until:
+                reply = gcs.wait(kind, min(0.25, until - time.monotonic()), cond)
+                if reply is not None:
+                    return reply
+                skip_the_hold()
+            return None
+
+        while running.thread.is_alive() and time.monotonic() < deadline:
+            skip_the_hold()
             asked += 1
             t = time.monotonic()
             if asked % 2:  # TIMESYNC, its answer told by the nonce
                 nonce = 10**15 + asked
                 gcs.mav.timesync_send(0, nonce)
-                reply = gcs.wait("TIMESYNC", REPLY_S, lambda m, n=nonce: m.ts1 == n)
+                reply = answer("TIMESYNC", lambda m, n=nonce: m.ts1 == n)
             else:
                 gcs.mav.param_request_read_send(1, 1, b"SYSID_THISMAV", -1)
-                reply = gcs.wait("PARAM_VALUE", REPLY_S,
-                                 lambda m: m.param_id == "SYSID_THISMAV")
+                reply = answer("PARAM_VALUE", lambda m: m.param_id == "SYSID_THISMAV")
             if reply is not None:
                 answered += 1
             elif not running.thread.is_alive():  # asked as the vehicle shut down

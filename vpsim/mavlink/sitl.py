@@ -1027,7 +1027,9 @@ class SitlVehicle:
     # -- streams ---------------------------------------------------------------------------
 
     def _send_streams(self) -> None:
-        now = self.clock_s
+        """Send the streams that are due, on the wall clock: the ground station reads them in
+        wall time, and a flight faster than real time would flood it on the simulated one."""
+        now = time.perf_counter()
         for msg_id, interval in self._intervals.items():
             if interval <= 0 or now < self._next_due[msg_id]:
                 continue
@@ -1321,7 +1323,7 @@ class SitlVehicle:
             self._intervals[msg_id] = 1.0 / DEFAULT_STREAMS_HZ[msg_id]
         else:
             self._intervals[msg_id] = max(interval_us * 1e-6, 0.001)
-        self._next_due[msg_id] = self.clock_s
+        self._next_due[msg_id] = time.perf_counter()
         return ACCEPTED, None
 
     def _cmd_get_interval(self, params: tuple) -> tuple[int, Callable | None]:
@@ -1609,7 +1611,7 @@ class SitlVehicle:
         self.mode = mode
         self._set_pace(paced)
         self._interruptible = interruptible
-        self._next_due[mavlink.MAVLINK_MSG_ID_HEARTBEAT] = self.clock_s  # announce it now
+        self._next_due[mavlink.MAVLINK_MSG_ID_HEARTBEAT] = time.perf_counter()  # announce it now
 
     def _take_interrupt(self) -> bool:
         if self._interrupt:
