@@ -952,8 +952,8 @@ def import_mission(mission_path: Path, scene_dir: Path, out_dir: Path, home: Hom
     when plan.json is current. Returns plan.json's path."""
     from vpsim.core.camera import Intrinsics
     from vpsim.plan.cover import CoverResult, patch_counts
-    from vpsim.plan.stage import Candidates, Planner, PlanResult, write_plan
-    from vpsim.plan.visibility import PatchArrays
+    from vpsim.plan.stage import Candidates, PlanResult, plan_constraints, write_plan
+    from vpsim.plan.visibility import PatchArrays, VisibilityModel
     from vpsim.scene.stage import load_scene
 
     mission_path = Path(mission_path)
@@ -993,8 +993,10 @@ def import_mission(mission_path: Path, scene_dir: Path, out_dir: Path, home: Hom
     directions = np.array([c.direction for c in captures], dtype=np.float64)
     intrinsics = Intrinsics.from_settings(camera)
     patches = PatchArrays(scene.patch_corners, scene.patch_centroids, scene.patch_normals)
-    planner = Planner(scene.target, patches, intrinsics, settings)
-    matrix = planner.visibility(positions, directions)
+    model = VisibilityModel(scene.target, patches, intrinsics, plan_constraints(settings))
+    scored = time.perf_counter()
+    matrix = model.matrix(positions, directions)
+    timings = {"candidates": 0.0, "visibility": time.perf_counter() - scored, "cover": 0.0}
     counts = patch_counts(matrix)
     cover = CoverResult(selected=np.arange(len(captures)), counts=counts,
                         coverable=counts >= settings.gamma, gamma=settings.gamma)
@@ -1011,7 +1013,6 @@ def import_mission(mission_path: Path, scene_dir: Path, out_dir: Path, home: Hom
                         f"{settings.gamma} of the mission's viewpoints")
     for text in warnings[len(notes):]:
         log.warning(text)
-    timings = dict(planner.timings)
     timings["total"] = time.perf_counter() - start
     details = {"imported_from": artifacts.relative_path(mission_path, out_dir),
                "format": mission.format, "firmware_type": mission.firmware_type,

@@ -28,8 +28,6 @@ import trimesh
 
 from vpsim.core import artifacts
 from vpsim.core.camera import Intrinsics, poses
-from vpsim.core.progress import progress
-from vpsim.core.raycast import RayCaster
 from vpsim.core.settings import CameraSettings, PlanSettings
 from vpsim.plan import viewgraph
 from vpsim.plan.cover import (
@@ -53,7 +51,7 @@ from vpsim.plan.sampling import (
     sample_positions,
     sampling_space,
 )
-from vpsim.plan.visibility import Constraints, PatchArrays, may_see, visibility_matrix
+from vpsim.plan.visibility import Constraints, PatchArrays, VisibilityModel, may_see
 from vpsim.scene.remesh import decimate
 
 log = logging.getLogger(__name__)
@@ -99,6 +97,12 @@ class PlanResult:
     view_graph: dict | None = None  # plan.json's "view_graph" (None: computed when written)
 
 
+def plan_constraints(settings: PlanSettings) -> Constraints:
+    """The sensor constraints of plan settings (FOD in m, the viewing-angle limit in rad)."""
+    return Constraints(settings.fod_min_m, settings.fod_max_m,
+                       float(np.radians(settings.max_incidence_deg)))
+
+
 class Planner:
     """Plans viewpoints for one target; holds what all methods share (ray caster, patches)."""
 
@@ -117,13 +121,8 @@ class Planner:
         self.patches = patches
         self.intrinsics = intrinsics
         self.settings = settings
-        self.constraints = Constraints(settings.fod_min_m, settings.fod_max_m,
-                                       float(np.radians(settings.max_incidence_deg)))
-        self.caster = RayCaster(target.triangles)
-        self.diagonal = float(np.linalg.norm(np.ptp(target.vertices, axis=0)))
-        # how far each patch centroid lies off the true surface, plus float32 headroom
-        _, offset, _ = trimesh.proximity.closest_point(target, patches.centroids)
-        self.occlusion_tolerance = offset + 1e-4 * self.diagonal
+        self.constraints = plan_constraints(settings)
+        self.model = VisibilityModel(target, patches, intrinsics, self.constraints)
         self.timings = {"candidates": 0.0, "visibility": 0.0, "cover": 0.0}
         self._space: SamplingSpace | None = None
         self._problem: tuple[sp.csr_matrix, np.ndarray | None, CoverProblem] | None = None
@@ -140,11 +139,7 @@ class Planner:
     # -- shared steps -------------------------------------------------------------------
     def visibility(self, positions: np.ndarray, directions: np.ndarray) -> sp.csr_matrix:
         start = time.perf_counter()
-        with progress(len(positions), "visibility", "view") as bar:
-            matrix = visibility_matrix(positions, directions, self.patches, self.intrinsics,
-                                       self.constraints, self.caster,
-                                       occlusion_tolerance_m=self.occlusion_tolerance,
-                                       progress=bar.update)
+        matrix = self.model.matrix(positions, directions)
         self.timings["visibility"] += time.perf_counter() - start
         return matrix
 

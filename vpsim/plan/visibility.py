@@ -21,8 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+import trimesh
 
 from vpsim.core.camera import Intrinsics, look_rotations
+from vpsim.core.progress import progress
 from vpsim.core.raycast import RayCaster
 
 log = logging.getLogger(__name__)
@@ -57,6 +59,34 @@ class PatchArrays:
 
     def subset(self, index: np.ndarray) -> PatchArrays:
         return PatchArrays(self.corners[index], self.centroids[index], self.normals[index])
+
+
+class VisibilityModel:
+    """The visibility model of one target, camera and set of constraints: what the planner
+    scores its candidates with and what an imported mission is scored with.
+
+    ``target`` is the true surface (m, Z up), which occludes; ``patches`` approximate it and
+    are the units seen. Each patch may lie off the true surface by how far its centroid is
+    from it (plus float32 headroom for the target's size) and still count as unoccluded."""
+
+    def __init__(self, target: trimesh.Trimesh, patches: PatchArrays, intrinsics: Intrinsics,
+                 constraints: Constraints) -> None:
+        self.patches = patches
+        self.intrinsics = intrinsics
+        self.constraints = constraints
+        self.caster = RayCaster(target.triangles)
+        diagonal = float(np.linalg.norm(np.ptp(target.vertices, axis=0)))
+        _, offset, _ = trimesh.proximity.closest_point(target, patches.centroids)
+        self.occlusion_tolerance_m = offset + 1e-4 * diagonal
+
+    def matrix(self, positions: np.ndarray, directions: np.ndarray) -> sp.csr_matrix:
+        """The visibility matrix (M, N) of viewpoints at ``positions`` (M, 3) m looking along
+        unit ``directions`` (M, 3), with a progress bar."""
+        with progress(len(positions), "visibility", "view") as bar:
+            return visibility_matrix(positions, directions, self.patches, self.intrinsics,
+                                     self.constraints, self.caster,
+                                     occlusion_tolerance_m=self.occlusion_tolerance_m,
+                                     progress=bar.update)
 
 
 def visibility_matrix(positions: np.ndarray, directions: np.ndarray, patches: PatchArrays,
