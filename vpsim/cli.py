@@ -7,7 +7,6 @@ import atexit
 import contextlib
 import dataclasses
 import functools
-import json
 import logging
 import sys
 from importlib import resources
@@ -15,6 +14,7 @@ from pathlib import Path
 
 from vpsim import __version__
 from vpsim.core.errors import InputError
+from vpsim.core.records import CapturesRecord, MetricsRecord, PlanRecord, ReconSummary
 from vpsim.core.settings import (
     METHODS,
     UP_AXES,
@@ -289,15 +289,15 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         print(f"vpsim: reconstruction failed: {exc} (see {args.output / 'summary.json'})",
               file=sys.stderr)
         return 1
-    summary = json.loads(summary_path.read_text())
-    dense = summary.get("dense") or {}
-    print(f"reconstruction: {summary['registered']} of {summary['n_images']} images "
-          f"registered, {summary['n_points']} sparse points, mean reprojection error "
-          f"{summary['mean_reprojection_error_px']:.2f} px; dense: {dense.get('method')} "
+    summary = ReconSummary.read(summary_path)
+    dense = summary.dense or {}
+    print(f"reconstruction: {summary.registered} of {summary.n_images} images "
+          f"registered, {summary.n_points} sparse points, mean reprojection error "
+          f"{summary.mean_reprojection_error_px:.2f} px; dense: {dense.get('method')} "
           f"({dense.get('n_points', 0)} points)")
-    for name in summary.get("unregistered_names", []):
+    for name in summary.unregistered_names:
         print(f"warning: image {name} not registered", file=sys.stderr)
-    for name in summary.get("missing_images", []):
+    for name in summary.missing_images:
         print(f"warning: image {name} is missing from the flight folder", file=sys.stderr)
     print(f"wrote {summary_path}")
     return 0
@@ -307,15 +307,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from vpsim.eval.stage import run_evaluation
 
     metrics_path = run_evaluation(args.plan, args.recon, args.output, args.tau)
-    m = json.loads(metrics_path.read_text())
-    patches = m["patches"]
-    print(f"claimed coverage {100 * m['claimed_coverage']:.1f} %, realised "
-          f"{100 * m['realised_coverage']:.1f} % of patches; completeness "
-          f"{100 * m['completeness']:.1f} %, precision {100 * m['precision']:.1f} % at tau = "
-          f"{1000 * m['tau_m']:.1f} mm; {patches['claimed_not_realised']} patches claimed "
+    m = MetricsRecord.read(metrics_path)
+    print(f"claimed coverage {100 * m.claimed_coverage:.1f} %, realised "
+          f"{100 * m.realised_coverage:.1f} % of patches; completeness "
+          f"{100 * m.completeness:.1f} %, precision {100 * m.precision:.1f} % at tau = "
+          f"{1000 * m.tau_m:.1f} mm; {m.patches['claimed_not_realised']} patches claimed "
           f"but not realised")
-    if m.get("failure"):
-        print(f"warning: the reconstruction failed: {m['failure']}", file=sys.stderr)
+    if m.failure:
+        print(f"warning: the reconstruction failed: {m.failure}", file=sys.stderr)
     print(f"wrote {metrics_path.parent / 'report.html'}")
     return 0
 
@@ -344,8 +343,8 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
     settings = _override(fly_settings_from_args(args), {"seed": args.seed})
     captures = run_flight(args.plan, args.output, settings)
-    record = json.loads(captures.read_text())
-    summary = record["summary"]
+    record = CapturesRecord.read(captures)
+    summary = record.summary
     pos, ang = summary["position_error_m"], summary["direction_error_deg"]
     print(f"flight: {summary['n_captured']} of {summary['n_planned']} viewpoints captured "
           f"({summary['n_missed']} missed, {summary['n_skipped']} skipped); route "
@@ -354,7 +353,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     if pos["median"] is not None:
         print(f"pose error at capture: median {pos['median'] * 100:.1f} cm, "
               f"{ang['median']:.2f} deg (p90 {pos['p90'] * 100:.1f} cm, {ang['p90']:.2f} deg)")
-    for item in record["skipped"] + record["missed"]:
+    for item in record.skipped + record.missed:
         print(f"warning: viewpoint {item['viewpoint_id']}: {item['reason']}", file=sys.stderr)
     print(f"wrote {captures}")
     return 0
@@ -432,15 +431,14 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def _summarise_plan(plan_json: Path) -> None:
-    plan = json.loads(plan_json.read_text())
-    t = plan["timings_s"]
-    angle = ((plan.get("details") or {}).get("cover") or {}).get("triangulation_angle_deg")
+    plan = PlanRecord.read(plan_json)
+    angle = ((plan.details or {}).get("cover") or {}).get("triangulation_angle_deg")
     rule = f" (pairs at {angle[0]:g}-{angle[1]:g} deg)" if angle else ""
-    print(f"{plan['method']} plan: {plan['n_viewpoints']} viewpoints from "
-          f"{plan['n_candidates']} candidates; coverage {100 * plan['coverage']:.1f} % of "
-          f"{plan['scene']['n_patches']} patches seen >= {plan['gamma']} times{rule} "
-          f"(coverable {100 * plan['coverable']:.1f} %); {t['total']:.1f} s")
-    for warning in plan.get("warnings", []):
+    print(f"{plan.method} plan: {plan.n_viewpoints} viewpoints from "
+          f"{plan.n_candidates} candidates; coverage {100 * plan.coverage:.1f} % of "
+          f"{plan.scene.n_patches} patches seen >= {plan.gamma} times{rule} "
+          f"(coverable {100 * plan.coverable:.1f} %); {plan.timings_s['total']:.1f} s")
+    for warning in plan.warnings:
         print(f"warning: {warning}", file=sys.stderr)
     print(f"wrote {plan_json}")
 
@@ -473,7 +471,7 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     except TimeoutError as exc:
         print(f"vpsim: sitl: {exc}", file=sys.stderr)
         return 1
-    summary = json.loads(captures.read_text())["summary"]
+    summary = CapturesRecord.read(captures).summary
     print(f"sitl flight: {summary['n_captured']} of {summary['n_planned']} captures; wrote "
           f"{captures}")
     return 0
@@ -515,15 +513,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         vpsim_log.removeHandler(handler)
         handler.close()
-    m = json.loads(result.records["evaluate"].read_text())
+    m = MetricsRecord.read(result.records["evaluate"])
     ran = ", ".join(result.ran) or "nothing"
     skipped = ", ".join(result.skipped) or "none"
     print(f"run {config.name}: ran {ran}; up to date: {skipped} "
           f"({sum(result.seconds.values()):.0f} s)")
-    print(f"claimed coverage {100 * m['claimed_coverage']:.1f} % of patches; realised "
-          f"{100 * m['realised_coverage']:.1f} %; completeness {100 * m['completeness']:.1f} % "
-          f"at tau = {1000 * m['tau_m']:.1f} mm")
-    print(f"registered images: {m['registered_images']} of {m['n_images']}")
+    print(f"claimed coverage {100 * m.claimed_coverage:.1f} % of patches; realised "
+          f"{100 * m.realised_coverage:.1f} %; completeness {100 * m.completeness:.1f} % "
+          f"at tau = {1000 * m.tau_m:.1f} mm")
+    print(f"registered images: {m.registered_images} of {m.n_images}")
     if result.failure:
         print(f"vpsim: reconstruction failed: {result.failure}", file=sys.stderr)
     print(f"report: {result.report}")

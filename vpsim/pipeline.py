@@ -22,6 +22,7 @@ from pathlib import Path
 
 from vpsim.core import artifacts
 from vpsim.core.errors import InputError
+from vpsim.core.records import CapturesRecord, MetricsRecord, PlanRecord, ReconSummary
 from vpsim.core.settings import SceneFile
 
 log = logging.getLogger(__name__)
@@ -29,8 +30,8 @@ log = logging.getLogger(__name__)
 STAGES = ("scene", "plan", "fly", "reconstruct", "evaluate")
 FOLDERS = {"scene": "scene", "plan": "plan", "fly": "flight", "reconstruct": "recon",
            "evaluate": "eval"}
-RECORDS = {"scene": "scene.json", "plan": "plan.json", "fly": "captures.json",
-           "reconstruct": "summary.json", "evaluate": "metrics.json"}
+RECORDS = {"scene": "scene.json", "plan": PlanRecord.FILE, "fly": CapturesRecord.FILE,
+           "reconstruct": ReconSummary.FILE, "evaluate": MetricsRecord.FILE}
 
 
 @dataclass

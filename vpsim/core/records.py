@@ -189,7 +189,7 @@ class PlanRecord(Record):
     iterations: list[dict[str, Any]] | None = None
     details: dict[str, Any] | None = None
     view_graph: dict[str, Any] | None = None
-    timings_s: dict[str, float] | None = None
+    timings_s: dict[str, float | None] | None = None
     visibility_pairs: int | None = None
     visibility_pairs_per_s: float | None = None
     warnings: list[str] = field(default_factory=list)
@@ -219,7 +219,7 @@ class Capture(Block):
     actual: dict[str, Any] | None = None
     telemetry: dict[str, Any] | None = None
     time_s: float | None = None
-    error: dict[str, float] | None = None
+    error: dict[str, float | None] | None = None
 
 
 @dataclass(kw_only=True)
@@ -283,7 +283,7 @@ class ReconSummary(Record):
     models: list[int] | None = None
     alignment: dict[str, Any] | None = None
     dense: dict[str, Any] | None = None
-    timings_s: dict[str, float] | None = None
+    timings_s: dict[str, float | None] | None = None
     failure: str | None = None
     settings: dict[str, Any] | None = None
     input_hash: str | None = None
@@ -338,7 +338,7 @@ class MetricsRecord(Record):
     observing_images_definition: str | None = None
     reconstruction: dict[str, Any] | None = None
     flight_summary: dict[str, Any] | None = None
-    timings_s: dict[str, float] | None = None
+    timings_s: dict[str, float | None] | None = None
     outputs: dict[str, str] = field(default_factory=dict)
 
 
