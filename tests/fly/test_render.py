@@ -350,7 +350,8 @@ def test_distorted_markers_land_on_distorted_projections(client, renderer, scene
                     weight.sum())
         uv, _ = project(points, rot[None], t[None], k)
         expected = distort_points(uv[0], k, k1, k2)
-        inside = k.in_image(expected) & np.isfinite(found).all(axis=1)
+        in_image = ((expected >= -0.5) & (expected <= [k.width - 0.5, k.height - 0.5])).all(axis=1)
+        inside = in_image & np.isfinite(found).all(axis=1)
         assert inside.sum() >= 5
         errors.append(np.linalg.norm(found[inside] - expected[inside], axis=1))
         assert np.isfinite(ideal_ids).all()

@@ -43,19 +43,8 @@ class Intrinsics:
         """K, shape (3, 3)."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
-    @property
-    def half_fov_rad(self) -> tuple[float, float]:
-        """Half the horizontal and vertical field of view (radians), for a centred camera."""
-        return (float(np.arctan2(self.width / 2.0, self.fx)),
-                float(np.arctan2(self.height / 2.0, self.fy)))
-
     def to_json(self) -> dict:
         return asdict(self)
-
-    def in_image(self, uv: np.ndarray) -> np.ndarray:
-        """Whether pixel coordinates (..., 2) fall inside the image (pixel edges included)."""
-        return ((uv[..., 0] >= -0.5) & (uv[..., 0] <= self.width - 0.5)
-                & (uv[..., 1] >= -0.5) & (uv[..., 1] <= self.height - 0.5))
 
 
 def camera_centre(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
