@@ -16,6 +16,7 @@ from vpsim.core.records import (
     PlanRecord,
     PlanScene,
     ReconSummary,
+    SceneRecord,
     Viewpoint,
 )
 
@@ -112,3 +113,15 @@ def test_current_needs_the_same_inputs_and_intact_outputs(tmp_path: Path) -> Non
     path.write_text(json.dumps({"schema": "vpsim.metrics/1", "input_hash": "h1",
                                 "gamma": "x"}))
     assert MetricsRecord.current(path, "h1", "evaluation") is None  # mangled: made again
+
+
+def test_a_scene_record_needs_its_meshes(tmp_path: Path) -> None:
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps({"schema": "vpsim.scene/1", "target": {"mesh": "target.ply"}}))
+    with pytest.raises(InputError, match="lacks the field scene.patches"):
+        SceneRecord.read(tmp_path)
+    path.write_text(json.dumps({"schema": "vpsim.scene/1", "target": {"mesh": "target.ply"},
+                                "patches": {"mesh": "patches.ply"}, "scale": 0.001,
+                                "bounds": [[0, 0, 0], [1, 2, 3]]}))
+    scene = SceneRecord.read(tmp_path)
+    assert scene.patches["mesh"] == "patches.ply" and scene.bounds[1] == [1, 2, 3]

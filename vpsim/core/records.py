@@ -1,6 +1,6 @@
-"""The stage records of design.md, one owner each: plan.json (:class:`PlanRecord`),
-captures.json (:class:`CapturesRecord`), summary.json (:class:`ReconSummary`) and metrics.json
-(:class:`MetricsRecord`) as typed dataclasses.
+"""The stage records of design.md, one owner each: scene.json (:class:`SceneRecord`), plan.json
+(:class:`PlanRecord`), captures.json (:class:`CapturesRecord`), summary.json
+(:class:`ReconSummary`) and metrics.json (:class:`MetricsRecord`) as typed dataclasses.
 
 Each has one reader, ``read`` (the schema checked, every field it holds type-checked, unknown
 fields kept in ``extra``; a bad file raises InputError naming it and the field), one writer,
@@ -132,6 +132,40 @@ class Record(Block):
         """Raise InputError when an output the record lists changed since it was written (or
         is missing, unless ``missing_ok``); see ``artifacts.check_outputs``."""
         artifacts.check_outputs(self.path, {"outputs": self.outputs}, missing_ok=missing_ok)
+
+
+# -- scene.json ---------------------------------------------------------------------------
+
+@dataclass(kw_only=True)
+class SceneRecord(Record):
+    """scene.json of a scene folder, written by the scene stage: where the mesh came from,
+    how it was brought to metres and Z up (``transform`` (4, 4), ``scale``), its ``bounds``
+    (2, 3) m, and the meshes it made ("target", "patches", "render": each with its "mesh"
+    file, relative to scene.json)."""
+
+    SCHEMA: ClassVar[str] = artifacts.SCENE_SCHEMA
+    FILE: ClassVar[str] = "scene.json"
+
+    name: str | None = None
+    source: str | None = None
+    source_files: list[str] = field(default_factory=list)
+    missing_files: list[str] = field(default_factory=list)
+    input_hash: str | None = None
+    settings: dict[str, Any] | None = None
+    transform: list[list[float]] | None = None
+    up: str | None = None
+    scale: float | None = None
+    repairs: list[str] = field(default_factory=list)
+    repaired_faces: int | None = None
+    bounds: list[list[float]] | None = None
+    diagonal_m: float | None = None
+    target: dict[str, Any]
+    patches: dict[str, Any]
+    hidden: dict[str, Any] = field(default_factory=dict)
+    render: dict[str, Any] = field(default_factory=dict)
+    preview: str | None = None
+    timings_s: dict[str, float | None] | None = None
+    outputs: dict[str, str] = field(default_factory=dict)
 
 
 # -- plan.json ----------------------------------------------------------------------------
