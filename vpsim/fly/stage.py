@@ -13,18 +13,15 @@ import csv
 import dataclasses
 import io
 import logging
-import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from vpsim.core import artifacts
-from vpsim.core.camera import Intrinsics, camera_centre
-from vpsim.core.errors import InputError
+from vpsim.core.camera import camera_centre
 from vpsim.core.progress import progress
 from vpsim.core.settings import FlySettings
 from vpsim.fly.control import (
@@ -35,9 +32,9 @@ from vpsim.fly.control import (
     gimbal_angles,
     yaw_for_direction,
 )
-from vpsim.fly.route import ObstacleMap, plan_route, route_figure, takeoff_point
+from vpsim.fly.route import route_figure
+from vpsim.fly.tour import LoadedPlan, PlannedView, Tour, flight_limits, load_plan, plan_tour
 from vpsim.fly.wind import Wind
-from vpsim.scene.stage import Scene, load_scene
 
 log = logging.getLogger(__name__)
 
@@ -49,61 +46,6 @@ ACCELERATION_MPS2 = 1.5  # of the setpoint's speed profile (gentle, as for photo
 TELEMETRY_COLUMNS = ["time_s", "x", "y", "z", "roll_deg", "pitch_deg", "yaw_deg", "vx", "vy",
                      "vz", "gimbal_yaw_deg", "gimbal_roll_deg", "gimbal_pitch_deg",
                      "rotor1_rad_s", "rotor2_rad_s", "rotor3_rad_s", "rotor4_rad_s", "leg"]
-
-
-@dataclass(frozen=True)
-class PlannedView:
-    """One viewpoint of plan.json: its id, position (3,) m and unit direction (3,)."""
-
-    id: int
-    position: np.ndarray
-    direction: np.ndarray
-
-
-@dataclass(frozen=True)
-class LoadedPlan:
-    path: Path
-    data: dict
-    scene: Scene
-    intrinsics: Intrinsics
-    views: list[PlannedView]
-
-
-def scaled_intrinsics(camera: dict, scale: float) -> Intrinsics:
-    """The plan's K for images scaled by ``scale`` (pixel-centre convention kept: a pixel
-    centre at c maps to (c + 0.5) s' - 0.5 where s' is the exact size ratio)."""
-    width = max(1, int(round(camera["width"] * scale)))
-    height = max(1, int(round(camera["height"] * scale)))
-    sx, sy = width / camera["width"], height / camera["height"]
-    return Intrinsics(width, height, camera["fx"] * sx, camera["fy"] * sy,
-                      (camera["cx"] + 0.5) * sx - 0.5, (camera["cy"] + 0.5) * sy - 0.5)
-
-
-def load_plan(path: Path, image_scale: float = 1.0) -> LoadedPlan:
-    """Read and check plan.json and the scene it names; bad files raise InputError."""
-    path = artifacts.plan_json_path(path)
-    data = artifacts.read_record(path, artifacts.PLAN_SCHEMA)
-    try:
-        camera = data["camera"]
-        views = [PlannedView(int(v["id"]), np.asarray(v["position"], float),
-                             np.asarray(v["direction"], float)) for v in data["viewpoints"]]
-        scene_json = path.parent / data["scene"]["scene_json"]
-        constraints = data["constraints"]
-        limits = {key: float(constraints[key]) for key in ("fod_min_m", "min_altitude_m")}
-        intrinsics = scaled_intrinsics(camera, image_scale)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"plan.json lacks or mangles a field ({exc!r})", path) from exc
-    for key, value in limits.items():
-        if not (math.isfinite(value) and value >= 0):
-            raise InputError(f"constraints.{key} must be a non-negative number of metres, "
-                             f"not {value}", path)
-    for view in views:
-        if view.position.shape != (3,) or view.direction.shape != (3,) or not (
-                np.all(np.isfinite(view.position)) and np.linalg.norm(view.direction) > 0):
-            raise InputError(f"viewpoint {view.id} has a bad position or direction", path)
-    views = [dataclasses.replace(v, direction=v.direction / np.linalg.norm(v.direction))
-             for v in views]
-    return LoadedPlan(path, data, load_scene(scene_json), intrinsics, views)
 
 
 def run_flight(plan_path: Path, out_dir: Path, settings: FlySettings,
@@ -162,56 +104,14 @@ class Mission:
         self.settings = settings
         self.params = params
         self.rng = np.random.default_rng(settings.seed)
-        constraints = plan.data["constraints"]
-        self.min_altitude = max(float(constraints["min_altitude_m"]),
-                                params.min_camera_height_m)
-        self.margin = (settings.safety_margin_m if settings.safety_margin_m is not None
-                       else 0.8 * float(constraints["fod_min_m"]))
+        limits = flight_limits(plan, settings, params)
+        self.min_altitude, self.margin = limits.min_altitude_m, limits.margin_m
         self.telemetry: list[list[float]] = []
         self.render_wall_s = 0.0
 
-    # -- route --------------------------------------------------------------------------
-    def _obstacle_map(self, positions: np.ndarray) -> tuple[ObstacleMap, np.ndarray]:
-        """The clearance map over the target's and ``positions``' (K, 3) bounding box,
-        padded; and that box (2, 3)."""
-        target = self.plan.scene.target
-        bounds = np.vstack([target.bounds, positions]) if len(positions) else target.bounds
-        box = np.array([bounds.min(axis=0), bounds.max(axis=0)])
-        pad = 2.0 * self.margin + 0.05 * float(np.linalg.norm(np.ptp(target.bounds, axis=0)))
-        box[0] -= pad
-        box[1] += pad
-        box[0, 2] = 0.0
-        return ObstacleMap(target, box, self.margin, self.min_altitude), box
-
-    def route(self):
-        """The tour ``vpsim fly`` flies: (flyable views, route.Route over them, skipped views
-        with their reasons). ``vpsim mission export`` writes the same tour. A plan no route
-        can be planned for raises InputError naming plan.json."""
-        try:
-            return self._route()
-        except ValueError as exc:
-            raise InputError(f"no route: {exc}", self.plan.path) from exc
-
-    def _route(self):
-        views = self.plan.views
-        target = self.plan.scene.target
-        positions = np.array([v.position for v in views]).reshape(-1, 3)
-        obstacle, box = self._obstacle_map(positions)
-        free = obstacle.is_free(positions) if len(views) else np.zeros(0, bool)
-        skipped = []
-        for view, ok in zip(views, free, strict=True):
-            if not ok:
-                inside = obstacle.clearance(view.position[None])[0] < self.margin
-                reason = ("inside the target or within the safety margin of it" if inside
-                          else f"below the minimum flying height ({self.min_altitude:g} m: "
-                               f"the plan's, or the lowest the vehicle can hold its camera)")
-                log.warning("viewpoint %d skipped: %s", view.id, reason)
-                skipped.append({"viewpoint_id": view.id, "reason": reason})
-        flyable = [v for v, ok in zip(views, free, strict=True) if ok]
-        takeoff = takeoff_point(target, obstacle, positions[free] if len(flyable) else box)
-        route = plan_route(np.array([v.position for v in flyable]).reshape(-1, 3), obstacle,
-                           takeoff, self.settings.cruise_speed_mps, seed=self.settings.seed)
-        return flyable, route, skipped
+    def route(self) -> Tour:
+        """The tour this flight flies (:func:`vpsim.fly.tour.plan_tour`)."""
+        return plan_tour(self.plan, self.settings, self.params)
 
     # -- flight -------------------------------------------------------------------------
     def _start_simulation(self, takeoff: np.ndarray) -> None:

@@ -163,15 +163,9 @@ from vpsim.core.camera import camera_centre
 from vpsim.core.errors import InputError
 from vpsim.core.settings import FlySettings
 from vpsim.fly.control import QuadParams, QuadState
-from vpsim.fly.route import Route, polyline_length, route_figure, takeoff_point
-from vpsim.fly.stage import (
-    LANDING_HEIGHT_M,
-    LoadedPlan,
-    Mission,
-    PlannedView,
-    flight_outputs,
-    load_plan,
-)
+from vpsim.fly.route import Route, polyline_length, route_figure
+from vpsim.fly.stage import LANDING_HEIGHT_M, Mission, flight_outputs
+from vpsim.fly.tour import LoadedPlan, PlannedView, airspace, flight_limits, load_plan, obstacle_map
 from vpsim.mavlink import mission as missions
 
 log = logging.getLogger(__name__)
@@ -588,11 +582,9 @@ class SitlFlight(Mission):
     def __init__(self, plan: LoadedPlan, out_dir: Path, settings: FlySettings,
                  params: QuadParams, on_step: Callable[[float, QuadState], bool]) -> None:
         super().__init__(plan, out_dir, settings, params, on_step=on_step)
-        positions = np.array([v.position for v in plan.views]).reshape(-1, 3)
-        self.obstacle, box = self._obstacle_map(positions)
-        free = self.obstacle.is_free(positions) if len(positions) else np.zeros(0, bool)
-        self.launch = takeoff_point(plan.scene.target, self.obstacle,
-                                    positions[free] if free.any() else box)
+        space = airspace(plan, flight_limits(plan, settings, params))
+        self.obstacle = space.obstacle
+        self.launch = space.takeoff(plan)
         # where the climb from the launch point ends (route._climb_point for z = 0)
         self.climb = np.array([self.launch[0], self.launch[1],
                                max(self.min_altitude, self.margin)])
@@ -616,7 +608,9 @@ class SitlFlight(Mission):
             - self.margin
         if np.all((points >= lo) & (points <= hi)):
             return
-        self.obstacle, _ = self._obstacle_map(np.vstack([points, self.launch[None]]))
+        self.obstacle, _ = obstacle_map(self.plan, flight_limits(self.plan, self.settings,
+                                                                 self.params),
+                                        np.vstack([points, self.launch[None]]))
 
     def fly_path(self, path: np.ndarray, look: np.ndarray | None, hold: bool,
                  timeout_extra: float) -> bool:
