@@ -1,0 +1,365 @@
+"""A flight session: one simulated camera drone flying legs over a plan's scene.
+
+``FlightSession`` holds the PyBullet world (started over a take-off point by ``start``), the
+renderer, the cascaded controller and the wind. ``fly_leg`` flies the camera along a polyline
+with a smooth speed profile and, with ``hold``, waits until it has settled on the leg's end
+(``settled``); ``capture`` renders the view with exactly the plan's intrinsics and writes the
+image and mask; every control step is a telemetry row (``write_telemetry``); and
+``captures_record`` assembles captures.json. ``vpsim fly`` (``vpsim.fly.stage``) flies a whole
+tour with it, the SITL vehicle (``vpsim.mavlink``) flies the legs a ground station commands.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vpsim.core import artifacts
+from vpsim.core.camera import camera_centre
+from vpsim.core.settings import FlySettings
+from vpsim.fly.control import (
+    CascadedController,
+    QuadParams,
+    QuadState,
+    body_position_for_camera,
+    gimbal_angles,
+    yaw_for_direction,
+)
+from vpsim.fly.route import Route
+from vpsim.fly.tour import LoadedPlan, PlannedView, Tour, flight_limits, plan_tour
+from vpsim.fly.wind import Wind
+
+CAPTURES_SCHEMA = artifacts.CAPTURES_SCHEMA
+LANDING_HEIGHT_M = 0.15  # a flight ends hovering this low over the take-off point
+ACCELERATION_MPS2 = 1.5  # of the setpoint's speed profile (gentle, as for photography)
+
+TELEMETRY_COLUMNS = ["time_s", "x", "y", "z", "roll_deg", "pitch_deg", "yaw_deg", "vx", "vy",
+                     "vz", "gimbal_yaw_deg", "gimbal_roll_deg", "gimbal_pitch_deg",
+                     "rotor1_rad_s", "rotor2_rad_s", "rotor3_rad_s", "rotor4_rad_s", "leg"]
+
+
+@dataclass(frozen=True)
+class FlightOutcome:
+    """What a flight did, for captures.json: its ``captures`` (``FlightSession.capture``'s
+    records), ``missed`` and ``skipped`` views ({"viewpoint_id", "reason"}), the ``route``
+    written to route.json, the number of views planned, the simulated time (s) and the wall
+    time (s) of the flight loop, rendering included."""
+
+    captures: list[dict]
+    missed: list[dict]
+    skipped: list[dict]
+    route: Route
+    n_planned: int
+    sim_time_s: float
+    flight_wall_s: float
+
+
+class FlightSession:
+    """One simulated flight over ``plan``'s scene with its camera, writing into ``out_dir``.
+
+    ``settings`` and ``params`` are fixed for the session; only the cruise speed may change
+    (``set_cruise_speed``, a mission's DO_CHANGE_SPEED). ``on_step(sim_time_s, state)``, when
+    given, is called at every control step of a leg (after the telemetry row is logged,
+    before the physics steps); returning True ends the leg at once, as not settled (the SITL
+    vehicle serves MAVLink there). Call ``start`` before flying and ``close`` at the end.
+    """
+
+    def __init__(self, plan: LoadedPlan, out_dir: Path, settings: FlySettings,
+                 params: QuadParams,
+                 on_step: Callable[[float, QuadState], bool] | None = None) -> None:
+        self.plan = plan
+        self.out_dir = Path(out_dir)
+        self.settings = settings
+        self.params = params
+        self.on_step = on_step
+        self.limits = flight_limits(plan, settings, params)
+        self.cruise_speed_mps = settings.cruise_speed_mps
+        self.rng = np.random.default_rng(settings.seed)
+        self.telemetry: list[list[float]] = []
+        self.render_wall_s = 0.0
+        self.world = self.renderer = None
+        self.rotors = np.zeros(4)
+
+    def plan_tour(self) -> Tour:
+        """The tour ``vpsim fly`` flies over this session's plan
+        (:func:`vpsim.fly.tour.plan_tour`)."""
+        return plan_tour(self.plan, self.settings, self.params)
+
+    def start(self, takeoff: np.ndarray) -> None:
+        """Start the PyBullet world with the drone at rest over ``takeoff`` (3,) m, the
+        renderer, the controller and the wind (what it started, it releases on failure)."""
+        from vpsim.fly.sim.render import Renderer
+        from vpsim.fly.sim.world import SimWorld
+
+        s = self.settings
+        world = SimWorld(self.params, s.physics_hz, start_position=takeoff + [0, 0, 0.05])
+        try:
+            renderer = Renderer(world.client, self.plan.scene, seed=s.seed)
+        except BaseException:
+            world.close()
+            raise
+        self.world, self.renderer = world, renderer
+        self.controller = CascadedController(self.params, 1.0 / s.control_hz)
+        self.wind = Wind(s.wind_mps, s.wind_direction_deg, s.gust_mps, s.gust_time_s, s.seed)
+        self.steps_per_control = s.physics_hz // s.control_hz
+
+    def close(self) -> None:
+        """Release the renderer and the world (idempotent)."""
+        if self.world is not None:
+            self.renderer.close()
+            self.world.close()
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time since the start (s)."""
+        return self.world.time_s
+
+    def state(self) -> QuadState:
+        """The drone's rigid-body state now."""
+        return self.world.state()
+
+    def camera_position(self) -> np.ndarray:
+        """The camera's optical centre (3,) m now."""
+        rotation, translation = self.world.camera_pose()
+        return camera_centre(rotation, translation)
+
+    def set_cruise_speed(self, speed_mps: float) -> None:
+        """The speed (m/s) the following legs are flown at."""
+        self.cruise_speed_mps = float(speed_mps)
+
+    def fly_leg(self, polyline: np.ndarray, direction: np.ndarray | None, leg: int,
+                hold: bool, timeout_extra: float) -> bool:
+        """Fly the camera along ``polyline`` (K, 3) m, segment by segment with a smooth speed
+        profile (the controller gets the setpoint's velocity and acceleration), turning to
+        look along ``direction`` (3,) (level ahead when None); telemetry rows are numbered
+        ``leg``. With ``hold``, then wait at the end until settled (True) or until the
+        profile's duration plus ``timeout_extra`` s has passed (False)."""
+        profile = PathProfile(polyline, self.cruise_speed_mps, ACCELERATION_MPS2)
+        look = direction
+        if look is None:
+            look = _level(self.world.state().rotation[:, 0])
+        yaw = yaw_for_direction(look)
+        start = self.world.time_s
+        deadline = start + profile.duration_s + timeout_extra
+        end = profile.points[-1]
+        while True:
+            t = self.world.time_s - start
+            camera_target, velocity, acceleration = profile.at(t)
+            state = self.world.state()
+            gimbal_target = gimbal_angles(state.rotation, look, self.params)
+            body_target = body_position_for_camera(self.params, camera_target, state.rotation,
+                                                   gimbal_target)
+            self.rotors = self.controller.update(state, body_target, yaw,
+                                                 self.cruise_speed_mps, velocity, acceleration)
+            self._log_row(state, leg)
+            if self.on_step is not None and self.on_step(self.world.time_s, state):
+                return False
+            for _ in range(self.steps_per_control):
+                self.world.step(self.rotors, gimbal_target, self.wind.velocity(self.world.time_s))
+            if t >= profile.duration_s:
+                if not hold:
+                    return True
+                if self.settled(end, look):
+                    return True
+            if self.world.time_s > deadline:
+                return False
+
+    def settled(self, camera_position: np.ndarray, direction: np.ndarray) -> bool:
+        """Whether the camera is within the position threshold of ``camera_position`` (3,) m,
+        slow, and its optical axis within the angle threshold of ``direction`` (3,)."""
+        s = self.settings
+        state = self.world.state()
+        rotation, translation = self.world.camera_pose()
+        position = camera_centre(rotation, translation)
+        axis_error = np.degrees(np.arccos(np.clip(rotation[2] @ direction, -1.0, 1.0)))
+        return (np.linalg.norm(position - camera_position) <= s.settle_position_m
+                and np.linalg.norm(state.velocity) <= s.settle_velocity_mps
+                and axis_error <= s.settle_gimbal_deg)
+
+    def capture(self, view: PlannedView) -> dict:
+        """Render the camera's view now as ``view``'s image and mask (images/, masks/) and
+        return its captures.json entry: planned, actual and noisy telemetry poses."""
+        s = self.settings
+        rotation, translation = self.world.camera_pose()
+        distortion = ((s.distortion_k1, s.distortion_k2)
+                      if (s.distortion_k1 or s.distortion_k2) else None)
+        start = time.perf_counter()
+        frame = self.renderer.render(self.plan.intrinsics, rotation, translation, distortion)
+        self.render_wall_s += time.perf_counter() - start
+        name = f"vp_{view.id:04d}.png"
+        artifacts.write_bytes(self.out_dir / "images" / name, _png(frame.rgb[:, :, ::-1]))
+        artifacts.write_bytes(self.out_dir / "masks" / name,
+                              _png(frame.mask.astype(np.uint8) * 255))
+        position = camera_centre(rotation, translation)
+        tel_position = position + self.rng.normal(
+            0.0, [s.gnss_noise_m, s.gnss_noise_m, s.gnss_vertical_noise_m])
+        tel_rotation = _perturb(rotation, np.radians(s.attitude_noise_deg), self.rng)
+        axis_error = np.degrees(np.arccos(np.clip(rotation[2] @ view.direction, -1.0, 1.0)))
+        return {
+            "viewpoint_id": view.id,
+            "image": f"images/{name}",
+            "mask": f"masks/{name}",
+            "planned": {"position": view.position, "direction": view.direction},
+            "actual": {"position": position,
+                       "cam_from_world": {"R": rotation, "t": translation}},
+            "telemetry": {"position": tel_position,
+                          "cam_from_world": {"R": tel_rotation, "t": -tel_rotation @ tel_position}},
+            "time_s": self.world.time_s,
+            "error": {"position_m": float(np.linalg.norm(position - view.position)),
+                      "direction_deg": float(axis_error)},
+        }
+
+    def _log_row(self, state: QuadState, leg: int) -> None:
+        r = state.rotation
+        roll = np.degrees(np.arctan2(r[2, 1], r[2, 2]))
+        pitch = np.degrees(-np.arcsin(np.clip(r[2, 0], -1.0, 1.0)))
+        yaw = np.degrees(np.arctan2(r[1, 0], r[0, 0]))
+        self.telemetry.append([self.world.time_s, *state.position, roll, pitch, yaw,
+                               *state.velocity, *np.degrees(self.world.gimbal()), *self.rotors,
+                               leg])
+
+    def write_telemetry(self) -> None:
+        """Write telemetry.csv: a row (``TELEMETRY_COLUMNS``) per control step flown."""
+        buffer = io.StringIO()
+        writer = csv.writer(buffer)
+        writer.writerow(TELEMETRY_COLUMNS)
+        for row in self.telemetry:
+            writer.writerow([f"{v:.6g}" for v in row[:-1]] + [int(row[-1])])
+        artifacts.write_bytes(self.out_dir / "telemetry.csv", buffer.getvalue().encode())
+
+    def captures_record(self, outcome: FlightOutcome, input_hash: str, wall_time_s: float,
+                        extra: dict | None = None) -> dict:
+        """captures.json of this flight: the plan, camera and settings, ``outcome``'s lists
+        and summary, ``extra``'s entries (the SITL vehicle's), ``input_hash``, the whole
+        command's ``wall_time_s`` and the digests of the files it lists (``flight_outputs``;
+        written last, so every file is written before)."""
+        s = self.settings
+        k = self.plan.intrinsics
+        pos_err = [c["error"]["position_m"] for c in outcome.captures]
+        dir_err = [c["error"]["direction_deg"] for c in outcome.captures]
+        loop_wall_s = outcome.flight_wall_s - self.render_wall_s
+        record = {
+            "schema": CAPTURES_SCHEMA,
+            "plan": artifacts.relative_path(self.plan.path, self.out_dir),
+            "camera": k.to_json(),
+            "distortion": ({"model": "opencv_radial", "k1": s.distortion_k1,
+                            "k2": s.distortion_k2} if (s.distortion_k1 or s.distortion_k2)
+                           else None),
+            "image_scale": s.image_scale,
+            "captures": outcome.captures,
+            "missed": outcome.missed,
+            "skipped": outcome.skipped,
+            "route": "route.json",
+            "route_figure": "route.png",
+            "telemetry": "telemetry.csv",
+            "summary": {
+                "n_planned": outcome.n_planned,
+                "n_captured": len(outcome.captures),
+                "n_missed": len(outcome.missed),
+                "n_skipped": len(outcome.skipped),
+                "route_length_m": outcome.route.length_m,
+                "sim_time_s": outcome.sim_time_s,
+                # the flight loop's wall time without rendering, and the rendering's
+                "simulation_wall_s": loop_wall_s,
+                "render_wall_s": self.render_wall_s,
+                "simulation_realtime_factor": outcome.sim_time_s / max(1e-9, loop_wall_s),
+                "position_error_m": artifacts.summary_stats(pos_err),
+                "direction_error_deg": artifacts.summary_stats(dir_err),
+                "wall_time_s": wall_time_s,
+                "realtime_factor": outcome.sim_time_s / wall_time_s,
+            },
+            "settings": dataclasses.asdict(s),
+            "vehicle": dataclasses.asdict(self.params),
+            **(extra or {}),
+            "input_hash": input_hash,
+        }
+        record["outputs"] = flight_outputs(self.out_dir, record)
+        return record
+
+
+def flight_outputs(out_dir: Path, record: dict) -> dict[str, str]:
+    """captures.json's "outputs" (see vpsim.core.artifacts): the digests of every image and mask
+    it lists and of the telemetry, route and route figure it names (those written)."""
+    names = [c[key] for c in record["captures"] for key in ("image", "mask") if c.get(key)]
+    names += [record[key] for key in ("telemetry", "route", "route_figure") if record.get(key)]
+    return artifacts.output_digests(out_dir, [out_dir / n for n in names
+                                              if (out_dir / n).is_file()])
+
+
+class PathProfile:
+    """A setpoint moving along a polyline (K, 3): each straight segment is flown with a
+    trapezoidal speed profile (accelerate at ``accel``, cruise at ``speed``, decelerate to a
+    stop at its end), so corners are taken at rest and the path is followed exactly."""
+
+    def __init__(self, points: np.ndarray, speed: float, accel: float) -> None:
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(points, axis=0), axis=1) > 1e-9])
+        self.points = points[keep]
+        self.speed, self.accel = speed, accel
+        lengths = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
+        self.lengths = lengths
+        self.durations = np.array([self._duration(length) for length in lengths])
+        self.starts = np.concatenate([[0.0], np.cumsum(self.durations)])
+        self.duration_s = float(self.starts[-1])
+
+    def _duration(self, length: float) -> float:
+        ramp = self.speed / self.accel
+        if length >= self.speed * ramp:  # reaches cruise speed
+            return length / self.speed + ramp
+        return 2.0 * np.sqrt(length / self.accel)
+
+    def _along(self, length: float, t: float) -> tuple[float, float, float]:
+        """Distance, speed and acceleration at time t of a segment of this length."""
+        a = self.accel
+        v = min(self.speed, np.sqrt(length * a))  # peak speed
+        ramp = v / a
+        total = self._duration(length)
+        if t <= ramp:
+            return 0.5 * a * t * t, a * t, a
+        if t <= total - ramp:
+            return 0.5 * a * ramp * ramp + v * (t - ramp), v, 0.0
+        r = max(0.0, total - t)
+        return length - 0.5 * a * r * r, a * r, -a
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position (3,), velocity (3,) and acceleration (3,) of the setpoint at time t."""
+        zero = np.zeros(3)
+        if len(self.lengths) == 0 or t >= self.duration_s:
+            return self.points[-1], zero, zero
+        i = int(np.searchsorted(self.starts, t, side="right")) - 1
+        i = min(max(i, 0), len(self.lengths) - 1)
+        unit = (self.points[i + 1] - self.points[i]) / self.lengths[i]
+        distance, speed, accel = self._along(self.lengths[i], t - self.starts[i])
+        return self.points[i] + distance * unit, speed * unit, accel * unit
+
+
+def _level(forward: np.ndarray) -> np.ndarray:
+    """A horizontal unit direction along ``forward``'s heading."""
+    d = np.array([forward[0], forward[1], 0.0])
+    n = np.linalg.norm(d)
+    return d / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
+
+
+def _perturb(rotation: np.ndarray, std_rad: float, rng: np.random.Generator) -> np.ndarray:
+    """``rotation`` (3, 3) composed with a small random rotation (per-axis std ``std_rad``)."""
+    w = rng.normal(0.0, std_rad, 3)
+    angle = float(np.linalg.norm(w))
+    if angle < 1e-15:
+        return rotation.copy()
+    noise, _ = cv2.Rodrigues(w)
+    return noise @ rotation
+
+
+def _png(image: np.ndarray) -> bytes:
+    ok, data = cv2.imencode(".png", image)
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return data.tobytes()
