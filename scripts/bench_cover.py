@@ -25,13 +25,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_common import ROOT, vpsim  # noqa: E402
 
-from vpsim.plan.cover import (  # noqa: E402
-    CoverProblem,
-    PairRule,
-    greedy_cover,
-    ilp_multicover,
-    improve_cover,
-)
+from vpsim.plan.cover import CoverProblem  # noqa: E402
+from vpsim.plan.greedy import greedy_cover  # noqa: E402
+from vpsim.plan.ilp import ilp_multicover  # noqa: E402
+from vpsim.plan.local_search import improve_cover  # noqa: E402
+from vpsim.plan.pairs import PairRule  # noqa: E402
 from vpsim.plan.stage import load_visibility  # noqa: E402
 from vpsim.plan.viewgraph import connect_views, view_graph  # noqa: E402
 from vpsim.scene.stage import load_scene  # noqa: E402

@@ -34,7 +34,8 @@ sys.path.insert(0, str(ROOT))
 from bench_common import vpsim  # noqa: E402
 
 from vpsim.core.settings import apply_variant, load_scene_file  # noqa: E402
-from vpsim.plan.cover import greedy_multicover, patch_counts  # noqa: E402
+from vpsim.plan.cover import patch_counts  # noqa: E402
+from vpsim.plan.greedy import greedy_multicover  # noqa: E402
 from vpsim.plan.stage import load_visibility, run_plan  # noqa: E402
 from vpsim.scene.stage import build_scene  # noqa: E402
 

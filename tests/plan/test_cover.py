@@ -4,16 +4,12 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from vpsim.plan.cover import (
-    CoverProblem,
-    PairRule,
-    Tally,
-    greedy_cover,
-    greedy_multicover,
-    ilp_multicover,
-    improve_cover,
-    patch_counts,
-)
+from vpsim.plan.cover import CoverProblem, patch_counts
+from vpsim.plan.greedy import greedy_cover, greedy_multicover
+from vpsim.plan.ilp import ilp_multicover
+from vpsim.plan.local_search import improve_cover
+from vpsim.plan.pairs import PairRule
+from vpsim.plan.tally import Tally
 
 
 def test_greedy_multicover_on_a_hand_made_instance_with_gamma_2():

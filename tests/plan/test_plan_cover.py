@@ -11,7 +11,8 @@ import trimesh
 from vpsim.cli import main
 from vpsim.core.camera import Intrinsics
 from vpsim.core.settings import CameraSettings, PlanSettings, load_scene_file
-from vpsim.plan.cover import CoverProblem, CoverResult, PairRule, patch_counts
+from vpsim.plan.cover import CoverProblem, CoverResult, patch_counts
+from vpsim.plan.pairs import PairRule
 from vpsim.plan.stage import Planner, PlanResult, _reported_cover, load_visibility
 from vpsim.plan.visibility import PatchArrays
 from vpsim.scene.stage import load_scene

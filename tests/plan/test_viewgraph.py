@@ -3,7 +3,8 @@
 import numpy as np
 import scipy.sparse as sp
 
-from vpsim.plan.cover import CoverProblem, PairRule
+from vpsim.plan.cover import CoverProblem
+from vpsim.plan.pairs import PairRule
 from vpsim.plan.viewgraph import candidate_shared, connect_views, shared_patches, view_graph
 
 

@@ -5,8 +5,8 @@ Three ways to generate candidates share one visibility model and one cover (Sect
 Section III-D), ``offset`` (one viewpoint along each patch normal, looking back at it) and
 ``sphere`` (viewpoints on a sphere enclosing the target, looking at its centre).
 
-Beyond the paper (:meth:`Planner.final_cover`, vpsim.plan.cover and vpsim.plan.viewgraph): with
-gamma >= 2 a view counts for a patch only paired with another at a usable triangulation
+Beyond the paper (:meth:`Planner.final_cover`; vpsim.plan.pairs, local_search, ilp and viewgraph):
+with gamma >= 2 a view counts for a patch only paired with another at a usable triangulation
 angle (``triangulation_angle_deg``); the final greedy cover is improved by local search
 (``improve``) and optionally replaced by an exact ILP (``solver = "ilp"``, run once at the
 final selection); views are then added until the view graph is connected
@@ -36,14 +36,14 @@ from vpsim.plan.cover import (
     VIEWS_REQUIREMENT,
     CoverProblem,
     CoverResult,
-    PairRule,
-    cover_record,
-    greedy_cover,
-    ilp_multicover,
-    improve_cover,
     patch_counts,
 )
+from vpsim.plan.cover_record import cover_record
 from vpsim.plan.directions import potential_directions
+from vpsim.plan.greedy import greedy_cover
+from vpsim.plan.ilp import ilp_multicover
+from vpsim.plan.local_search import improve_cover
+from vpsim.plan.pairs import PairRule
 from vpsim.plan.sampling import (
     SamplingSpace,
     feasible,
