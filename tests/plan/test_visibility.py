@@ -5,7 +5,7 @@ import pytest
 
 from vpsim.core.camera import Intrinsics
 from vpsim.core.raycast import RayCaster
-from vpsim.plan.visibility import Constraints, PatchArrays, visibility_matrix
+from vpsim.plan.visibility import Constraints, Occluder, PatchArrays, visibility_matrix
 
 K = Intrinsics(640, 480, 500.0, 500.0, 319.5, 239.5)
 LIMITS = Constraints(fod_min_m=1.0, fod_max_m=10.0, max_incidence_rad=np.radians(80))
@@ -24,7 +24,7 @@ def visible(position, direction=None, occluders=(), limits=LIMITS, patch=PATCH, 
     direction = np.asarray(direction, float) / np.linalg.norm(direction)
     triangles = np.concatenate([patch, *[np.asarray(o, float) for o in occluders]])
     matrix = visibility_matrix(position[None], direction[None], patches, k, limits,
-                               RayCaster(triangles, threads=1), occlusion_tolerance_m=1e-6)
+                               Occluder(RayCaster(triangles, threads=1), 1e-6))
     return bool(matrix[0, 0])
 
 
@@ -102,8 +102,8 @@ def test_matrix_over_many_viewpoints_and_patches_is_consistent_with_single_tests
     directions = [0.0, 0.0, 5.0] - positions
     arrays = PatchArrays.from_corners(patches)
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    matrix = visibility_matrix(positions, directions, arrays, K, LIMITS, RayCaster(patches),
-                               occlusion_tolerance_m=1e-6, pairs_per_chunk=7).toarray()
+    matrix = visibility_matrix(positions, directions, arrays, K, LIMITS,
+                               Occluder(RayCaster(patches), 1e-6), pairs_per_chunk=7).toarray()
     for i in range(len(positions)):
         for j in range(3):
             single = visible(positions[i], directions[i], patch=patches[j:j + 1],

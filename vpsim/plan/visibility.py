@@ -61,6 +61,17 @@ class PatchArrays:
         return PatchArrays(self.corners[index], self.centroids[index], self.normals[index])
 
 
+@dataclass(frozen=True)
+class Occluder:
+    """What may hide a patch: ``caster`` casts against the occluding surface; a first hit up to
+    ``tolerance_m`` (m, scalar or (N,) per patch) nearer than the centroid, measured
+    perpendicular to the patch, still counts as the patch itself (the tolerance is divided by
+    cos beta along the ray)."""
+
+    caster: RayCaster
+    tolerance_m: float | np.ndarray
+
+
 class VisibilityModel:
     """The visibility model of one target, camera and set of constraints: what the planner
     scores its candidates with and what an imported mission is scored with.
@@ -74,32 +85,27 @@ class VisibilityModel:
         self.patches = patches
         self.intrinsics = intrinsics
         self.constraints = constraints
-        self.caster = RayCaster(target.triangles)
+        caster = RayCaster(target.triangles)
         diagonal = float(np.linalg.norm(np.ptp(target.vertices, axis=0)))
         _, offset, _ = trimesh.proximity.closest_point(target, patches.centroids)
-        self.occlusion_tolerance_m = offset + 1e-4 * diagonal
+        self.occluder = Occluder(caster, offset + 1e-4 * diagonal)
 
     def matrix(self, positions: np.ndarray, directions: np.ndarray) -> sp.csr_matrix:
         """The visibility matrix (M, N) of viewpoints at ``positions`` (M, 3) m looking along
         unit ``directions`` (M, 3), with a progress bar."""
         with progress(len(positions), "visibility", "view") as bar:
             return visibility_matrix(positions, directions, self.patches, self.intrinsics,
-                                     self.constraints, self.caster,
-                                     occlusion_tolerance_m=self.occlusion_tolerance_m,
-                                     progress=bar.update)
+                                     self.constraints, self.occluder, progress=bar.update)
 
 
 def visibility_matrix(positions: np.ndarray, directions: np.ndarray, patches: PatchArrays,
-                      intrinsics: Intrinsics, constraints: Constraints, caster: RayCaster,
-                      occlusion_tolerance_m: float | np.ndarray,
+                      intrinsics: Intrinsics, constraints: Constraints, occluder: Occluder,
                       progress: Callable[[int], None] | None = None,
                       pairs_per_chunk: int = 2_000_000) -> sp.csr_matrix:
     """Boolean visibility matrix A (M, N): A[i, j] when patch j is visible from viewpoint i.
 
     ``positions`` (M, 3) metres and unit ``directions`` (M, 3) define zero-roll cameras;
-    ``caster`` casts against the occluding surface; ``occlusion_tolerance_m`` (scalar or (N,)
-    per patch) is how much nearer than the centroid a hit may be, measured perpendicular to
-    the patch, and still count as the patch itself (it is divided by cos beta along the ray).
+    ``occluder`` is the surface that may hide a patch and how far off it the patch may lie.
     ``progress`` is called with the number of viewpoints finished after each chunk.
     """
     positions = np.asarray(positions, dtype=np.float64)
@@ -113,7 +119,7 @@ def visibility_matrix(positions: np.ndarray, directions: np.ndarray, patches: Pa
     corners_t = np.transpose(patches.corners, (2, 1, 0)).reshape(3, -1).astype(np.float32)
     normal_offset = np.einsum("nk,nk->n", normals, centroids)  # n . c, (N,)
     cos_limit = max(float(np.cos(constraints.max_incidence_rad)), 1e-7)
-    tolerance = np.broadcast_to(np.asarray(occlusion_tolerance_m, dtype=np.float32), (n,))
+    tolerance = np.broadcast_to(np.asarray(occluder.tolerance_m, dtype=np.float32), (n,))
     chunk = max(1, pairs_per_chunk // n)
     rows: list[np.ndarray] = []
     cols: list[np.ndarray] = []
@@ -130,7 +136,7 @@ def visibility_matrix(positions: np.ndarray, directions: np.ndarray, patches: Pa
         if len(ci):
             d = dist[ci, pj]
             rays = to_patch[ci, pj] / d[:, None]
-            hit_distance, _ = caster.first_hit(pos[ci], rays)
+            hit_distance, _ = occluder.caster.first_hit(pos[ci], rays)
             cos_beta = np.maximum(facing[ci, pj] / d, 0.17)  # beyond 80 deg: capped
             clear = hit_distance >= d - tolerance[pj] / cos_beta
             ci, pj = ci[clear], pj[clear]
