@@ -26,6 +26,7 @@ from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
 from vpsim.core import artifacts
 from vpsim.core.errors import InputError
+from vpsim.fly.route import RouteDrawing, draw_route
 
 log = logging.getLogger(__name__)
 
@@ -188,41 +189,27 @@ def heat_maps(data: ReportData) -> dict[str, str]:
 
 
 def route_figure(data: ReportData) -> str | None:
+    """The plan's viewpoints over the target's patches and the flight's route (route.json),
+    drawn by :func:`vpsim.fly.route.draw_route`. None without viewpoints."""
     vps = data.viewpoints or []
     if not vps:
         return None
-    positions = np.array([v["position"] for v in vps], float)
-    directions = np.array([v["direction"] for v in vps], float)
-    corners = data.patch_corners
-    legs = []
-    if data.route and data.route.get("legs"):
-        legs = [np.asarray(leg, float).reshape(-1, 3) for leg in data.route["legs"]
-                if len(leg) > 1]
-    extra = np.vstack([positions, *legs]) if legs else positions
-    scale = 0.08 * float(np.ptp(extra, axis=0).max() or 1.0)
-    fig = _figure(figsize=(14, 5.6))
-    for k, azimuth in enumerate((-60.0, 60.0)):
-        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        grey = np.tile([0.75, 0.75, 0.78, 1.0], (len(corners), 1))
-        grey[:, :3] *= _shade(corners)[:, None]
-        ax.add_collection3d(Poly3DCollection(corners, facecolors=grey, edgecolors="none"))
-        if legs:
-            segments = [np.stack([leg[:-1], leg[1:]], axis=1) for leg in legs]
-            ax.add_collection3d(Line3DCollection(np.concatenate(segments), colors="#ff7f0e",
-                                                 linewidths=1.2, label="route"))
-        ax.scatter(*positions.T, color="#1f4e9c", s=18, depthshade=False, label="viewpoints")
-        ax.quiver(*positions.T, *(directions * scale).T, color="#1f4e9c", linewidth=0.8,
-                  arrow_length_ratio=0.3)
-        if data.route and data.route.get("takeoff") is not None:
-            ax.scatter(*np.asarray(data.route["takeoff"], float), color="k", marker="^", s=40,
-                       label="take-off")
-        _setup_axes(ax, corners, azimuth, extra)
-        ax.view_init(elev=28, azim=azimuth)
-        if k == 0:
-            ax.legend(loc="upper left", fontsize=9)
-    fig.subplots_adjust(wspace=0.0)
-    fig.suptitle(f"{len(vps)} viewpoints" + (f", route {data.route.get('length_m', 0):.1f} m"
-                                               if data.route else " (no route recorded)"))
+    route = data.route or {}
+    legs, straight = [], []
+    for k, leg in enumerate(route.get("legs") or []):
+        if len(leg) > 1:
+            legs.append(np.asarray(leg, float).reshape(-1, 3))
+            flags = route.get("leg_straight") or []
+            straight.append(bool(flags[k]) if k < len(flags) else True)
+    takeoff = route.get("takeoff")
+    title = f"{len(vps)} viewpoints" + (f", route {route.get('length_m', 0):.1f} m"
+                                        if data.route else " (no route recorded)")
+    fig = draw_route(RouteDrawing(
+        np.asarray(data.patch_corners, float).reshape(-1, 3, 3),
+        np.array([v["position"] for v in vps], float),
+        np.array([v["direction"] for v in vps], float), legs, straight,
+        None if takeoff is None else np.asarray(takeoff, float), np.zeros(0, int),
+        np.zeros(0, int), title))
     return _png(fig)
 
 
