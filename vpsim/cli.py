@@ -444,12 +444,15 @@ def _summarise_plan(plan_json: Path) -> None:
 
 
 def cmd_mission(args: argparse.Namespace) -> int:
-    from vpsim.mavlink.mission import export_mission, import_mission_for_target, parse_home
+    from vpsim.mavlink.export import ExportOptions, export_mission
+    from vpsim.mavlink.geodesy import parse_home
+    from vpsim.mavlink.importer import import_mission_for_target
 
     home = parse_home(args.home) if args.home else None
     if args.mission_command == "export":
         fmt = args.format or ("plan" if args.output.suffix.lower() == ".plan" else "wpl")
-        path = export_mission(args.plan, args.output, home, fmt, args.gimbal, args.hold)
+        path = export_mission(args.plan, args.output, home, fmt,
+                              ExportOptions(gimbal=args.gimbal, hold_s=args.hold))
         print(f"wrote {path}")
         return 0
     plan_json = import_mission_for_target(args.mission, resolve_target(args.scene),

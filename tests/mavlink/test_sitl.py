@@ -20,15 +20,10 @@ import pytest
 from vpsim.core.errors import InputError
 from vpsim.core.settings import FlySettings
 from vpsim.mavlink import sitl
-from vpsim.mavlink.mission import (
-    Home,
-    MissionItem,
-    enu_to_geodetic,
-    item_from_message,
-    item_to_wire,
-    items_to_captures,
-    plan_to_items,
-)
+from vpsim.mavlink.export import plan_to_items
+from vpsim.mavlink.geodesy import Home, enu_to_geodetic
+from vpsim.mavlink.items import MissionItem, item_from_message, item_to_wire
+from vpsim.mavlink.replay import items_to_captures
 
 os.environ.setdefault("MAVLINK20", "1")  # the ground station speaks MAVLink 2 (mavutil below)
 from pymavlink import mavutil  # noqa: E402  # isort: skip
@@ -602,7 +597,7 @@ def test_a_failed_start_releases_the_socket_and_the_simulation(tmp_path, box_pla
         def fail(*args, **kwargs):
             raise RuntimeError("injected")
 
-        patch.setattr(sitl.missions, "enu_to_geodetic", fail)  # the constructor's last step
+        patch.setattr(sitl, "enu_to_geodetic", fail)  # the constructor's last step
         with pytest.raises(RuntimeError, match="injected"):
             sitl.SitlVehicle(box_plan, tmp_path / "f", listen=listen, settings=FAST)
     assert _connected_clients() == before

@@ -27,7 +27,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from test_sitl import FAST, HOME, Gcs, Running, connect, free_port, upload
 
 from vpsim.mavlink import sitl
-from vpsim.mavlink.mission import items_to_captures, plan_to_items
+from vpsim.mavlink.export import plan_to_items
+from vpsim.mavlink.replay import items_to_captures
 
 KEY = hashlib.sha256(b"vpsim hostile mavlink test").digest()
 KINDS = ("random", "bitflip", "bad_crc", "wrong_length", "truncated", "unknown_id",

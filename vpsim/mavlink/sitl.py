@@ -166,12 +166,28 @@ from vpsim.fly.control import QuadParams, QuadState
 from vpsim.fly.route import Route, polyline_length, route_figure
 from vpsim.fly.stage import LANDING_HEIGHT_M, Mission, flight_outputs
 from vpsim.fly.tour import LoadedPlan, PlannedView, airspace, flight_limits, load_plan, obstacle_map
-from vpsim.mavlink import mission as missions
+from vpsim.mavlink.constants import (
+    AMSL_FRAMES,
+    CMD_DO_CHANGE_SPEED,
+    CMD_IMAGE_START_CAPTURE,
+    CMD_NAV_LAND,
+    CMD_NAV_LOITER_TIME,
+    CMD_NAV_RETURN_TO_LAUNCH,
+    CMD_NAV_TAKEOFF,
+    CMD_NAV_WAYPOINT,
+    FRAME_MISSION,
+    GLOBAL_FRAMES,
+    NAV_POSITION_COMMANDS,
+)
+from vpsim.mavlink.files import write_qgc_plan
+from vpsim.mavlink.geodesy import Home, enu_to_geodetic, geodetic_to_enu, parse_home
+from vpsim.mavlink.items import MissionItem, command_name, has_location, item_from_message
+from vpsim.mavlink.replay import items_to_captures
 
 log = logging.getLogger(__name__)
 
 DEFAULT_LISTEN = "udpin:127.0.0.1:14550"
-DEFAULT_HOME = missions.Home(47.397742, 8.545594, 488.0)  # PX4 SITL's default, Zurich
+DEFAULT_HOME = Home(47.397742, 8.545594, 488.0)  # PX4 SITL's default, Zurich
 SYSTEM_ID = 1
 AUTOPILOT = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1
 CAMERA = mavlink.MAV_COMP_ID_CAMERA  # 100
@@ -265,12 +281,12 @@ def resolve_target(target: str | Path) -> Path:
     return path
 
 
-def _home(home: missions.Home | str | None) -> missions.Home:
+def _home(home: Home | str | None) -> Home:
     if home is None:
         return DEFAULT_HOME
-    if isinstance(home, missions.Home):
+    if isinstance(home, Home):
         return home.check()
-    return missions.parse_home(home)
+    return parse_home(home)
 
 
 # -- the link -----------------------------------------------------------------------------------
@@ -470,7 +486,7 @@ class StoredItem:
     y: int
     z: float
     legacy_xy: tuple[float, float] | None
-    item: missions.MissionItem
+    item: MissionItem
 
     @classmethod
     def from_message(cls, msg) -> StoredItem:
@@ -480,13 +496,13 @@ class StoredItem:
         in a global frame, or a legacy float that does not fit MISSION_ITEM_INT's int32."""
         legacy = msg.get_type() == "MISSION_ITEM"
         if legacy:
-            scale = 1e7 if msg.frame in missions.GLOBAL_FRAMES else 1.0
+            scale = 1e7 if msg.frame in GLOBAL_FRAMES else 1.0
             x = int(round(msg.x * scale)) if math.isfinite(msg.x) else 0
             y = int(round(msg.y * scale)) if math.isfinite(msg.y) else 0
         else:
             x, y = int(msg.x), int(msg.y)
-        item = missions.item_from_message(msg)
-        located = msg.frame in missions.GLOBAL_FRAMES and missions.has_location(msg.command)
+        item = item_from_message(msg)
+        located = msg.frame in GLOBAL_FRAMES and has_location(msg.command)
         for name, wire, value, limit, result in (
                 ("x", x, item.x, 90.0, mavlink.MAV_MISSION_INVALID_PARAM5_X),
                 ("y", y, item.y, 180.0, mavlink.MAV_MISSION_INVALID_PARAM6_Y)):
@@ -499,7 +515,7 @@ class StoredItem:
     def legacy_floats(self) -> tuple[float, float]:
         if self.legacy_xy is not None:
             return self.legacy_xy
-        scale = 1e-7 if self.frame in missions.GLOBAL_FRAMES else 1.0
+        scale = 1e-7 if self.frame in GLOBAL_FRAMES else 1.0
         return self.x * scale, self.y * scale
 
 
@@ -516,7 +532,7 @@ class Step:
     value: float = 0.0
 
 
-def mission_steps(items: list[missions.MissionItem], home: missions.Home
+def mission_steps(items: list[MissionItem], home: Home
                   ) -> tuple[list[Step], list[str]]:
     """The steps of a mission, in order, and the replay's notes on items it skipped.
 
@@ -524,15 +540,15 @@ def mission_steps(items: list[missions.MissionItem], home: missions.Home
     items with a one-image probe capture after every navigation item (so the probe reads
     where the replay has the vehicle and where its camera looks)."""
     nan = float("nan")
-    probed: list[missions.MissionItem] = []
+    probed: list[MissionItem] = []
     for item in items:
         probed.append(item)
-        if item.command in missions.NAV_POSITION_COMMANDS or \
-                item.command == missions.CMD_NAV_RETURN_TO_LAUNCH:
-            probed.append(missions.MissionItem(_PROBE + item.seq, missions.FRAME_MISSION,
-                                               missions.CMD_IMAGE_START_CAPTURE, 0.0, 0.0, 1.0,
+        if item.command in NAV_POSITION_COMMANDS or \
+                item.command == CMD_NAV_RETURN_TO_LAUNCH:
+            probed.append(MissionItem(_PROBE + item.seq, FRAME_MISSION,
+                                               CMD_IMAGE_START_CAPTURE, 0.0, 0.0, 1.0,
                                                0.0, 0.0, 0.0, nan))
-    shots, notes = missions.items_to_captures(probed, home)
+    shots, notes = items_to_captures(probed, home)
     by_seq = {item.seq: item for item in items}
     steps: list[Step] = []
     for shot in shots:
@@ -543,22 +559,22 @@ def mission_steps(items: list[missions.MissionItem], home: missions.Home
             steps.append(Step("capture", int(shot.seq), position, direction))
             continue
         item = by_seq[shot.seq - _PROBE]
-        kind = {missions.CMD_NAV_TAKEOFF: "takeoff", missions.CMD_NAV_LAND: "land",
-                missions.CMD_NAV_RETURN_TO_LAUNCH: "rtl"}.get(item.command, "goto")
+        kind = {CMD_NAV_TAKEOFF: "takeoff", CMD_NAV_LAND: "land",
+                CMD_NAV_RETURN_TO_LAUNCH: "rtl"}.get(item.command, "goto")
         hold = 0.0
-        if item.command in (missions.CMD_NAV_WAYPOINT, missions.CMD_NAV_LOITER_TIME) and \
+        if item.command in (CMD_NAV_WAYPOINT, CMD_NAV_LOITER_TIME) and \
                 math.isfinite(item.param1) and item.param1 > 0:
             hold = float(item.param1)
         steps.append(Step(kind, item.seq, position, direction, hold))
     for item in items:
-        if item.command == missions.CMD_DO_CHANGE_SPEED and math.isfinite(item.param2) and \
+        if item.command == CMD_DO_CHANGE_SPEED and math.isfinite(item.param2) and \
                 item.param2 > 0:
             steps.append(Step("speed", item.seq, np.zeros(3), np.zeros(3), float(item.param2)))
     steps.sort(key=lambda s: s.seq)  # stable: the replay's order within an item is kept
     return steps, notes
 
 
-def _first_unreadable(items: list[missions.MissionItem], home: missions.Home) -> int:
+def _first_unreadable(items: list[MissionItem], home: Home) -> int:
     """The seq of the first item :func:`mission_steps` fails on (bisected: the replay reads
     the items in order, so once a prefix fails every longer one does)."""
     lo, hi = 0, len(items) - 1
@@ -746,7 +762,7 @@ class SitlVehicle:
     thread ends serving early; :meth:`close` releases the socket and the simulation."""
 
     def __init__(self, target: str | Path, out_dir: str | Path, listen: str = DEFAULT_LISTEN,
-                 home: missions.Home | str | None = None, realtime: bool = False,
+                 home: Home | str | None = None, realtime: bool = False,
                  signing_key: bytes | None = None, settings: FlySettings | None = None,
                  params: QuadParams | None = None, item_timeout_s: float = ITEM_TIMEOUT_S,
                  item_retries: int = ITEM_RETRIES, link_loss: LinkLoss | None = None) -> None:
@@ -864,7 +880,7 @@ class SitlVehicle:
             mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_interval,
             mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_interval,
         }
-        launch = missions.enu_to_geodetic(self.flight.launch, self.home)
+        launch = enu_to_geodetic(self.flight.launch, self.home)
         log.info("sitl vehicle on %s (MAVLink 2, system %d, autopilot component %d, camera "
                  "component %d%s); home %s; launch point (%.2f, %.2f) m = %.7f, %.7f; images "
                  "%dx%d; %s", self.link.listen, SYSTEM_ID, AUTOPILOT, CAMERA,
@@ -1093,7 +1109,7 @@ class SitlVehicle:
 
     def _geodetic(self, enu: np.ndarray) -> tuple[int, int, int, int]:
         """lat, lon (degE7), altitude AMSL and relative to home (mm) of an ENU point."""
-        lat, lon, rel = missions.enu_to_geodetic(np.asarray(enu, dtype=np.float64), self.home)
+        lat, lon, rel = enu_to_geodetic(np.asarray(enu, dtype=np.float64), self.home)
         return (int(round(lat * 1e7)), int(round(lon * 1e7)),
                 int(round((rel + self.home.alt_m) * 1000.0)), int(round(rel * 1000.0)))
 
@@ -1164,7 +1180,7 @@ class SitlVehicle:
             handler = self._commands.get(command)
             result, after = handler(params) if handler is not None else (UNSUPPORTED, None)
         if result != ACCEPTED:
-            log.info("command %d (%s) -> %s", command, missions.command_name(command),
+            log.info("command %d (%s) -> %s", command, command_name(command),
                      "denied" if result == DENIED else "unsupported")
         mav = self.camera_mav if component == CAMERA else self.mav
         self._send(mav.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(),
@@ -1270,15 +1286,15 @@ class SitlVehicle:
             log.info("mission: %s", notes[0])
         return steps, notes
 
-    def _is_home_item(self, item: missions.MissionItem) -> bool:
+    def _is_home_item(self, item: MissionItem) -> bool:
         """Whether item 0 is ArduPilot's home: a NAV_WAYPOINT with an AMSL altitude within
         2 m of the launch point (or of home) on the ground."""
-        if item.command != missions.CMD_NAV_WAYPOINT or item.frame not in \
-                missions.AMSL_FRAMES or not all(map(math.isfinite, (item.x, item.y, item.z))):
+        if item.command != CMD_NAV_WAYPOINT or item.frame not in \
+                AMSL_FRAMES or not all(map(math.isfinite, (item.x, item.y, item.z))):
             return False
         if abs(item.x) > 90 or abs(item.y) > 180:
             return False
-        enu = missions.geodetic_to_enu(np.array([item.x, item.y, item.z - self.home.alt_m]),
+        enu = geodetic_to_enu(np.array([item.x, item.y, item.z - self.home.alt_m]),
                                        self.home)
         near = min(np.linalg.norm(enu[:2] - self.flight.launch[:2]), np.linalg.norm(enu[:2]))
         return bool(near < 2.0 and abs(enu[2]) < 2.0)
@@ -1868,7 +1884,7 @@ class SitlVehicle:
         self.flight.settings = self.settings
         record = self.flight.record(captures, missed, skipped, views, self.flight.world.time_s)
         items = flown["items"]
-        mission_file = missions.write_qgc_plan(self.out_dir / "mission.plan",
+        mission_file = write_qgc_plan(self.out_dir / "mission.plan",
                                                [s.item for s in items], self.home)
         record["mission"] = mission_file.name
         record["sitl"] = {
@@ -1934,7 +1950,7 @@ def _quaternion(m: np.ndarray) -> list[float]:
 
 
 def run_sitl(target: str | Path, out_dir: str | Path, listen: str = DEFAULT_LISTEN,
-             home: missions.Home | str | None = None, realtime: bool = False,
+             home: Home | str | None = None, realtime: bool = False,
              signing_key: bytes | None = None, timeout_s: float | None = None,
              settings: FlySettings | None = None, linger_s: float = 3.0,
              link_loss: LinkLoss | None = None) -> Path:

@@ -1,0 +1,258 @@
+"""Export: plan.json as the mission a real autopilot flies.
+
+``plan_to_items`` and ``export_mission`` turn plan.json into the *flown* route of ``vpsim fly``
+(the same take-off point, visiting order and collision-free legs: ``vpsim.fly.tour.plan_tour``
+with the default FlySettings, so ``route.ObstacleMap``, ``route.takeoff_point`` and
+``route.plan_route`` with the default safety margin of 0.8 x FOD min) as a list of MAVLink
+mission items, and write it as a QGroundControl ``.plan`` (JSON) or a ``QGC WPL 110`` waypoint
+file (``vpsim.mavlink.files``).
+
+The mission as written (``plan_to_items``; ``seq`` counts from 0 without a home item)
+    0. NAV_TAKEOFF at the take-off spot to the climb height of ``vpsim fly``'s first leg.
+    (DO_CHANGE_SPEED to ``cruise_speed_mps`` when one is given: None leaves the vehicle's own
+    speed.) Then for every viewpoint, in visiting order:
+    a. the gimbal command, at the start of the leg (the simulated flight points the gimbal for
+       the whole leg too, and the gimbal slews while the vehicle travels): ``gimbal="manager"``
+       DO_GIMBAL_MANAGER_PITCHYAW (param1 pitch deg, negative down; param2 yaw deg from north,
+       clockwise; param3/4 rates NaN (unused); param5 flags = GIMBAL_MANAGER_FLAGS_YAW_LOCK so
+       the yaw is earth-frame; param7 gimbal 0 = all), or ``gimbal="mount"``
+       DO_MOUNT_CONTROL (param1 pitch, param3 yaw *relative to the vehicle* = 0, since the
+       vehicle itself faces the view; param7 MAV_MOUNT_MODE_MAVLINK_TARGETING);
+    b. NAV_WAYPOINT for every intermediate point of a detoured leg (hold 0, yaw of the coming
+       view);
+    c. NAV_WAYPOINT at the viewpoint: param1 = hold time (s), param4 = vehicle yaw (deg, 0 =
+       north, clockwise) = the gimbal's yaw, so no CONDITION_YAW is needed where param4 is
+       honoured (PX4); the hold lets the gimbal settle; with ``condition_yaw=True`` (the
+       default for WPL files) a CONDITION_YAW (absolute) follows it, for autopilots that
+       ignore a waypoint's yaw (ArduCopter turns to the direction of travel). ArduPilot starts
+       the next leg while the DO and condition items after a waypoint run, so there the shot
+       is taken as the vehicle leaves; the earth-frame gimbal-manager yaw does not depend on
+       the vehicle's heading, which makes ``gimbal="manager"`` the safer choice there too;
+    d. IMAGE_START_CAPTURE (param1 camera 0 = all, param2 interval 0, param3 1 image, param4
+       capture sequence number 1, 2, ...): DO items run once the waypoint (hold included) is
+       complete, so the shot is taken at the viewpoint.
+    Finally the checked return leg as NAV_WAYPOINTs and NAV_LAND at the take-off spot
+    (``finish="land"``, the default, as ``vpsim fly`` ends), or NAV_RETURN_TO_LAUNCH alone
+    (``finish="rtl"``). RTL is not the default: autopilots climb to their own RTL altitude and
+    fly straight home, not along the collision-checked leg; RTL followed by LAND is redundant
+    (RTL lands by itself).
+
+    Waypoint positions are *camera* positions (the plan's viewpoints), not the vehicle's: the
+    mission does not know the airframe. A vehicle that flies its centre of mass to a waypoint
+    puts the camera off by its lever arm (QuadParams: 6 cm below and 3 cm ahead of the centre
+    of mass, ~7 cm); ``vpsim.fly.control.body_position_for_camera`` gives the body setpoint that
+    puts the camera there, as ``vpsim fly`` does. Angles as in ``vpsim.mavlink.geodesy``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vpsim.core.errors import InputError
+from vpsim.core.settings import FlySettings
+from vpsim.mavlink.constants import (
+    CMD_CONDITION_YAW,
+    CMD_DO_CHANGE_SPEED,
+    CMD_DO_GIMBAL_MANAGER_PITCHYAW,
+    CMD_DO_MOUNT_CONTROL,
+    CMD_IMAGE_START_CAPTURE,
+    CMD_NAV_LAND,
+    CMD_NAV_RETURN_TO_LAUNCH,
+    CMD_NAV_TAKEOFF,
+    CMD_NAV_WAYPOINT,
+    FRAME_GLOBAL_RELATIVE_ALT,
+    FRAME_MISSION,
+    GIMBAL_MANAGER_FLAGS_YAW_LOCK,
+    MAV_MOUNT_MODE_MAVLINK_TARGETING,
+)
+from vpsim.mavlink.files import write_qgc_plan, write_wpl
+from vpsim.mavlink.geodesy import Home, direction_to_pitch_yaw, enu_to_geodetic
+from vpsim.mavlink.items import MissionItem
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ExportOptions:
+    """How the flown route becomes items: ``gimbal`` "manager" or "mount"; ``hold_s`` the hold
+    at each viewpoint (s); ``cruise_speed_mps`` None: FlySettings' speed for the route and no
+    DO_CHANGE_SPEED; ``condition_yaw`` a CONDITION_YAW after each view's waypoint (None: only
+    in WPL files, see :func:`export_mission`); ``finish`` "land" or "rtl"."""
+
+    gimbal: str = "manager"
+    hold_s: float = 2.0
+    cruise_speed_mps: float | None = None
+    condition_yaw: bool | None = None
+    finish: str = "land"
+
+    def validate(self) -> ExportOptions:
+        """These options, or InputError for an unknown gimbal or finish or a bad hold."""
+        if self.gimbal not in ("manager", "mount"):
+            raise InputError(f"gimbal must be 'manager' or 'mount', not {self.gimbal!r}")
+        if self.finish not in ("land", "rtl"):
+            raise InputError(f"finish must be 'land' or 'rtl', not {self.finish!r}")
+        hold = self.hold_s
+        if not (isinstance(hold, (int, float)) and math.isfinite(hold) and hold >= 0):
+            raise InputError(f"hold time must be a non-negative number of seconds, not {hold}")
+        return self
+
+
+@dataclass
+class ExportedMission:
+    """``items`` of the flown route; ``viewpoint_ids`` the plan's viewpoint ids in visiting
+    order (capture sequence number k + 1 is ``viewpoint_ids[k]``); ``takeoff_enu`` (3,) m;
+    ``skipped`` and ``unreachable`` the viewpoints ``vpsim fly`` would leave out too (id,
+    reason); ``cruise_speed_mps`` the route's speed."""
+
+    items: list[MissionItem]
+    viewpoint_ids: list[int]
+    takeoff_enu: np.ndarray
+    skipped: list[dict] = field(default_factory=list)
+    unreachable: list[int] = field(default_factory=list)
+    cruise_speed_mps: float = 0.0
+
+
+def plan_to_items(plan_path: Path, home: Home, options: ExportOptions | None = None
+                  ) -> list[MissionItem]:
+    """The mission items of the route ``vpsim fly`` flies for plan.json (see the module
+    docstring for the item sequence); ``home`` anchors the world origin."""
+    return plan_to_mission(plan_path, home, options).items
+
+
+def plan_to_mission(plan_path: Path, home: Home, options: ExportOptions | None = None
+                    ) -> ExportedMission:
+    """:func:`plan_to_items` with the viewpoint ids of the captures and what was left out."""
+    from vpsim.fly.control import QuadParams
+    from vpsim.fly.tour import load_plan, plan_tour
+
+    options = (options or ExportOptions()).validate()
+    home = home.check()
+    fly_settings = FlySettings() if options.cruise_speed_mps is None else \
+        FlySettings(cruise_speed_mps=float(options.cruise_speed_mps))
+    fly_settings.validate()
+    plan = load_plan(Path(plan_path))
+    params = QuadParams()
+    flyable, route, skipped = plan_tour(plan, fly_settings, params)  # as `vpsim fly` flies
+    unreachable = [flyable[int(i)].id for i in route.unreachable]
+    for vid in unreachable:
+        log.warning("viewpoint %d left out of the mission: unreachable (no free path)", vid)
+    views = [flyable[int(i)] for i in route.order]
+    if not views:
+        raise InputError("no viewpoint of the plan can be flown (all skipped or unreachable)",
+                         plan.path)
+    items = _route_items(route, views, home, params.min_camera_height_m, options)
+    log.info("mission: %d items, %d captures (%d viewpoints skipped, %d unreachable)",
+             len(items), len(views), len(skipped), len(unreachable))
+    return ExportedMission(items, [v.id for v in views],
+                           np.asarray(route.takeoff, dtype=np.float64), list(skipped),
+                           unreachable, fly_settings.cruise_speed_mps)
+
+
+class _Items:
+    """Mission items under construction, numbered from 0; positions ENU m at ``home``."""
+
+    def __init__(self, home: Home) -> None:
+        self.home = home
+        self.items: list[MissionItem] = []
+
+    def add(self, frame: int, command: int, *params: float) -> None:
+        """An item with param1..param7 ``params`` (missing ones 0)."""
+        values = [float(p) for p in params] + [0.0] * (7 - len(params))
+        self.items.append(MissionItem(len(self.items), frame, command, *values))
+
+    def add_nav(self, command: int, point: np.ndarray, p1: float = 0.0, p4: float = 0.0) -> None:
+        """A positional item at ``point`` (3,) ENU m, relative altitude (frame 3)."""
+        lat, lon, alt = enu_to_geodetic(np.asarray(point, dtype=np.float64), self.home)
+        self.add(FRAME_GLOBAL_RELATIVE_ALT, command, p1, 0.0, 0.0, p4, lat, lon, alt)
+
+
+def _route_items(route, views: list, home: Home, min_camera_height_m: float,
+                 options: ExportOptions) -> list[MissionItem]:
+    """The items of ``route`` (fly.route.Route) over ``views`` in visiting order."""
+    out = _Items(home)
+    angles = [direction_to_pitch_yaw(v.direction) for v in views]
+    legs = [np.asarray(leg, dtype=np.float64) for leg in route.legs]
+    takeoff = np.asarray(route.takeoff, dtype=np.float64)
+    first = legs[0]
+    climbs = (len(first) >= 2 and np.allclose(first[1, :2], takeoff[:2], atol=1e-9)
+              and first[1, 2] > takeoff[2])
+    climb = first[1] if climbs else np.array([*takeoff[:2],
+                                              max(takeoff[2], min_camera_height_m)])
+    out.add_nav(CMD_NAV_TAKEOFF, climb, p4=angles[0][1])
+    if options.cruise_speed_mps is not None:
+        out.add(FRAME_MISSION, CMD_DO_CHANGE_SPEED, 1.0, float(options.cruise_speed_mps), -1.0)
+    for k, view in enumerate(views):
+        leg = legs[k]
+        if np.linalg.norm(leg[-1] - view.position) > 1e-6:  # pragma: no cover - route contract
+            raise RuntimeError(f"leg {k} does not end at viewpoint {view.id}")
+        inner = leg[2:-1] if (k == 0 and climbs) else leg[1:-1]
+        _add_view(out, angles[k], inner, view.position, k + 1, options)
+    last_yaw = angles[-1][1]
+    if options.finish == "land":
+        for point in legs[-1][1:-1]:
+            out.add_nav(CMD_NAV_WAYPOINT, point, 0.0, last_yaw)
+        out.add_nav(CMD_NAV_LAND, legs[-1][-1], 0.0, last_yaw)
+    else:
+        out.add(FRAME_MISSION, CMD_NAV_RETURN_TO_LAUNCH)
+    return out.items
+
+
+def _add_view(out: _Items, angles: tuple[float, float], inner: np.ndarray,
+              position: np.ndarray, number: int, options: ExportOptions) -> None:
+    """Items a-d of the module docstring for one viewpoint: the gimbal at ``angles`` (pitch,
+    yaw deg), the leg's ``inner`` points (K, 3), the waypoint at ``position`` (3,), capture
+    sequence ``number``."""
+    pitch, yaw = angles
+    nan = float("nan")
+    if options.gimbal == "manager":
+        out.add(FRAME_MISSION, CMD_DO_GIMBAL_MANAGER_PITCHYAW, pitch, _signed(yaw), nan, nan,
+                GIMBAL_MANAGER_FLAGS_YAW_LOCK)
+    else:
+        out.add(FRAME_MISSION, CMD_DO_MOUNT_CONTROL, pitch, 0.0, 0.0, 0.0, 0.0, 0.0,
+                MAV_MOUNT_MODE_MAVLINK_TARGETING)
+    for point in inner:
+        out.add_nav(CMD_NAV_WAYPOINT, point, 0.0, yaw)
+    out.add_nav(CMD_NAV_WAYPOINT, position, float(options.hold_s), yaw)
+    if options.condition_yaw:
+        out.add(FRAME_MISSION, CMD_CONDITION_YAW, yaw)
+    out.add(FRAME_MISSION, CMD_IMAGE_START_CAPTURE, 0.0, 0.0, 1.0, number, 0.0, 0.0, nan)
+
+
+def _signed(deg: float) -> float:
+    """An angle in (-180, 180]."""
+    a = math.fmod(deg, 360.0)
+    if a > 180.0:
+        a -= 360.0
+    elif a <= -180.0:
+        a += 360.0
+    return a
+
+
+def export_mission(plan_path: Path, out: Path, home: Home, fmt: str = "plan",
+                   options: ExportOptions | None = None) -> Path:
+    """Write the flown route of plan.json (or its folder) as a mission file: ``fmt`` "plan"
+    (QGC .plan, PX4) or "wpl" (QGC WPL 110, the ArduPilot ground stations' format).
+    ``options.condition_yaw`` None: only for WPL. ``out`` is the file, or an existing folder
+    (then mission.plan / mission.waypoints in it). Returns the file's path."""
+    if fmt not in ("plan", "wpl"):
+        raise InputError(f"mission format must be 'plan' or 'wpl', not {fmt!r}")
+    options = options or ExportOptions()
+    if options.condition_yaw is None:
+        options = dataclasses.replace(options, condition_yaw=fmt == "wpl")
+    exported = plan_to_mission(plan_path, home, options)
+    out = Path(out)
+    if out.is_dir():
+        out = out / ("mission.plan" if fmt == "plan" else "mission.waypoints")
+    if fmt == "plan":
+        path = write_qgc_plan(out, exported.items, home, exported.cruise_speed_mps)
+    else:
+        path = write_wpl(out, exported.items, home)
+    log.info("wrote %s: %d items, %d captures", path, len(exported.items),
+             len(exported.viewpoint_ids))
+    return path
