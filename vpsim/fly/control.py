@@ -378,13 +378,27 @@ class CascadedController:
         loop (~0.25 m per m/s^2 of deceleration otherwise).
         """
         # Written out in scalars: a 3-vector numpy operation costs more than its arithmetic.
+        rotation = state.rotation.tolist()
+        velocity = tuple(state.velocity.tolist())
+        error, command = self._velocity_command(tuple(state.position.tolist()), velocity,
+                                                position_target, velocity_limit,
+                                                velocity_feedforward)
+        acceleration = self._acceleration(rotation, velocity, error, command,
+                                          acceleration_feedforward)
+        thrust, tau = self._attitude(rotation, acceleration, yaw_target,
+                                     state.angular_velocity.tolist())
+        return self._mix(thrust, tau)
+
+    def _velocity_command(self, position: tuple, velocity: tuple, position_target,
+                          velocity_limit: float | None, velocity_feedforward
+                          ) -> tuple[tuple, tuple]:
+        """Position -> velocity: the position error (3,) m and the velocity command (3,) m/s,
+        within the envelope and the slew-rate limit (remembered for the next step)."""
         p, g = self.params, self.gains
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = state.rotation.tolist()
-        px, py, pz = state.position.tolist()
-        vx, vy, vz = state.velocity.tolist()
+        px, py, pz = position
+        vx, vy, vz = velocity
         tx, ty, tz = (float(c) for c in position_target)
-        kp, kv, ki = self._kp_t, self._kv_t, self._ki_t
-        # position -> velocity command, within the envelope
+        kp = self._kp_t
         ex, ey, ez = tx - px, ty - py, tz - pz
         cx, cy, cz = kp[0] * ex, kp[1] * ey, kp[2] * ez
         if velocity_feedforward is not None:
@@ -410,7 +424,19 @@ class CascadedController:
             s = max_step / step
             cx, cy, cz = prev[0] + dx * s, prev[1] + dy * s, prev[2] + dz * s
         self._v_cmd = (cx, cy, cz)
-        # velocity -> acceleration (PI, integral clamped, drag feed-forward)
+        return (ex, ey, ez), (cx, cy, cz)
+
+    def _acceleration(self, rotation: list, velocity: tuple, error: tuple, command: tuple,
+                      acceleration_feedforward) -> tuple[float, float, float]:
+        """Velocity -> acceleration (3,) m/s^2: PI (the integral clamped and learned only
+        near the target and slow), feed-forward, drag feed-forward, tilt and vertical
+        limits."""
+        p, g = self.params, self.gains
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation
+        vx, vy, vz = velocity
+        ex, ey, ez = error
+        cx, cy, cz = command
+        kv, ki = self._kv_t, self._ki_t
         evx, evy, evz = cx - vx, cy - vy, cz - vz
         integ = self._integral
         if (ex * ex + ey * ey + ez * ez < g.integral_zone_m**2
@@ -442,6 +468,16 @@ class CascadedController:
         if h > self._max_h_accel:
             ax, ay = ax * self._max_h_accel / h, ay * self._max_h_accel / h
         az = min(max(az, -0.8 * GRAVITY_MPS2), g.max_vertical_accel_mps2)
+        return ax, ay, az
+
+    def _attitude(self, rotation: list, acceleration: tuple, yaw_target: float,
+                  angular_velocity: list) -> tuple[float, tuple[float, float, float]]:
+        """Acceleration -> collective thrust (N) and body torques (3,) N m: the desired
+        attitude of the thrust vector and heading, its error on SO(3), the body-rate command
+        and the rate loop with the gyroscopic term."""
+        p = self.params
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rotation
+        ax, ay, az = acceleration
         # acceleration -> thrust vector -> desired attitude (Lee, Leok & McClamroch 2010)
         fx, fy, fz = p.mass_kg * ax, p.mass_kg * ay, p.mass_kg * (az + GRAVITY_MPS2)
         fn = math.sqrt(fx * fx + fy * fy + fz * fz)
@@ -462,7 +498,7 @@ class CascadedController:
         erx, ery, erz = 0.5 * (m21 - m12), 0.5 * (m02 - m20), 0.5 * (m10 - m01)
         # attitude -> body rates -> torques (P on the rate error plus w x J w)
         ka, kr, mr, inertia = self._katt_t, self._krate_t, self._max_rate_t, self._inertia_t
-        wx, wy, wz = state.angular_velocity.tolist()
+        wx, wy, wz = angular_velocity
         wcx = min(max(-ka[0] * erx, -mr[0]), mr[0])
         wcy = min(max(-ka[1] * ery, -mr[1]), mr[1])
         wcz = min(max(-ka[2] * erz, -mr[2]), mr[2])
@@ -470,7 +506,7 @@ class CascadedController:
         tau = (inertia[0] * kr[0] * (wcx - wx) + wy * jz - wz * jy,
                inertia[1] * kr[1] * (wcy - wy) + wz * jx - wx * jz,
                inertia[2] * kr[2] * (wcz - wz) + wx * jy - wy * jx)
-        return self._mix(thrust, tau)
+        return thrust, tau
 
     def _mix(self, thrust: float, tau) -> np.ndarray:
         """Saturating mixer: roll/pitch torque first, then collective thrust, then yaw torque."""

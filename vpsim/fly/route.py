@@ -546,104 +546,14 @@ def plan_route(viewpoints: np.ndarray, obstacle: ObstacleMap, takeoff: np.ndarra
                          f"the safety margin or below the minimum altitude): indices "
                          f"{not_free[:20].tolist()}")
     climb = _climb_point(obstacle, takeoff)
-    nodes = np.vstack([climb[None], viewpoints])
-    n = len(nodes)
-    iu, ju = np.triu_indices(n, 1)
-    straight = np.zeros((n, n), dtype=bool)
-    straight[iu, ju] = obstacle.segments_free(nodes[iu], nodes[ju])
-    straight |= straight.T
-    np.fill_diagonal(straight, True)
-    euclid = np.linalg.norm(nodes[:, None] - nodes[None], axis=2)
-
-    snaps: dict[int, list] = {}
-
-    def snap(i: int) -> list:
-        if i not in snaps:
-            snaps[i] = obstacle.snap_candidates(nodes[i])
-        return snaps[i]
-
-    paths: dict[tuple[int, int], np.ndarray | None] = {}
-
-    def path(i: int, j: int) -> np.ndarray | None:
-        key = (min(i, j), max(i, j))
-        if key not in paths:
-            a, b = key
-            paths[key] = None if not straight[a, b] and not _share_label(snap(a), snap(b)) \
-                else obstacle.free_path(nodes[a], nodes[b], (snap(a), snap(b)))
-        p = paths[key]
-        if p is None:
-            return None
-        return p if i <= j else p[::-1]
-
-    # estimates: chains of free straight segments; join disconnected groups with A*
-    edges = np.where(straight, euclid + 1e-9, 0.0)
-    np.fill_diagonal(edges, 0.0)
-    extra: dict[tuple[int, int], float] = {}
-    reachable = np.zeros(n, dtype=bool)
-    while True:
-        graph = edges.copy()
-        for (a, b), length in extra.items():
-            graph[a, b] = graph[b, a] = length
-        n_comp, comp = csgraph.connected_components(sp.csr_matrix(graph), directed=False)
-        reachable = comp == comp[0]
-        if reachable.all():
-            break
-        joined = False
-        inside = np.flatnonzero(reachable)
-        for c in range(n_comp):
-            if c == comp[0]:
-                continue
-            members = np.flatnonzero(comp == c)
-            labels_in = set().union(*({lab for _, lab, _ in snap(i)} for i in inside))
-            linkable = [m for m in members if {lab for _, lab, _ in snap(m)} & labels_in]
-            if not linkable:
-                continue
-            sub = euclid[np.ix_(inside, linkable)]
-            pairs = sorted(zip(sub.ravel().tolist(), range(sub.size), strict=True))
-            for _, flat in pairs:
-                a, b = int(inside[flat // len(linkable)]), int(linkable[flat % len(linkable)])
-                p = path(a, b)
-                if p is not None:
-                    extra[(a, b)] = polyline_length(p) + 1e-9
-                    joined = True
-                    break
-            if joined:
-                break
-        if not joined:
-            break
+    stops = _Stops(obstacle, np.vstack([climb[None], viewpoints]))
+    graph, reachable = stops.joined_graph()
     keep = np.flatnonzero(reachable)
     unreachable = np.flatnonzero(~reachable[1:])
     if len(unreachable):
         log.warning("%d viewpoints are unreachable from the take-off point", len(unreachable))
-    graph = edges.copy()
-    for (a, b), length in extra.items():
-        graph[a, b] = graph[b, a] = length
-    estimate = csgraph.shortest_path(sp.csr_matrix(graph[np.ix_(keep, keep)]), directed=False)
-    matrix = np.where(straight[np.ix_(keep, keep)], euclid[np.ix_(keep, keep)], estimate)
-    known = straight[np.ix_(keep, keep)].copy()
-
-    tour = _solve_tsp(matrix, seed)
-    for _ in range(6):
-        legs_now = zip(tour, tour[1:] + tour[:1], strict=True)
-        pending = [(a, b) for a, b in legs_now if not known[a, b]]
-        if not pending:
-            break
-        for a, b in pending:
-            p = path(int(keep[a]), int(keep[b]))
-            matrix[a, b] = matrix[b, a] = polyline_length(p) if p is not None else 1e6
-            known[a, b] = known[b, a] = True
-        tour = _solve_tsp(matrix, seed)
-
-    legs: list[np.ndarray] = []
-    is_straight: list[bool] = []
-    stops = tour + [0] if len(tour) > 1 else [0, 0]
-    for a, b in zip(stops[:-1], stops[1:], strict=True):
-        i, j = int(keep[a]), int(keep[b])
-        p = np.array([nodes[i], nodes[j]]) if straight[i, j] else path(i, j)
-        if p is None:  # pragma: no cover - reachable stops always have a path
-            raise RuntimeError(f"no free path between route stops {i} and {j}")
-        legs.append(p)
-        is_straight.append(bool(straight[i, j]))
+    tour = stops.tour(keep, graph, seed)
+    legs, is_straight = stops.legs(keep, tour)
     if not np.array_equal(climb, takeoff):
         legs[0] = np.vstack([takeoff[None], legs[0]])
         legs[-1] = np.vstack([legs[-1], takeoff[None]])
@@ -655,6 +565,120 @@ def plan_route(viewpoints: np.ndarray, obstacle: ObstacleMap, takeoff: np.ndarra
     return Route(takeoff=takeoff, order=order, legs=legs, length_m=length, est_time_s=est,
                  straight=is_straight, unreachable=unreachable.astype(np.int64),
                  cruise_speed_mps=float(cruise_speed_mps), stop_time_s=float(stop_time_s))
+
+
+class _Stops:
+    """The route's stops (N, 3): the climb point, then the viewpoints; which pairs the
+    straight segment joins (``straight`` (N, N) bool), their distances (``euclid`` (N, N) m),
+    and the A* snaps and free paths found so far (cached)."""
+
+    def __init__(self, obstacle: ObstacleMap, nodes: np.ndarray) -> None:
+        self.obstacle = obstacle
+        self.nodes = nodes
+        n = len(nodes)
+        iu, ju = np.triu_indices(n, 1)
+        straight = np.zeros((n, n), dtype=bool)
+        straight[iu, ju] = obstacle.segments_free(nodes[iu], nodes[ju])
+        straight |= straight.T
+        np.fill_diagonal(straight, True)
+        self.straight = straight
+        self.euclid = np.linalg.norm(nodes[:, None] - nodes[None], axis=2)
+        self.snaps: dict[int, list] = {}
+        self.paths: dict[tuple[int, int], np.ndarray | None] = {}
+
+    def snap(self, i: int) -> list:
+        if i not in self.snaps:
+            self.snaps[i] = self.obstacle.snap_candidates(self.nodes[i])
+        return self.snaps[i]
+
+    def path(self, i: int, j: int) -> np.ndarray | None:
+        """A free polyline from stop i to stop j, None when there is none."""
+        key = (min(i, j), max(i, j))
+        if key not in self.paths:
+            a, b = key
+            self.paths[key] = None if not self.straight[a, b] and not _share_label(
+                self.snap(a), self.snap(b)) else self.obstacle.free_path(
+                    self.nodes[a], self.nodes[b], (self.snap(a), self.snap(b)))
+        p = self.paths[key]
+        if p is None:
+            return None
+        return p if i <= j else p[::-1]
+
+    def joined_graph(self) -> tuple[np.ndarray, np.ndarray]:
+        """The estimate graph (N, N) m (0: no edge): chains of free straight segments, groups
+        they leave disconnected joined by A* paths; and which stops it connects to the climb
+        point (N,) bool."""
+        edges = np.where(self.straight, self.euclid + 1e-9, 0.0)
+        np.fill_diagonal(edges, 0.0)
+        extra: dict[tuple[int, int], float] = {}
+        while True:
+            graph = edges.copy()
+            for (a, b), length in extra.items():
+                graph[a, b] = graph[b, a] = length
+            n_comp, comp = csgraph.connected_components(sp.csr_matrix(graph), directed=False)
+            reachable = comp == comp[0]
+            if reachable.all() or not self._join(n_comp, comp, reachable, extra):
+                return graph, reachable
+
+    def _join(self, n_comp: int, comp: np.ndarray, reachable: np.ndarray,
+              extra: dict[tuple[int, int], float]) -> bool:
+        """Join one component to the climb point's by the shortest pair of stops (nearest
+        first) with an A* path; record its length in ``extra``. False when none can be."""
+        inside = np.flatnonzero(reachable)
+        for c in range(n_comp):
+            if c == comp[0]:
+                continue
+            members = np.flatnonzero(comp == c)
+            labels_in = set().union(*({lab for _, lab, _ in self.snap(i)} for i in inside))
+            linkable = [m for m in members if {lab for _, lab, _ in self.snap(m)} & labels_in]
+            if not linkable:
+                continue
+            sub = self.euclid[np.ix_(inside, linkable)]
+            pairs = sorted(zip(sub.ravel().tolist(), range(sub.size), strict=True))
+            for _, flat in pairs:
+                a, b = int(inside[flat // len(linkable)]), int(linkable[flat % len(linkable)])
+                p = self.path(a, b)
+                if p is not None:
+                    extra[(a, b)] = polyline_length(p) + 1e-9
+                    return True
+        return False
+
+    def tour(self, keep: np.ndarray, graph: np.ndarray, seed: int) -> list[int]:
+        """The visiting order (indices into ``keep``, the climb point first): LKH on the
+        leg lengths, the estimated legs of the tour planned and put back, solved again until
+        every leg of the tour has its planned length (<= 6 rounds)."""
+        sub = np.ix_(keep, keep)
+        estimate = csgraph.shortest_path(sp.csr_matrix(graph[sub]), directed=False)
+        matrix = np.where(self.straight[sub], self.euclid[sub], estimate)
+        known = self.straight[sub].copy()
+        tour = _solve_tsp(matrix, seed)
+        for _ in range(6):
+            legs_now = zip(tour, tour[1:] + tour[:1], strict=True)
+            pending = [(a, b) for a, b in legs_now if not known[a, b]]
+            if not pending:
+                break
+            for a, b in pending:
+                p = self.path(int(keep[a]), int(keep[b]))
+                matrix[a, b] = matrix[b, a] = polyline_length(p) if p is not None else 1e6
+                known[a, b] = known[b, a] = True
+            tour = _solve_tsp(matrix, seed)
+        return tour
+
+    def legs(self, keep: np.ndarray, tour: list[int]) -> tuple[list[np.ndarray], list[bool]]:
+        """The tour's legs (polylines (K_i, 3) m, back to the climb point) and whether each is
+        the straight segment."""
+        legs: list[np.ndarray] = []
+        is_straight: list[bool] = []
+        stops = tour + [0] if len(tour) > 1 else [0, 0]
+        for a, b in zip(stops[:-1], stops[1:], strict=True):
+            i, j = int(keep[a]), int(keep[b])
+            p = np.array([self.nodes[i], self.nodes[j]]) if self.straight[i, j] \
+                else self.path(i, j)
+            if p is None:  # pragma: no cover - reachable stops always have a path
+                raise RuntimeError(f"no free path between route stops {i} and {j}")
+            legs.append(p)
+            is_straight.append(bool(self.straight[i, j]))
+        return legs, is_straight
 
 
 def _share_label(sa: list, sb: list) -> bool:
