@@ -1,4 +1,5 @@
-"""The scene stage: loading, normalising, repairing, ground faces, artifacts (vpsim.scene.stage)."""
+"""The scene stage: loading, normalising, repairing, ground faces, artifacts (vpsim.scene.loading,
+repair and stage)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ from PIL import Image
 
 from vpsim.core.errors import InputError
 from vpsim.core.settings import SceneSettings
-from vpsim.scene.stage import SCENE_SCHEMA, build_scene, load_mesh, load_scene, normalise
+from vpsim.scene.loading import load_mesh, normalise
+from vpsim.scene.stage import SCENE_SCHEMA, build_scene, load_scene
 
 FAST = dict(patches=200, texture_size=256)
 
@@ -327,7 +329,7 @@ def test_own_texture_is_kept(tmp_path: Path) -> None:
 def test_winding_and_normals_are_fixed_part_by_part() -> None:
     """Three separate spheres with a seventh, an eleventh and a third of their faces flipped,
     and one sphere inside out: every part ends consistent and outward."""
-    from vpsim.scene.stage import fix_outward, fix_winding
+    from vpsim.scene.repair import fix_outward, fix_winding
 
     parts = []
     for k, step in enumerate((7, 11, 3, 1)):

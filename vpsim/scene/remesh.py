@@ -396,74 +396,105 @@ def collapse_short_edges(
     f = np.array(faces, dtype=np.int64)
     alive = np.ones(len(f), dtype=bool)
     for _ in range(sweeps):
-        index = np.nonzero(alive)[0]
-        live = f[index]
-        edges = np.sort(np.concatenate([live[:, [0, 1]], live[:, [1, 2]], live[:, [2, 0]]]), axis=1)
-        unique, counts = np.unique(edges, axis=0, return_counts=True)
-        border = np.zeros(len(v), dtype=bool)
-        border[unique[counts == 1].ravel()] = True
-        lengths = np.linalg.norm(v[unique[:, 0]] - v[unique[:, 1]], axis=1)
-        candidates = np.nonzero((lengths < min_length) & (counts <= 2))[0]
-        if len(candidates) == 0:
-            break
-        candidates = candidates[np.argsort(lengths[candidates], kind="stable")]
-        vertex_faces: dict[int, set[int]] = defaultdict(set)
-        for fi, tri in zip(index.tolist(), live.tolist(), strict=True):
-            for x in tri:
-                vertex_faces[x].add(fi)
-        touched: set[int] = set()
-        done = 0
-        for ei in candidates.tolist():
-            a, b = (int(x) for x in unique[ei])
-            if a in touched or b in touched:
-                continue
-            fa, fb = vertex_faces[a], vertex_faces[b]
-            shared = fa & fb
-            if len(shared) != counts[ei]:
-                continue
-            ring_a = set(f[list(fa)].ravel().tolist()) - {a}
-            ring_b = set(f[list(fb)].ravel().tolist()) - {b}
-            opposite = set(f[list(shared)].ravel().tolist()) - {a, b}
-            if ring_a & ring_b != opposite:
-                continue
-            if border[a] and border[b] and counts[ei] != 1:
-                continue
-            if border[a] != border[b]:
-                options = [a] if border[a] else [b]
-            else:
-                options = [a, b]
-            ring = sorted((fa | fb) - shared)
-            if not ring:
-                continue
-            old = f[ring]
-            old_n = np.cross(v[old[:, 1]] - v[old[:, 0]], v[old[:, 2]] - v[old[:, 0]])
-            old_n /= np.linalg.norm(old_n, axis=1, keepdims=True) + 1e-300
-            best: tuple[float, int] | None = None
-            for keep in options:
-                new = np.where((old == a) | (old == b), keep, old)
-                p = v[new]
-                normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-                norm = np.linalg.norm(normal, axis=1)
-                if np.any(norm <= 0):
-                    continue
-                if np.einsum("ij,ij->i", normal / norm[:, None], old_n).min() < min_dot:
-                    continue
-                score = float(_max_cos(p).max())
-                if best is None or score < best[0]:
-                    best = (score, keep)
-            if best is None:
-                continue
-            keep = best[1]
-            drop = b if keep == a else a
-            for fi in ring:
-                f[fi][f[fi] == drop] = keep
-            alive[list(shared)] = False
-            vertex_faces[keep] = set(ring)
-            touched.update(ring_a | ring_b | {a, b})
-            done += 1
-        if done == 0:
+        if _collapse_sweep(v, f, alive, min_length, min_dot) == 0:
             break
     return v, f[alive]
+
+
+def _collapse_sweep(v: np.ndarray, f: np.ndarray, alive: np.ndarray, min_length: float,
+                    min_dot: float) -> int:
+    """One sweep of collapse_short_edges over the ``alive`` (F,) faces of ``f`` (F, 3), shortest
+    edge first, no vertex moved twice; changes ``f`` and ``alive`` in place and returns the
+    number of edges collapsed."""
+    index = np.nonzero(alive)[0]
+    live = f[index]
+    edges = np.sort(np.concatenate([live[:, [0, 1]], live[:, [1, 2]], live[:, [2, 0]]]), axis=1)
+    unique, counts = np.unique(edges, axis=0, return_counts=True)
+    border = np.zeros(len(v), dtype=bool)
+    border[unique[counts == 1].ravel()] = True
+    lengths = np.linalg.norm(v[unique[:, 0]] - v[unique[:, 1]], axis=1)
+    candidates = np.nonzero((lengths < min_length) & (counts <= 2))[0]
+    if len(candidates) == 0:
+        return 0
+    candidates = candidates[np.argsort(lengths[candidates], kind="stable")]
+    vertex_faces: dict[int, set[int]] = defaultdict(set)
+    for fi, tri in zip(index.tolist(), live.tolist(), strict=True):
+        for x in tri:
+            vertex_faces[x].add(fi)
+    touched: set[int] = set()
+    done = 0
+    for ei in candidates.tolist():
+        a, b = (int(x) for x in unique[ei])
+        if a in touched or b in touched:
+            continue
+        collapse = _edge_collapse(v, f, vertex_faces, (a, b), counts[ei], border, min_dot)
+        if collapse is None:
+            continue
+        keep, ring, shared, near = collapse
+        drop = b if keep == a else a
+        for fi in ring:
+            f[fi][f[fi] == drop] = keep
+        alive[list(shared)] = False
+        vertex_faces[keep] = set(ring)
+        touched.update(near)
+        done += 1
+    return done
+
+
+def _edge_collapse(v: np.ndarray, f: np.ndarray, vertex_faces: dict[int, set[int]],
+                   edge: tuple[int, int], uses: int, border: np.ndarray, min_dot: float
+                   ) -> tuple[int, list[int], set[int], set[int]] | None:
+    """How to collapse ``edge`` (a, b), used by ``uses`` faces, if it may be: the endpoint kept,
+    the faces (ring) that keep a changed corner, the faces (shared) that vanish and the
+    vertices near it (its endpoints and their neighbours); None where the collapse would break
+    the link condition, pinch a boundary (``border`` (V,) bool) or turn a face too far."""
+    a, b = edge
+    fa, fb = vertex_faces[a], vertex_faces[b]
+    shared = fa & fb
+    if len(shared) != uses:
+        return None
+    ring_a = set(f[list(fa)].ravel().tolist()) - {a}
+    ring_b = set(f[list(fb)].ravel().tolist()) - {b}
+    opposite = set(f[list(shared)].ravel().tolist()) - {a, b}
+    if ring_a & ring_b != opposite:
+        return None
+    if border[a] and border[b] and uses != 1:
+        return None
+    if border[a] != border[b]:
+        options = [a] if border[a] else [b]
+    else:
+        options = [a, b]
+    ring = sorted((fa | fb) - shared)
+    if not ring:
+        return None
+    keep = _best_endpoint(v, f[ring], edge, options, min_dot)
+    if keep is None:
+        return None
+    return keep, ring, shared, ring_a | ring_b | {a, b}
+
+
+def _best_endpoint(v: np.ndarray, old: np.ndarray, edge: tuple[int, int], options: list[int],
+                   min_dot: float) -> int | None:
+    """The endpoint of ``options`` to collapse ``edge`` (a, b) onto that leaves the faces
+    ``old`` (K, 3) with the best smallest angle, none degenerate or turned by more than
+    ``arccos(min_dot)``; None when no endpoint qualifies."""
+    a, b = edge
+    old_n = np.cross(v[old[:, 1]] - v[old[:, 0]], v[old[:, 2]] - v[old[:, 0]])
+    old_n /= np.linalg.norm(old_n, axis=1, keepdims=True) + 1e-300
+    best: tuple[float, int] | None = None
+    for keep in options:
+        new = np.where((old == a) | (old == b), keep, old)
+        p = v[new]
+        normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+        norm = np.linalg.norm(normal, axis=1)
+        if np.any(norm <= 0):
+            continue
+        if np.einsum("ij,ij->i", normal / norm[:, None], old_n).min() < min_dot:
+            continue
+        score = float(_max_cos(p).max())
+        if best is None or score < best[0]:
+            best = (score, keep)
+    return None if best is None else best[1]
 
 
 def surface_distance(
