@@ -222,7 +222,7 @@ def _stand_in(tally: Tally, a: int, b: int, allowed: np.ndarray) -> int | None:
     try:
         deficit = tally.open_patches(np.union1d(p.row_patches(a), p.row_patches(b)))
         if len(deficit) == 0:
-            return None  # both redundant: remove_redundant handles it
+            return None  # both redundant: _remove_redundant handles it
         entries = p.patch_entries(deficit)
         entries = entries[allowed[p.entry_view[entries]]]
         fits = tally.counts_adding(entries) >= p.need[p.entry_patch[entries]]

@@ -7,7 +7,7 @@ A patch j is visible from viewpoint i when all four of the paper's conditions ho
 * FOD: the Euclidean distance from the camera centre to the patch centroid is within
   [fod_min, fod_max] (the same distance the sampling space is dilated by);
 * viewing angle: the angle beta between the patch's outward normal and the ray from the centroid
-  to the camera is strictly below 90 degrees and at most ``max_incidence``;
+  to the camera is strictly below 90 degrees and at most ``max_incidence_deg``;
 * occlusion: the segment from the camera centre to the centroid meets no other part of the
   surface (Embree ray cast against the true target surface: the first hit is no nearer than
   the centroid, less a per-patch tolerance for how far the patch lies off that surface).

@@ -19,8 +19,9 @@ a grid of spacing h (a quarter of the patch edge), the unsigned distance d to th
 to the top or sides of the grid; marching cubes on (d - h) over the exterior, negative elsewhere,
 gives a closed surface offset by h outward from the visible surface: gaps narrower than 2 h close,
 thin walls become slabs of thickness 2 h, everything enclosed is filled. It is closed on the ground
-by a cap at z ~ 0, which the patch stage drops after remeshing (as it drops the ground faces of
-any target): remeshing a closed surface leaves no boundary to crowd small triangles against.
+by a cap at z ~ 0, which :mod:`vpsim.scene.patches` drops after remeshing (as it drops the ground
+faces of any target): remeshing a closed surface leaves no boundary to crowd small triangles
+against.
 """
 
 from __future__ import annotations
