@@ -12,9 +12,7 @@ import trimesh
 
 from vpsim.core.errors import InputError
 from vpsim.core.settings import SceneSettings
-from vpsim.eval.stage import (
-    METRICS_SCHEMA,
-    PATCH_COLUMNS,
+from vpsim.eval.metrics import (
     SurfaceIndex,
     crop,
     distances,
@@ -24,9 +22,9 @@ from vpsim.eval.stage import (
     point_to_mesh_distance,
     pose_errors,
     precision_recall_f,
-    run_evaluation,
     surface_samples,
 )
+from vpsim.eval.stage import METRICS_SCHEMA, PATCH_COLUMNS, run_evaluation
 from vpsim.scene.stage import build_scene, load_scene
 
 SAMPLES = 20_000
