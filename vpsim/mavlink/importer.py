@@ -19,6 +19,7 @@ import numpy as np
 
 from vpsim.core import artifacts
 from vpsim.core.errors import InputError
+from vpsim.core.records import PlanRecord
 from vpsim.core.settings import CameraSettings, PlanSettings, SceneFile
 from vpsim.mavlink.constants import QGC_FIRMWARE_ARDUPILOT
 from vpsim.mavlink.files import MissionFile, read_mission_file
@@ -33,18 +34,17 @@ IMPORT_ALGORITHM_VERSION = 1
 def settings_from_plan(plan_path: Path) -> tuple[CameraSettings, PlanSettings]:
     """The camera (its exact K) and plan settings a plan.json was made with, e.g. to score an
     imported mission like that plan."""
-    plan_path = artifacts.plan_json_path(plan_path)
-    data = artifacts.read_record(plan_path, artifacts.PLAN_SCHEMA)
+    plan = PlanRecord.read(plan_path)
     try:
-        cam = data["camera"]
+        cam = plan.camera or {}
         camera = CameraSettings(int(cam["width"]), int(cam["height"]), None, float(cam["fx"]),
                                 float(cam["fy"]), float(cam["cx"]), float(cam["cy"]))
         names = {f.name for f in dataclasses.fields(PlanSettings)}
-        settings = PlanSettings(**{k: v for k, v in data.get("settings", {}).items()
+        settings = PlanSettings(**{k: v for k, v in (plan.settings or {}).items()
                                    if k in names})
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"plan.json lacks or mangles its camera or settings ({exc!r})",
-                         plan_path) from exc
+                         plan.path) from exc
     return camera, settings
 
 
@@ -112,8 +112,7 @@ def import_mission(mission_path: Path, scene_dir: Path, out_dir: Path, home: Hom
                                          scene.info.get("input_hash"),
                                          dataclasses.asdict(camera), dataclasses.asdict(settings),
                                          IMPORT_ALGORITHM_VERSION)
-    if artifacts.current_record(plan_path, artifacts.PLAN_SCHEMA, input_hash) is not None:
-        log.info("imported plan is up to date: %s", plan_path)
+    if PlanRecord.current(plan_path, input_hash, "imported plan") is not None:
         return plan_path
     result, intrinsics = _scored_plan(replayed, scene, camera, settings, out_dir)
     write_plan(out_dir, scene, intrinsics, settings, result, input_hash)
