@@ -259,12 +259,11 @@ def test_a_route_that_cannot_be_planned_is_an_input_error_naming_the_plan(box_pl
     from vpsim.core.errors import InputError
     from vpsim.core.settings import FlySettings
     from vpsim.fly.control import QuadParams
-    from vpsim.fly.stage import Mission, load_plan
+    from vpsim.fly.tour import load_plan, plan_tour
 
     plan = load_plan(box_plan)
-    mission = Mission(plan, box_plan, FlySettings(safety_margin_m=float("nan")), QuadParams())
     with pytest.raises(InputError, match="no route: safety margin") as caught:
-        mission.route()
+        plan_tour(plan, FlySettings(safety_margin_m=float("nan")), QuadParams())
     assert str(plan.path) in str(caught.value)
 
 

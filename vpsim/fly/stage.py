@@ -1,51 +1,33 @@
 """The fly stage: a simulated gimballed quadrotor flies plan.json and captures calibrated images.
 
-Route (TSP order, collision-free legs) -> PyBullet flight leg by leg -> at each viewpoint the
-body turns and the gimbal points the camera along the planned direction with zero roll; once
-settled, the camera pose is read from the simulation and the view is rendered with exactly the
-plan's intrinsics (scaled by ``image_scale``). Writes images/, masks/, captures.json,
-telemetry.csv, route.json and route.png.
+Route (TSP order, collision-free legs; ``vpsim.fly.tour``) -> PyBullet flight leg by leg
+(``vpsim.fly.session``) -> at each viewpoint the body turns and the gimbal points the camera
+along the planned direction with zero roll; once settled, the camera pose is read from the
+simulation and the view is rendered with exactly the plan's intrinsics (scaled by
+``image_scale``). Writes images/, masks/, captures.json, telemetry.csv, route.json and
+route.png.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import logging
 import time
-from collections.abc import Callable
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from vpsim.core import artifacts
-from vpsim.core.camera import camera_centre
 from vpsim.core.progress import progress
 from vpsim.core.settings import FlySettings
-from vpsim.fly.control import (
-    CascadedController,
-    QuadParams,
-    QuadState,
-    body_position_for_camera,
-    gimbal_angles,
-    yaw_for_direction,
-)
+from vpsim.fly.control import QuadParams
 from vpsim.fly.route import route_figure
-from vpsim.fly.tour import LoadedPlan, PlannedView, Tour, flight_limits, load_plan, plan_tour
-from vpsim.fly.wind import Wind
+from vpsim.fly.session import CAPTURES_SCHEMA, LANDING_HEIGHT_M, FlightOutcome, FlightSession
+from vpsim.fly.tour import Tour, load_plan
 
 log = logging.getLogger(__name__)
 
-CAPTURES_SCHEMA = artifacts.CAPTURES_SCHEMA
 FLY_ALGORITHM_VERSION = 1
-LANDING_HEIGHT_M = 0.15  # the flight ends hovering this low over the take-off point
-ACCELERATION_MPS2 = 1.5  # of the setpoint's speed profile (gentle, as for photography)
-
-TELEMETRY_COLUMNS = ["time_s", "x", "y", "z", "roll_deg", "pitch_deg", "yaw_deg", "vx", "vy",
-                     "vz", "gimbal_yaw_deg", "gimbal_roll_deg", "gimbal_pitch_deg",
-                     "rotor1_rad_s", "rotor2_rad_s", "rotor3_rad_s", "rotor4_rad_s", "leg"]
 
 
 def run_flight(plan_path: Path, out_dir: Path, settings: FlySettings,
@@ -53,8 +35,8 @@ def run_flight(plan_path: Path, out_dir: Path, settings: FlySettings,
     """Fly the plan; write the flight folder into ``out_dir``; return captures.json's path.
 
     Skipped when captures.json exists for the same plan and settings and the files it lists
-    are as they were written (``flight_outputs``). Images are written one by one (atomically),
-    captures.json last, so a killed flight leaves no captures.json.
+    are as they were written (``session.flight_outputs``). Images are written one by one
+    (atomically), captures.json last, so a killed flight leaves no captures.json.
     """
     settings.validate()
     params = params or QuadParams()
@@ -67,320 +49,52 @@ def run_flight(plan_path: Path, out_dir: Path, settings: FlySettings,
         log.info("flight is up to date: %s", captures_path)
         return captures_path
     wall_start = time.perf_counter()
-    mission = Mission(plan, out_dir, settings, params)
-    record = mission.fly()
-    record["input_hash"] = input_hash
-    record["summary"]["wall_time_s"] = time.perf_counter() - wall_start
-    record["summary"]["realtime_factor"] = (record["summary"]["sim_time_s"]
-                                            / record["summary"]["wall_time_s"])
-    record["outputs"] = flight_outputs(out_dir, record)
+    session = FlightSession(plan, out_dir, settings, params)
+    outcome = fly_tour(session, session.plan_tour())
+    record = session.captures_record(outcome, input_hash, time.perf_counter() - wall_start)
     artifacts.write_json(captures_path, record)
     return captures_path
 
 
-def flight_outputs(out_dir: Path, record: dict) -> dict[str, str]:
-    """captures.json's "outputs" (see vpsim.core.artifacts): the digests of every image and mask
-    it lists and of the telemetry, route and route figure it names (those written)."""
-    names = [c[key] for c in record["captures"] for key in ("image", "mask") if c.get(key)]
-    names += [record[key] for key in ("telemetry", "route", "route_figure") if record.get(key)]
-    return artifacts.output_digests(out_dir, [out_dir / n for n in names
-                                              if (out_dir / n).is_file()])
-
-
-class Mission:
-    """One flight of a plan: route, simulation, capture.
-
-    ``on_step(sim_time_s, state)``, when given, is called at every control step of a leg
-    (after the telemetry row is logged, before the physics steps); returning True ends the
-    leg at once, as not settled (``vpsim.mavlink.sitl`` uses it to serve MAVLink during the flight).
-    """
-
-    def __init__(self, plan: LoadedPlan, out_dir: Path, settings: FlySettings,
-                 params: QuadParams,
-                 on_step: Callable[[float, QuadState], bool] | None = None) -> None:
-        self.plan = plan
-        self.on_step = on_step
-        self.out_dir = out_dir
-        self.settings = settings
-        self.params = params
-        self.rng = np.random.default_rng(settings.seed)
-        limits = flight_limits(plan, settings, params)
-        self.min_altitude, self.margin = limits.min_altitude_m, limits.margin_m
-        self.telemetry: list[list[float]] = []
-        self.render_wall_s = 0.0
-
-    def route(self) -> Tour:
-        """The tour this flight flies (:func:`vpsim.fly.tour.plan_tour`)."""
-        return plan_tour(self.plan, self.settings, self.params)
-
-    # -- flight -------------------------------------------------------------------------
-    def _start_simulation(self, takeoff: np.ndarray) -> None:
-        """The PyBullet world with the drone at rest over ``takeoff`` (3,), the renderer, the
-        controller and the wind."""
-        from vpsim.fly.sim.render import Renderer
-        from vpsim.fly.sim.world import SimWorld
-
-        s = self.settings
-        world = SimWorld(self.params, s.physics_hz, start_position=takeoff + [0, 0, 0.05])
-        try:
-            renderer = Renderer(world.client, self.plan.scene, seed=s.seed)
-        except BaseException:
-            world.close()
-            raise
-        self.world, self.renderer = world, renderer
-        self.controller = CascadedController(self.params, 1.0 / s.control_hz)
-        self.wind = Wind(s.wind_mps, s.wind_direction_deg, s.gust_mps, s.gust_time_s, s.seed)
-        self.steps_per_control = s.physics_hz // s.control_hz
-        self.rotors = np.zeros(4)
-
-    def fly(self) -> dict:
-        s = self.settings
-        flyable, route, skipped = self.route()
-        artifacts.write_json(self.out_dir / "route.json", route.to_json())
-        route_figure(route, self.plan.scene.target,
-                     np.array([v.position for v in flyable]).reshape(-1, 3),
-                     np.array([v.direction for v in flyable]).reshape(-1, 3),
-                     self.out_dir / "route.png")
-        missed = [{"viewpoint_id": flyable[int(i)].id, "reason": "unreachable: no free path"}
-                  for i in route.unreachable]
-        self._start_simulation(route.takeoff)
-        world, renderer = self.world, self.renderer
-        captures = []
-        flight_start = time.perf_counter()
-        try:
-            order = [int(i) for i in route.order]
-            with progress(len(order), "flight", "view") as bar:
-                for leg_index, leg in enumerate(route.legs[:-1]):
-                    view = flyable[order[leg_index]]
-                    ok = self._fly_leg(leg, view.direction, leg_index,
-                                       hold=True, timeout_extra=s.capture_timeout_s)
-                    if ok:
-                        captures.append(self._capture(view))
-                    else:
-                        log.warning("viewpoint %d missed: did not settle within the timeout",
-                                    view.id)
-                        missed.append({"viewpoint_id": view.id, "reason":
-                                       f"did not settle within {s.capture_timeout_s} s"})
-                    bar.update(1)
-            home = np.array(route.legs[-1], dtype=float)
-            home[-1, 2] = max(home[-1, 2], LANDING_HEIGHT_M)
-            self._fly_leg(home, None, len(route.legs) - 1, hold=False,
-                          timeout_extra=s.capture_timeout_s)
-            sim_time = world.time_s
-            self.flight_wall_s = time.perf_counter() - flight_start
-        finally:
-            renderer.close()
-            world.close()
-        self._write_telemetry()
-        return self._record(captures, missed, skipped, route, sim_time)
-
-    def _fly_leg(self, polyline: np.ndarray, direction: np.ndarray | None, leg: int,
-                 hold: bool, timeout_extra: float) -> bool:
-        """Fly the camera along ``polyline`` (K, 3), segment by segment with a smooth speed
-        profile (the controller gets the setpoint's velocity and acceleration), turning to
-        look along ``direction`` (level ahead when None). With ``hold``, then wait at the end
-        until settled (True) or until the timeout (False)."""
-        s = self.settings
-        profile = PathProfile(polyline, s.cruise_speed_mps, ACCELERATION_MPS2)
-        look = direction
-        if look is None:
-            look = _level(self.world.state().rotation[:, 0])
-        yaw = yaw_for_direction(look)
-        start = self.world.time_s
-        deadline = start + profile.duration_s + timeout_extra
-        end = profile.points[-1]
-        while True:
-            t = self.world.time_s - start
-            camera_target, velocity, acceleration = profile.at(t)
-            state = self.world.state()
-            gimbal_target = gimbal_angles(state.rotation, look, self.params)
-            body_target = body_position_for_camera(self.params, camera_target, state.rotation,
-                                                   gimbal_target)
-            self.rotors = self.controller.update(state, body_target, yaw, s.cruise_speed_mps,
-                                                 velocity, acceleration)
-            self._log(state, leg)
-            if self.on_step is not None and self.on_step(self.world.time_s, state):
-                return False
-            for _ in range(self.steps_per_control):
-                self.world.step(self.rotors, gimbal_target, self.wind.velocity(self.world.time_s))
-            if t >= profile.duration_s:
-                if not hold:
-                    return True
-                if self._settled(end, look):
-                    return True
-            if self.world.time_s > deadline:
-                return False
-
-    def _settled(self, camera_position: np.ndarray, direction: np.ndarray) -> bool:
-        """Camera within the position threshold, slow, and its optical axis within the angle
-        threshold of the planned direction."""
-        s = self.settings
-        state = self.world.state()
-        rotation, translation = self.world.camera_pose()
-        position = camera_centre(rotation, translation)
-        axis_error = np.degrees(np.arccos(np.clip(rotation[2] @ direction, -1.0, 1.0)))
-        return (np.linalg.norm(position - camera_position) <= s.settle_position_m
-                and np.linalg.norm(state.velocity) <= s.settle_velocity_mps
-                and axis_error <= s.settle_gimbal_deg)
-
-    # -- capture ------------------------------------------------------------------------
-    def _capture(self, view: PlannedView) -> dict:
-        s = self.settings
-        rotation, translation = self.world.camera_pose()
-        distortion = ((s.distortion_k1, s.distortion_k2)
-                      if (s.distortion_k1 or s.distortion_k2) else None)
-        start = time.perf_counter()
-        frame = self.renderer.render(self.plan.intrinsics, rotation, translation, distortion)
-        self.render_wall_s += time.perf_counter() - start
-        name = f"vp_{view.id:04d}.png"
-        artifacts.write_bytes(self.out_dir / "images" / name, _png(frame.rgb[:, :, ::-1]))
-        artifacts.write_bytes(self.out_dir / "masks" / name,
-                              _png(frame.mask.astype(np.uint8) * 255))
-        position = camera_centre(rotation, translation)
-        tel_position = position + self.rng.normal(
-            0.0, [s.gnss_noise_m, s.gnss_noise_m, s.gnss_vertical_noise_m])
-        tel_rotation = _perturb(rotation, np.radians(s.attitude_noise_deg), self.rng)
-        axis_error = np.degrees(np.arccos(np.clip(rotation[2] @ view.direction, -1.0, 1.0)))
-        return {
-            "viewpoint_id": view.id,
-            "image": f"images/{name}",
-            "mask": f"masks/{name}",
-            "planned": {"position": view.position, "direction": view.direction},
-            "actual": {"position": position,
-                       "cam_from_world": {"R": rotation, "t": translation}},
-            "telemetry": {"position": tel_position,
-                          "cam_from_world": {"R": tel_rotation, "t": -tel_rotation @ tel_position}},
-            "time_s": self.world.time_s,
-            "error": {"position_m": float(np.linalg.norm(position - view.position)),
-                      "direction_deg": float(axis_error)},
-        }
-
-    # -- records ------------------------------------------------------------------------
-    def _log(self, state, leg: int) -> None:
-        r = state.rotation
-        roll = np.degrees(np.arctan2(r[2, 1], r[2, 2]))
-        pitch = np.degrees(-np.arcsin(np.clip(r[2, 0], -1.0, 1.0)))
-        yaw = np.degrees(np.arctan2(r[1, 0], r[0, 0]))
-        self.telemetry.append([self.world.time_s, *state.position, roll, pitch, yaw,
-                               *state.velocity, *np.degrees(self.world.gimbal()), *self.rotors,
-                               leg])
-
-    def _write_telemetry(self) -> None:
-        buffer = io.StringIO()
-        writer = csv.writer(buffer)
-        writer.writerow(TELEMETRY_COLUMNS)
-        for row in self.telemetry:
-            writer.writerow([f"{v:.6g}" for v in row[:-1]] + [int(row[-1])])
-        artifacts.write_bytes(self.out_dir / "telemetry.csv", buffer.getvalue().encode())
-
-    def _record(self, captures: list[dict], missed: list[dict], skipped: list[dict], route,
-                sim_time: float) -> dict:
-        s = self.settings
-        k = self.plan.intrinsics
-        pos_err = [c["error"]["position_m"] for c in captures]
-        dir_err = [c["error"]["direction_deg"] for c in captures]
-        return {
-            "schema": CAPTURES_SCHEMA,
-            "plan": artifacts.relative_path(self.plan.path, self.out_dir),
-            "camera": k.to_json(),
-            "distortion": ({"model": "opencv_radial", "k1": s.distortion_k1,
-                            "k2": s.distortion_k2} if (s.distortion_k1 or s.distortion_k2)
-                           else None),
-            "image_scale": s.image_scale,
-            "captures": captures,
-            "missed": missed,
-            "skipped": skipped,
-            "route": "route.json",
-            "route_figure": "route.png",
-            "telemetry": "telemetry.csv",
-            "summary": {
-                "n_planned": len(self.plan.views),
-                "n_captured": len(captures),
-                "n_missed": len(missed),
-                "n_skipped": len(skipped),
-                "route_length_m": route.length_m,
-                "sim_time_s": sim_time,
-                # the flight loop's wall time without rendering, and the rendering's
-                "simulation_wall_s": self.flight_wall_s - self.render_wall_s,
-                "render_wall_s": self.render_wall_s,
-                "simulation_realtime_factor": sim_time / max(1e-9, self.flight_wall_s
-                                                             - self.render_wall_s),
-                "position_error_m": artifacts.summary_stats(pos_err),
-                "direction_error_deg": artifacts.summary_stats(dir_err),
-            },
-            "settings": dataclasses.asdict(s),
-            "vehicle": dataclasses.asdict(self.params),
-        }
-
-
-class PathProfile:
-    """A setpoint moving along a polyline (K, 3): each straight segment is flown with a
-    trapezoidal speed profile (accelerate at ``accel``, cruise at ``speed``, decelerate to a
-    stop at its end), so corners are taken at rest and the path is followed exactly."""
-
-    def __init__(self, points: np.ndarray, speed: float, accel: float) -> None:
-        points = np.asarray(points, dtype=float).reshape(-1, 3)
-        keep = np.concatenate([[True], np.linalg.norm(np.diff(points, axis=0), axis=1) > 1e-9])
-        self.points = points[keep]
-        self.speed, self.accel = speed, accel
-        lengths = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
-        self.lengths = lengths
-        self.durations = np.array([self._duration(length) for length in lengths])
-        self.starts = np.concatenate([[0.0], np.cumsum(self.durations)])
-        self.duration_s = float(self.starts[-1])
-
-    def _duration(self, length: float) -> float:
-        ramp = self.speed / self.accel
-        if length >= self.speed * ramp:  # reaches cruise speed
-            return length / self.speed + ramp
-        return 2.0 * np.sqrt(length / self.accel)
-
-    def _along(self, length: float, t: float) -> tuple[float, float, float]:
-        """Distance, speed and acceleration at time t of a segment of this length."""
-        a = self.accel
-        v = min(self.speed, np.sqrt(length * a))  # peak speed
-        ramp = v / a
-        total = self._duration(length)
-        if t <= ramp:
-            return 0.5 * a * t * t, a * t, a
-        if t <= total - ramp:
-            return 0.5 * a * ramp * ramp + v * (t - ramp), v, 0.0
-        r = max(0.0, total - t)
-        return length - 0.5 * a * r * r, a * r, -a
-
-    def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Position (3,), velocity (3,) and acceleration (3,) of the setpoint at time t."""
-        zero = np.zeros(3)
-        if len(self.lengths) == 0 or t >= self.duration_s:
-            return self.points[-1], zero, zero
-        i = int(np.searchsorted(self.starts, t, side="right")) - 1
-        i = min(max(i, 0), len(self.lengths) - 1)
-        unit = (self.points[i + 1] - self.points[i]) / self.lengths[i]
-        distance, speed, accel = self._along(self.lengths[i], t - self.starts[i])
-        return self.points[i] + distance * unit, speed * unit, accel * unit
-
-
-def _level(forward: np.ndarray) -> np.ndarray:
-    """A horizontal unit direction along ``forward``'s heading."""
-    d = np.array([forward[0], forward[1], 0.0])
-    n = np.linalg.norm(d)
-    return d / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
-
-
-def _perturb(rotation: np.ndarray, std_rad: float, rng: np.random.Generator) -> np.ndarray:
-    """``rotation`` (3, 3) composed with a small random rotation (per-axis std ``std_rad``)."""
-    w = rng.normal(0.0, std_rad, 3)
-    angle = float(np.linalg.norm(w))
-    if angle < 1e-15:
-        return rotation.copy()
-    noise, _ = cv2.Rodrigues(w)
-    return noise @ rotation
-
-
-def _png(image: np.ndarray) -> bytes:
-    ok, data = cv2.imencode(".png", image)
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    return data.tobytes()
-
-
+def fly_tour(session: FlightSession, tour: Tour) -> FlightOutcome:
+    """Write the tour's route.json and route.png, fly it (a settled capture at each flyable
+    view, in the route's order, then back over the take-off point) and write telemetry.csv.
+    Closes the session."""
+    s = session.settings
+    flyable, route, skipped = tour
+    artifacts.write_json(session.out_dir / "route.json", route.to_json())
+    route_figure(route, session.plan.scene.target,
+                 np.array([v.position for v in flyable]).reshape(-1, 3),
+                 np.array([v.direction for v in flyable]).reshape(-1, 3),
+                 session.out_dir / "route.png")
+    missed = [{"viewpoint_id": flyable[int(i)].id, "reason": "unreachable: no free path"}
+              for i in route.unreachable]
+    session.start(route.takeoff)
+    captures = []
+    flight_start = time.perf_counter()
+    try:
+        order = [int(i) for i in route.order]
+        with progress(len(order), "flight", "view") as bar:
+            for leg_index, leg in enumerate(route.legs[:-1]):
+                view = flyable[order[leg_index]]
+                ok = session.fly_leg(leg, view.direction, leg_index,
+                                     hold=True, timeout_extra=s.capture_timeout_s)
+                if ok:
+                    captures.append(session.capture(view))
+                else:
+                    log.warning("viewpoint %d missed: did not settle within the timeout",
+                                view.id)
+                    missed.append({"viewpoint_id": view.id, "reason":
+                                   f"did not settle within {s.capture_timeout_s} s"})
+                bar.update(1)
+        home = np.array(route.legs[-1], dtype=float)
+        home[-1, 2] = max(home[-1, 2], LANDING_HEIGHT_M)
+        session.fly_leg(home, None, len(route.legs) - 1, hold=False,
+                        timeout_extra=s.capture_timeout_s)
+        sim_time = session.time_s
+        flight_wall_s = time.perf_counter() - flight_start
+    finally:
+        session.close()
+    session.write_telemetry()
+    return FlightOutcome(captures, missed, skipped, route, len(session.plan.views), sim_time,
+                         flight_wall_s)

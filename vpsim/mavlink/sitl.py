@@ -159,13 +159,12 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from vpsim import __version__
 from vpsim.core import artifacts
-from vpsim.core.camera import camera_centre
 from vpsim.core.errors import InputError
 from vpsim.core.settings import FlySettings
 from vpsim.fly.control import QuadParams, QuadState
 from vpsim.fly.route import Route, polyline_length, route_figure
-from vpsim.fly.stage import LANDING_HEIGHT_M, Mission, flight_outputs
-from vpsim.fly.tour import LoadedPlan, PlannedView, airspace, flight_limits, load_plan, obstacle_map
+from vpsim.fly.session import LANDING_HEIGHT_M, FlightOutcome, FlightSession
+from vpsim.fly.tour import LoadedPlan, PlannedView, airspace, load_plan, obstacle_map
 from vpsim.mavlink.constants import (
     AMSL_FRAMES,
     CMD_DO_CHANGE_SPEED,
@@ -590,30 +589,31 @@ def _first_unreadable(items: list[MissionItem], home: Home) -> int:
 
 # -- the flight ---------------------------------------------------------------------------------
 
-class SitlFlight(Mission):
-    """:class:`vpsim.fly.stage.Mission` kept alive for a vehicle: one PyBullet world from start-up
-    on, legs flown on command (its controller, settle logic, renderer, capture writing,
-    telemetry and flight record), the drone resting on the launch point until it takes off."""
+class SitlFlight:
+    """A :class:`vpsim.fly.session.FlightSession` kept alive for a vehicle: one PyBullet world
+    from start-up on, legs flown on command, the drone resting on the launch point until it
+    takes off; the obstacle map the legs are checked against, the legs flown and the point
+    the camera holds."""
 
     def __init__(self, plan: LoadedPlan, out_dir: Path, settings: FlySettings,
                  params: QuadParams, on_step: Callable[[float, QuadState], bool]) -> None:
-        super().__init__(plan, out_dir, settings, params, on_step=on_step)
-        space = airspace(plan, flight_limits(plan, settings, params))
+        self.session = FlightSession(plan, out_dir, settings, params, on_step=on_step)
+        self.plan = plan
+        self.margin = self.session.limits.margin_m
+        space = airspace(plan, self.session.limits)
         self.obstacle = space.obstacle
         self.launch = space.takeoff(plan)
         # where the climb from the launch point ends (route._climb_point for z = 0)
         self.climb = np.array([self.launch[0], self.launch[1],
-                               max(self.min_altitude, self.margin)])
+                               max(self.session.limits.min_altitude_m, self.margin)])
         self.look = np.array([1.0, 0.0, 0.0])
         self.stop: np.ndarray | None = None  # the point the camera holds (None: on the ground)
         self.legs: list[np.ndarray] = []
         self.leg_index = 0
-        self.flight_wall_s = 0.0
-        self._start_simulation(self.launch)  # last: what it acquires, it releases on failure
+        self.session.start(self.launch)  # last: what it acquires, it releases on failure
 
     def camera_position(self) -> np.ndarray:
-        rotation, translation = self.world.camera_pose()
-        return camera_centre(rotation, translation)
+        return self.session.camera_position()
 
     def cover(self, points: np.ndarray) -> None:
         """Make the obstacle map cover ``points`` (K, 3) with room for detours (rebuilt over
@@ -624,8 +624,7 @@ class SitlFlight(Mission):
             - self.margin
         if np.all((points >= lo) & (points <= hi)):
             return
-        self.obstacle, _ = obstacle_map(self.plan, flight_limits(self.plan, self.settings,
-                                                                 self.params),
+        self.obstacle, _ = obstacle_map(self.plan, self.session.limits,
                                         np.vstack([points, self.launch[None]]))
 
     def fly_path(self, path: np.ndarray, look: np.ndarray | None, hold: bool,
@@ -634,26 +633,26 @@ class SitlFlight(Mission):
         None); with ``hold`` wait until settled. True when it got there (settled)."""
         path = np.asarray(path, dtype=np.float64).reshape(-1, 3)
         if look is None:
-            state = self.world.state()
+            state = self.session.state()
             look = np.array([state.rotation[0, 0], state.rotation[1, 0], 0.0])
             look = look / np.linalg.norm(look) if np.linalg.norm(look) > 1e-9 \
                 else np.array([1.0, 0.0, 0.0])
         self.legs.append(path)
         self.look = np.asarray(look, dtype=np.float64)
         self.stop = path[-1].copy()
-        ok = self._fly_leg(path, self.look, self.leg_index, hold, timeout_extra)
+        ok = self.session.fly_leg(path, self.look, self.leg_index, hold, timeout_extra)
         self.leg_index += 1
         return ok
 
     def settled_at(self, point: np.ndarray, direction: np.ndarray) -> bool:
         """Whether the camera is settled on ``point`` looking along ``direction``."""
-        return self._settled(np.asarray(point, float), np.asarray(direction, float))
+        return self.session.settled(np.asarray(point, float), np.asarray(direction, float))
 
     def hover(self) -> None:
         """One control step holding the camera on ``stop``, looking along ``look``."""
         point = self.stop if self.stop is not None else self.camera_position()
-        self._fly_leg(np.array([point, point]), self.look, self.leg_index, hold=False,
-                      timeout_extra=0.0)
+        self.session.fly_leg(np.array([point, point]), self.look, self.leg_index, hold=False,
+                             timeout_extra=0.0)
 
     def clearance(self, path: np.ndarray) -> float:
         """The least clearance (m, a lower bound; 0 inside) from the target along ``path``."""
@@ -689,32 +688,31 @@ class SitlFlight(Mission):
             middle = np.array([anchor[-1], self.climb])
         return np.vstack([anchor[:1], middle, landing[None]])
 
-    def capture(self, view: PlannedView) -> dict:
-        return self._capture(view)
-
-    def record(self, captures: list[dict], missed: list[dict], skipped: list[dict],
-               views: list[PlannedView], sim_time: float) -> dict:
-        """Write telemetry.csv, route.json (the legs flown) and route.png; the captures.json
-        record of :meth:`vpsim.fly.stage.Mission._record`."""
-        self._write_telemetry()
+    def finish(self, captures: list[dict], missed: list[dict], skipped: list[dict],
+               views: list[PlannedView], flight_wall_s: float) -> FlightOutcome:
+        """Write telemetry.csv, route.json (the legs flown) and route.png; the flight's
+        outcome for the captures.json record (``views``: the mission's captures)."""
+        session = self.session
+        session.write_telemetry()
         legs = self.legs or [np.array([self.launch, self.launch])]
         captured = {c["viewpoint_id"] for c in captures}
+        sim_time = session.time_s
         route = Route(takeoff=self.launch,
                       order=np.array([k for k, v in enumerate(views) if v.id in captured],
                                      dtype=np.int64),
                       legs=legs, length_m=float(sum(polyline_length(leg) for leg in legs)),
                       est_time_s=float(sim_time), straight=[len(leg) <= 2 for leg in legs],
-                      cruise_speed_mps=self.settings.cruise_speed_mps, stop_time_s=0.0)
-        artifacts.write_json(self.out_dir / "route.json", route.to_json())
+                      cruise_speed_mps=session.settings.cruise_speed_mps, stop_time_s=0.0)
+        artifacts.write_json(session.out_dir / "route.json", route.to_json())
         route_figure(route, self.plan.scene.target,
                      np.array([v.position for v in views]).reshape(-1, 3),
                      np.array([v.direction for v in views]).reshape(-1, 3),
-                     self.out_dir / "route.png")
-        return self._record(captures, missed, skipped, route, sim_time)
+                     session.out_dir / "route.png")
+        return FlightOutcome(captures, missed, skipped, route, len(views), sim_time,
+                             flight_wall_s)
 
     def close(self) -> None:
-        self.renderer.close()
-        self.world.close()
+        self.session.close()
 
 
 # -- the vehicle --------------------------------------------------------------------------------
@@ -899,7 +897,7 @@ class SitlVehicle:
     @property
     def clock_s(self) -> float:
         """Time since boot (s): simulated while the simulation steps, wall time otherwise."""
-        return self._idle_s + self.flight.world.time_s
+        return self._idle_s + self.flight.session.time_s
 
     def stop(self) -> None:
         """Ask :meth:`serve` to end (thread-safe: a flag; a flight returns to launch first)."""
@@ -1114,7 +1112,7 @@ class SitlVehicle:
                 int(round((rel + self.home.alt_m) * 1000.0)), int(round(rel * 1000.0)))
 
     def _send_position(self) -> None:
-        state = self.flight.world.state()
+        state = self.flight.session.state()
         lat, lon, alt, rel = self._geodetic(state.position)
         v = state.velocity
         ned = _ENU_TO_NED @ state.rotation @ _FLU_TO_FRD
@@ -1124,7 +1122,7 @@ class SitlVehicle:
             int(round(v[0] * 100)), int(round(-v[2] * 100)), int(round(heading * 100)) % 36000))
 
     def _send_attitude(self) -> None:
-        state = self.flight.world.state()
+        state = self.flight.session.state()
         m = _ENU_TO_NED @ state.rotation @ _FLU_TO_FRD
         roll = math.atan2(m[2, 1], m[2, 2])
         pitch = math.asin(max(-1.0, min(1.0, -m[2, 0])))
@@ -1539,7 +1537,7 @@ class SitlVehicle:
     # -- flying ----------------------------------------------------------------------------
 
     def _on_step(self, sim_time_s: float, state: QuadState) -> bool:
-        """Mission.on_step: serve MAVLink at every control step (paced to the wall clock when
+        """FlightSession.on_step: serve MAVLink at every control step (paced to the wall clock when
         asked); True interrupts the leg (a command changed the plan)."""
         if self._pace:
             target = self._pace_wall0 + (sim_time_s - self._pace_sim0)
@@ -1605,7 +1603,7 @@ class SitlVehicle:
     def _link_event(self, event: str, silent_s: float, action: str | None) -> None:
         """Record a link loss or its end for captures.json: simulated ``time_s``, the
         wall-clock seconds ``silent_s`` since the last HEARTBEAT, mode and item."""
-        record = {"event": f"data link {event}", "time_s": self.flight.world.time_s,
+        record = {"event": f"data link {event}", "time_s": self.flight.session.time_s,
                   "silent_s": round(silent_s, 3), "mode": MODE_NAMES[self.mode],
                   "seq": self.current_seq}
         if action is not None:
@@ -1615,7 +1613,7 @@ class SitlVehicle:
     def _set_pace(self, on: bool) -> None:
         self._pace = on
         self._pace_wall0 = time.perf_counter()
-        self._pace_sim0 = self.flight.world.time_s
+        self._pace_sim0 = self.flight.session.time_s
 
     def _set_mode(self, mode: int, paced: bool, interruptible: bool) -> None:
         self.mode = mode
@@ -1668,8 +1666,7 @@ class SitlVehicle:
         self.armed = False
         self._statustext(mavlink.MAV_SEVERITY_INFO, "landed and disarmed")
         if self._flown is not None:
-            self.flight.flight_wall_s = time.perf_counter() - wall_start
-            self._write_flight()
+            self._write_flight(time.perf_counter() - wall_start)
 
     def _takeoff(self, altitude: float) -> tuple:
         self._set_mode(TAKEOFF, self.realtime, True)
@@ -1684,13 +1681,13 @@ class SitlVehicle:
 
     def _hold(self) -> tuple:
         self._set_mode(HOLD, True, True)
-        start = self.flight.world.time_s
+        start = self.flight.session.time_s
         while True:
             if self._pending is not None:
                 action, self._pending = self._pending, None
                 self._interrupt = False
                 return action
-            if self.flight.world.time_s - start > HOLD_TIMEOUT_S:
+            if self.flight.session.time_s - start > HOLD_TIMEOUT_S:
                 self._statustext(mavlink.MAV_SEVERITY_WARNING, "hold timed out: returning")
                 return ("rtl",)
             self.flight.hover()
@@ -1732,7 +1729,6 @@ class SitlVehicle:
             items, steps, notes = snapshot
             views = [PlannedView(s.seq, s.position, s.direction) for s in steps
                      if s.kind == "capture"]
-            self.flight.plan = dataclasses.replace(self.plan, views=views)
             self.flight.cover(np.array([s.position for s in steps
                                         if s.kind != "speed"]).reshape(-1, 3))
             self._flown = {"items": items, "steps": steps, "notes": notes, "views": views,
@@ -1752,8 +1748,7 @@ class SitlVehicle:
                 self.current_seq = step.seq
                 self._send_mission_current()
             if step.kind == "speed":
-                self.flight.settings = dataclasses.replace(self.flight.settings,
-                                                           cruise_speed_mps=step.value)
+                self.flight.session.set_cruise_speed(step.value)
                 continue
             if step.kind == "rtl":
                 self._reached(step.seq)
@@ -1794,8 +1789,8 @@ class SitlVehicle:
                 self._capture(step, ok, flown)
                 continue
             if step.value > 0:
-                end = self.flight.world.time_s + step.value
-                while self.flight.world.time_s < end:
+                end = self.flight.session.time_s + step.value
+                while self.flight.session.time_s < end:
                     self.flight.hover()
                     if self._take_interrupt():
                         return self._after_interrupt(steps, index)
@@ -1841,7 +1836,7 @@ class SitlVehicle:
             flown["missed"].append({"viewpoint_id": step.seq, "reason": reason})
             self._statustext(mavlink.MAV_SEVERITY_WARNING, f"capture {step.seq} missed")
             return
-        record = self.flight.capture(view)
+        record = self.flight.session.capture(view)
         flown["captures"][step.seq] = record
         flown["order"].append(step.seq)
         index = len(flown["order"]) - 1
@@ -1860,7 +1855,7 @@ class SitlVehicle:
         log.info("captured item %d (%d of %d): %s", step.seq, index + 1, len(flown["views"]),
                  record["image"])
 
-    def _write_flight(self) -> None:
+    def _write_flight(self, flight_wall_s: float) -> None:
         flown = self._flown
         views = flown["views"]
         captures = [flown["captures"][seq] for seq in flown["order"]]
@@ -1881,13 +1876,12 @@ class SitlVehicle:
         for record in captures:
             seen[record["viewpoint_id"]] = record
         captures = list(seen.values())
-        self.flight.settings = self.settings
-        record = self.flight.record(captures, missed, skipped, views, self.flight.world.time_s)
+        self.flight.session.set_cruise_speed(self.settings.cruise_speed_mps)
+        outcome = self.flight.finish(captures, missed, skipped, views, flight_wall_s)
         items = flown["items"]
         mission_file = write_qgc_plan(self.out_dir / "mission.plan",
                                                [s.item for s in items], self.home)
-        record["mission"] = mission_file.name
-        record["sitl"] = {
+        sitl = {
             "listen": self.link.listen,
             "home": [self.home.lat_deg, self.home.lon_deg, self.home.alt_m],
             "launch": self.flight.launch,
@@ -1904,15 +1898,14 @@ class SitlVehicle:
             "link_loss": self.link_loss.to_json(),
             "failsafe": list(self._link_events),
         }
-        record["input_hash"] = artifacts.settings_hash(
+        input_hash = artifacts.settings_hash(
             self.plan.path, [dataclasses.astuple(s.item) for s in items],
             [self.home.lat_deg, self.home.lon_deg, self.home.alt_m],
             dataclasses.asdict(self.settings), dataclasses.asdict(self.params),
             SITL_ALGORITHM_VERSION)
-        wall = max(self.flight.flight_wall_s, 1e-9)
-        record["summary"]["wall_time_s"] = wall
-        record["summary"]["realtime_factor"] = record["summary"]["sim_time_s"] / wall
-        record["outputs"] = flight_outputs(self.out_dir, record)
+        wall = max(flight_wall_s, 1e-9)
+        record = self.flight.session.captures_record(
+            outcome, input_hash, wall, {"mission": mission_file.name, "sitl": sitl})
         path = artifacts.write_json(self.out_dir / "captures.json", record)
         s = record["summary"]
         log.info("flight: %d of %d captures (%d missed, %d skipped); %.0f s simulated in "
