@@ -12,7 +12,8 @@ from scipy.spatial import cKDTree
 
 from vpsim.cli import main
 from vpsim.core.settings import ReconSettings
-from vpsim.recon.mvs import dense_cpu, dense_cuda, points_in_masks
+from vpsim.recon.mvs import dense_cpu
+from vpsim.recon.mvs_cuda import dense_cuda, points_in_masks
 
 
 def _cam_from_world(capture):

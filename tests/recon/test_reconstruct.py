@@ -19,19 +19,19 @@ from tqdm import tqdm
 from vpsim.cli import main
 from vpsim.core.errors import InputError
 from vpsim.core.settings import ReconSettings
-from vpsim.recon.stage import (
+from vpsim.recon.align import ransac_sim3, refine_sim3_with_attitudes, umeyama
+from vpsim.recon.sfm import (
     CHUNK_FILE,
     EXTRACTED_LINE,
     MIN_CHUNK_PAIRS,
-    ReconstructionFailed,
     _log_progress,
-    load_reconstruction,
-    ransac_sim3,
-    read_points_ply,
-    refine_sim3_with_attitudes,
-    run_reconstruction,
     spatial_pairs,
-    umeyama,
+)
+from vpsim.recon.stage import (
+    ReconstructionFailed,
+    load_reconstruction,
+    read_points_ply,
+    run_reconstruction,
 )
 
 N_VIEWS = 10

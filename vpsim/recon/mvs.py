@@ -1,7 +1,7 @@
 """Dense reconstruction (multi-view stereo) on the CPU with OpenCV.
 
-pycolmap's PatchMatch stereo needs CUDA (:func:`dense_cuda` runs it where pycolmap has CUDA), so
-the CPU path (:func:`dense_cpu`) is pairwise rectified stereo:
+pycolmap's PatchMatch stereo needs CUDA (:func:`vpsim.recon.mvs_cuda.dense_cuda` runs it where
+pycolmap has CUDA), so the CPU path (:func:`dense_cpu`) is pairwise rectified stereo:
 
 1. neighbours: for every reference view, the (up to 6) views that share the most sparse points
    at a usable triangulation angle (5-55 degrees at the scene) with a baseline across both
@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import logging
 import os
-import shutil
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -111,7 +109,7 @@ class _View:
         return self.rays
 
 
-def _camera_intrinsics(camera: pycolmap.Camera) -> tuple[np.ndarray, np.ndarray | None]:
+def camera_intrinsics(camera: pycolmap.Camera) -> tuple[np.ndarray, np.ndarray | None]:
     """OpenCV K (pixel centres at integers) and distortion coefficients of a COLMAP camera."""
     name = camera.model.name
     p = np.asarray(camera.params, dtype=np.float64)
@@ -147,7 +145,7 @@ def _load_views(rec: pycolmap.Reconstruction, image_dir: Path,
             log.warning("dense: cannot read %s, skipping it", path)
             continue
         cam = rec.camera(im.camera_id)
-        K, dist = _camera_intrinsics(cam)
+        K, dist = camera_intrinsics(cam)
         h0, w0 = img.shape[:2]
         if (w0, h0) != (cam.width, cam.height):
             K[:2] *= np.array([[w0 / cam.width], [h0 / cam.height]])
@@ -259,8 +257,46 @@ def _sgbm(num_disp: int) -> cv2.StereoSGBM:
         speckleRange=SPECKLE_RANGE, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
 
 
+@dataclass(frozen=True)
+class _Rectification:
+    """The rectified frame of a stereo pair: x along the baseline, z between the two optical
+    axes."""
+
+    R_rect: np.ndarray  # (3, 3) world -> rectified frame
+    R_ref: np.ndarray  # (3, 3) reference camera frame -> rectified frame
+    R_oth: np.ndarray  # (3, 3) other camera frame -> rectified frame
+    f: float  # px, the focal length of both rectified images
+    B: float  # m, the baseline
+
+
 def _pair_depth(ref: _View, other: _View, xyz: np.ndarray) -> np.ndarray | None:
-    """Depth map (H, W) float32 of `ref` from stereo with `other`; NaN where unknown."""
+    """Depth map (H, W) float32 of `ref` from stereo with `other`; NaN where unknown. None
+    when the pair cannot be rectified or gives no disparity range or region."""
+    rect = _rectification(ref, other)
+    if rect is None:
+        return None
+    disparities = _disparity_range(ref, xyz, rect)
+    if disparities is None:
+        return None
+    d0, num_disp = disparities
+    extent = _rectified_extent(ref, rect)
+    if extent is None:
+        return None
+    u_lo, v_lo, width, height = extent
+    w, h = ref.size
+    if width * height > 6 * w * h:
+        log.debug("dense: pair %s-%s rectifies too obliquely, skipped", ref.name, other.name)
+        return None
+    cx_l = -u_lo + num_disp + 1
+    cy = -v_lo + 1
+    canvas = (width + 2 * num_disp, height)
+    left, right = _rectify(ref, other, rect, (cx_l, cy, d0), canvas)
+    disp_l, valid = _disparity(left, right, num_disp, d0, canvas)
+    return _reference_depth(ref, rect, disp_l, valid, cx_l, cy)
+
+
+def _rectification(ref: _View, other: _View) -> _Rectification | None:
+    """The pair's rectified frame; None for a zero baseline or one along both optical axes."""
     baseline = other.centre - ref.centre
     B = float(np.linalg.norm(baseline))
     if B <= 0:
@@ -273,28 +309,36 @@ def _pair_depth(ref: _View, other: _View, xyz: np.ndarray) -> np.ndarray | None:
     z /= np.linalg.norm(z)
     y = np.cross(z, x)
     R_rect = np.stack([x, y, z])  # world -> rectified frame
-    R_ref = R_rect @ ref.R.T  # reference camera frame -> rectified frame
-    R_oth = R_rect @ other.R.T
     f = float(np.mean([ref.K[0, 0], ref.K[1, 1], other.K[0, 0], other.K[1, 1]]))
+    return _Rectification(R_rect, R_rect @ ref.R.T, R_rect @ other.R.T, f, B)
 
-    # disparity range from the sparse points in front of both rectified cameras
+
+def _disparity_range(ref: _View, xyz: np.ndarray,
+                     rect: _Rectification) -> tuple[int, int] | None:
+    """(d0, number of disparities): the range (px, widened by DISPARITY_MARGIN, a multiple of
+    16 up to MAX_DISPARITIES) that the sparse points (K, 3) in front of both rectified cameras
+    imply; None when there are none."""
     depths = _scene_depths(ref, xyz)
     if len(depths) == 0:
         return None
     ids = ref.point_ids if len(ref.point_ids) >= 10 else np.arange(len(xyz))
-    P = (xyz[ids] - ref.centre) @ R_rect.T
+    P = (xyz[ids] - ref.centre) @ rect.R_rect.T
     P = P[P[:, 2] > 0]
     if len(P) == 0:
         return None
-    disp = f * B / P[:, 2]
+    disp = rect.f * rect.B / P[:, 2]
     d_lo, d_hi = np.percentile(disp, [1, 99])
     d_lo *= 1.0 - DISPARITY_MARGIN
     d_hi *= 1.0 + DISPARITY_MARGIN
     d0 = int(np.floor(d_lo))
     num_disp = int(np.ceil((d_hi - d0) / 16.0)) * 16
-    num_disp = min(max(num_disp, 16), MAX_DISPARITIES)
+    return d0, min(max(num_disp, 16), MAX_DISPARITIES)
 
-    # region of interest: the (masked) reference image, in rectified coordinates
+
+def _rectified_extent(ref: _View,
+                      rect: _Rectification) -> tuple[float, float, int, int] | None:
+    """The region of interest, the (masked) reference image, in rectified pixel coordinates:
+    (u_lo, v_lo, width, height); None when the mask is empty."""
     w, h = ref.size
     if ref.mask is not None:
         ys, xs = np.nonzero(ref.mask)
@@ -309,24 +353,34 @@ def _pair_depth(ref: _View, other: _View, xyz: np.ndarray) -> np.ndarray | None:
         np.stack([x0 + s * (x1 - x0), np.full_like(s, y1)], 1),
         np.stack([np.full_like(s, x0), y0 + s * (y1 - y0)], 1),
         np.stack([np.full_like(s, x1), y0 + s * (y1 - y0)], 1)])
-    norm = cv2.undistortPoints(border.reshape(-1, 1, 2), ref.K, ref.dist, R=R_ref).reshape(-1, 2)
-    u_lo, v_lo = norm.min(0) * f
-    u_hi, v_hi = norm.max(0) * f
-    width = int(np.ceil(u_hi - u_lo)) + 2
-    height = int(np.ceil(v_hi - v_lo)) + 2
-    if width * height > 6 * w * h:
-        log.debug("dense: pair %s-%s rectifies too obliquely, skipped", ref.name, other.name)
-        return None
-    cx_l = -u_lo + num_disp + 1
-    cy = -v_lo + 1
-    canvas = (width + 2 * num_disp, height)
+    norm = cv2.undistortPoints(border.reshape(-1, 1, 2), ref.K, ref.dist,
+                               R=rect.R_ref).reshape(-1, 2)
+    u_lo, v_lo = norm.min(0) * rect.f
+    u_hi, v_hi = norm.max(0) * rect.f
+    return u_lo, v_lo, int(np.ceil(u_hi - u_lo)) + 2, int(np.ceil(v_hi - v_lo)) + 2
+
+
+def _rectify(ref: _View, other: _View, rect: _Rectification,
+             principal: tuple[float, float, int],
+             canvas: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The pair's images (H', W', 3) rectified onto ``canvas`` (W', H'); ``principal`` is
+    (cx, cy) of the left image and the disparity offset d0 of the right one (px)."""
+    cx_l, cy, d0 = principal
+    f = rect.f
     P_l = np.array([[f, 0, cx_l, 0], [0, f, cy, 0], [0, 0, 1, 0]])
     P_r = np.array([[f, 0, cx_l + d0, 0], [0, f, cy, 0], [0, 0, 1, 0]])
-    map_l = cv2.initUndistortRectifyMap(ref.K, ref.dist, R_ref, P_l, canvas, cv2.CV_32FC1)
-    map_r = cv2.initUndistortRectifyMap(other.K, other.dist, R_oth, P_r, canvas, cv2.CV_32FC1)
+    map_l = cv2.initUndistortRectifyMap(ref.K, ref.dist, rect.R_ref, P_l, canvas, cv2.CV_32FC1)
+    map_r = cv2.initUndistortRectifyMap(other.K, other.dist, rect.R_oth, P_r, canvas,
+                                        cv2.CV_32FC1)
     left = cv2.remap(ref.image, *map_l, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     right = cv2.remap(other.image, *map_r, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return left, right
 
+
+def _disparity(left: np.ndarray, right: np.ndarray, num_disp: int, d0: int,
+               canvas: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Semi-global matching of a rectified pair with a left-right check: the left image's
+    disparity (H', W') float32 px (d0 added; 0 where invalid) and where it is valid (bool)."""
     matcher = _sgbm(num_disp)
     disp_l = matcher.compute(left, right).astype(np.float32) / 16.0
     disp_r = matcher.compute(right[:, ::-1].copy(), left[:, ::-1].copy())
@@ -339,12 +393,18 @@ def _pair_depth(ref: _View, other: _View, xyz: np.ndarray) -> np.ndarray | None:
                      cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
     valid &= (back >= 0) & (np.abs(back - disp_l) <= LR_MAX_DIFF)
     valid[:, :num_disp] = False
-    disp_l = np.where(valid, disp_l + d0, 0.0).astype(np.float32)
+    return np.where(valid, disp_l + d0, 0.0).astype(np.float32), valid
 
-    # back into the reference image: sample the disparity at each reference pixel
+
+def _reference_depth(ref: _View, rect: _Rectification, disp_l: np.ndarray, valid: np.ndarray,
+                     cx_l: float, cy: float) -> np.ndarray:
+    """The rectified disparity sampled back at each reference pixel: depth (H, W) float32 m
+    along the reference camera's z axis, NaN where unknown or outside its mask."""
+    w, h = ref.size
+    f = rect.f
     rays = ref.ray_grid()  # undistorted normalised coordinates
     ray3 = np.concatenate([rays, np.ones((h, w, 1), np.float32)], axis=-1)
-    rr = ray3 @ R_ref.T.astype(np.float32)  # rays in the rectified frame
+    rr = ray3 @ rect.R_ref.T.astype(np.float32)  # rays in the rectified frame
     qz = rr[..., 2]
     behind = qz <= 1e-6  # rays parallel to or behind the rectified image plane: no disparity
     qz_safe = np.where(behind, 1.0, qz)
@@ -359,7 +419,7 @@ def _pair_depth(ref: _View, other: _View, xyz: np.ndarray) -> np.ndarray | None:
         ok &= ref.mask
     # rectified depth Z = f B / d along the ray; reference depth = Z * (ray z / rectified z)
     depth = np.full((h, w), np.nan, np.float32)
-    depth[ok] = (f * B / d_lin[ok]) / qz[ok]
+    depth[ok] = (f * rect.B / d_lin[ok]) / qz[ok]
     return depth
 
 
@@ -453,7 +513,6 @@ def dense_cpu(reconstruction: pycolmap.Reconstruction, image_dir: Path,
     return pts.astype(np.float64), rgb.astype(np.uint8)
 
 
-
 def _fuse(views: list[_View], depths: list[np.ndarray | None],
           min_consistent: int = MIN_CONSISTENT) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Multi-view geometric consistency: world points and RGB colours kept per reference view."""
@@ -504,6 +563,7 @@ def _fuse(views: list[_View], depths: list[np.ndarray | None],
         all_rgb.append(ref.image[rows[keep], cols[keep], ::-1])
     return all_pts, all_rgb
 
+
 def _ticking(items, desc: str):
     """``items`` (a sized iterable of views), ticking a progress bar."""
     with progress(len(items), desc, "view") as bar:
@@ -524,77 +584,3 @@ def _voxel_average(pts: np.ndarray, rgb: np.ndarray, voxel: float) -> tuple[np.n
     out /= counts[:, None]
     col /= counts[:, None]
     return out, np.clip(np.round(col), 0, 255).astype(np.uint8)
-
-
-def dense_cuda(reconstruction: pycolmap.Reconstruction, image_dir: Path,
-               mask_paths: dict[str, Path] | None, out_dir: Path,
-               settings: ReconSettings) -> tuple[np.ndarray, np.ndarray] | None:
-    """COLMAP's own multi-view stereo (pycolmap built with CUDA): undistortion, PatchMatch
-    stereo with the geometric consistency pass, then stereo fusion; fused points outside every
-    view's target mask are dropped when masks are given.
-
-    Same contract as :func:`dense_cpu`. Without CUDA pycolmap raises ValueError ("requires CUDA
-    or HIP"); the reconstruct stage records that under summary.json's dense error and keeps the
-    sparse points. The undistorted images, depth and normal maps live in a temporary folder
-    ``out_dir/.mvs.XXXX.part``, removed however this ends (a killed run's by the next run).
-    """
-    rec = reconstruction
-    if rec.num_reg_images() < 2:
-        return None
-    work = Path(tempfile.mkdtemp(prefix=".mvs.", suffix=".part", dir=out_dir))
-    try:
-        sparse = work / "sparse-input"
-        sparse.mkdir()
-        rec.write(str(sparse))
-        dense_dir = work / "dense"
-        names = [rec.image(i).name for i in sorted(rec.reg_image_ids())]
-        pycolmap.undistort_images(dense_dir, sparse, Path(image_dir), image_names=names)
-        log.debug("dense (CUDA): %d views undistorted", len(list((dense_dir / "images")
-                                                                .glob("*"))))
-        options = pycolmap.PatchMatchOptions()
-        options.max_image_size = settings.dense_max_image_size
-        options.geom_consistency = True
-        pycolmap.patch_match_stereo(dense_dir, options=options)
-        fusion = pycolmap.StereoFusionOptions()
-        fusion.max_image_size = settings.dense_max_image_size
-        fused = pycolmap.stereo_fusion(dense_dir / "fused.ply", dense_dir, options=fusion)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-    points = fused.points3D
-    if not len(points):
-        return None
-    xyz = np.array([p.xyz for p in points.values()], dtype=np.float64)
-    rgb = np.array([p.color for p in points.values()], dtype=np.uint8)
-    if mask_paths and settings.use_masks:
-        keep = points_in_masks(rec, xyz, mask_paths)
-        xyz, rgb = xyz[keep], rgb[keep]
-    log.info("dense (CUDA PatchMatch): %d points from %d views", len(xyz), len(names))
-    return xyz, rgb
-
-
-def points_in_masks(rec: pycolmap.Reconstruction, xyz: np.ndarray,
-                      mask_paths: dict[str, Path]) -> np.ndarray:
-    """(N,) bool: world points (N, 3) that project inside the target mask of at least one
-    registered view that sees them in front of it."""
-    keep = np.zeros(len(xyz), dtype=bool)
-    for image_id in rec.reg_image_ids():
-        im = rec.image(image_id)
-        path = mask_paths.get(im.name)
-        mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path is not None else None
-        if mask is None:
-            continue
-        K, dist = _camera_intrinsics(rec.camera(im.camera_id))
-        pose = im.cam_from_world()
-        R = np.asarray(pose.rotation.matrix())
-        t = np.asarray(pose.translation).reshape(3)
-        Xc = xyz @ R.T + t
-        front = Xc[:, 2] > 1e-6
-        uv, _ = cv2.projectPoints(Xc[front].reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K,
-                                  dist if dist is not None else np.zeros(4))
-        uv = np.round(uv.reshape(-1, 2)).astype(np.int64)
-        h, w = mask.shape
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-        hit = np.zeros(int(front.sum()), dtype=bool)
-        hit[inside] = mask[uv[inside, 1], uv[inside, 0]] > 0
-        keep[np.flatnonzero(front)[hit]] = True
-    return keep

@@ -1,0 +1,61 @@
+"""One reconstruction run: the context that its steps (vpsim.recon.sfm, vpsim.recon.align,
+the dense step of vpsim.recon.stage) share, read and fill."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from vpsim.core.native import native_output_to
+from vpsim.core.settings import ReconSettings
+from vpsim.recon.flight import Flight, FlightImage
+
+#: ``dense(reconstruction_world, image_dir, mask_paths, out_dir, settings)`` -> (points (N, 3)
+#: float64, colours (N, 3) uint8) or None: a dense stereo step (vpsim.recon.mvs.dense_cpu,
+#: vpsim.recon.mvs_cuda.dense_cuda)
+DenseFn = Callable[..., "tuple[np.ndarray, np.ndarray] | None"]
+#: the steps timed in summary.json's "timings_s" (seconds), in its order
+TIMED_STEPS = ("extraction", "matching", "mapping", "alignment", "dense", "total")
+
+
+@dataclass
+class Run:
+    """One reconstruction of a flight into an output folder: what every step reads (flight,
+    folder, settings, dense step) and what they fill (summary.json's content, the timings it
+    holds)."""
+
+    flight: Flight
+    out: Path
+    settings: ReconSettings
+    dense: DenseFn | None
+    summary: dict = field(default_factory=dict)
+    timings: dict[str, float] = field(
+        default_factory=lambda: {step: 0.0 for step in TIMED_STEPS})
+    start: float = field(default_factory=time.perf_counter)
+
+    @property
+    def db_path(self) -> Path:
+        """COLMAP's database."""
+        return self.out / "database.db"
+
+    @property
+    def log_path(self) -> Path:
+        """COLMAP's own log."""
+        return self.out / "colmap.log"
+
+    @cached_property
+    def by_name(self) -> dict[str, FlightImage]:
+        """The flight's images by name."""
+        return {im.name: im for im in self.flight.images}
+
+    @contextlib.contextmanager
+    def colmap_log(self) -> Iterator[None]:
+        """Send COLMAP's (glog's) output on fds 1 and 2 to colmap.log during the block."""
+        with native_output_to(self.log_path, keep_python_stderr=True):
+            yield
