@@ -185,6 +185,11 @@ def test_a_missing_texture_is_a_warning_and_the_procedural_texture_is_used(
     assert info["missing_files"] == ["checker.png"]
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert any("box.mtl" in w and "checker.png" in w and "procedural" in w for w in warnings)
+    # the scene keeps its name (the missing file's name once took its place)
+    named = build_scene(textured_obj, tmp_path / "named", SceneSettings(patches=200,
+                                                                        texture_size=256),
+                        name="crate")
+    assert info["name"] == "box" and json.loads(named.read_text())["name"] == "crate"
 
 
 def _buried(tmp_path: Path) -> Path:

@@ -109,7 +109,7 @@ def import_mission(mission_path: Path, scene_dir: Path, out_dir: Path, home: Hom
     settings = dataclasses.replace(settings, method="imported")
     input_hash = artifacts.settings_hash(mission_path, [home.lat_deg, home.lon_deg, home.alt_m],
                                          replayed.waypoint_yaw,
-                                         scene.info.get("input_hash"),
+                                         scene.record.input_hash,
                                          dataclasses.asdict(camera), dataclasses.asdict(settings),
                                          IMPORT_ALGORITHM_VERSION)
     if PlanRecord.current(plan_path, input_hash, "imported plan") is not None:

@@ -28,6 +28,7 @@ import trimesh
 
 from vpsim.core import artifacts
 from vpsim.core.camera import Intrinsics, poses
+from vpsim.core.records import PlanRecord, PlanScene, Viewpoint
 from vpsim.core.settings import CameraSettings, PlanSettings
 from vpsim.plan import viewgraph
 from vpsim.plan.cover import (
@@ -56,7 +57,6 @@ from vpsim.scene.remesh import decimate
 
 log = logging.getLogger(__name__)
 
-PLAN_SCHEMA = artifacts.PLAN_SCHEMA
 PLAN_ALGORITHM_VERSION = 3  # bump when the planner's output for the same inputs changes
 SOLID_PROXY_FACES = 8_000
 
@@ -387,10 +387,9 @@ def run_plan(scene_dir: Path, out_dir: Path, camera: CameraSettings,
     scene = load_scene(Path(scene_dir))
     out_dir = Path(out_dir)
     plan_path = out_dir / "plan.json"
-    input_hash = artifacts.settings_hash(scene.info.get("input_hash"), dataclasses.asdict(camera),
+    input_hash = artifacts.settings_hash(scene.record.input_hash, dataclasses.asdict(camera),
                                          dataclasses.asdict(settings), PLAN_ALGORITHM_VERSION)
-    if artifacts.current_record(plan_path, PLAN_SCHEMA, input_hash) is not None:
-        log.info("plan is up to date: %s", plan_path)
+    if PlanRecord.current(plan_path, input_hash, "plan") is not None:
         return plan_path
     intrinsics = Intrinsics.from_settings(camera)
     patches = PatchArrays(scene.patch_corners, scene.patch_centroids, scene.patch_normals)
@@ -418,10 +417,10 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
     rotations, translations = poses(cands.positions[selected], cands.directions[selected])
     per_view = np.diff(csr.indptr)
     viewpoints = [
-        {"id": k, "candidate": int(row), "iteration": int(cands.iteration[row]) + 1,
-         "position": cands.positions[row], "direction": cands.directions[row],
-         "cam_from_world": {"R": rotations[k], "t": translations[k]},
-         "patches_seen": int(per_view[row])}
+        Viewpoint(id=k, candidate=int(row), iteration=int(cands.iteration[row]) + 1,
+                  position=cands.positions[row], direction=cands.directions[row],
+                  cam_from_world={"R": rotations[k], "t": translations[k]},
+                  patches_seen=int(per_view[row]))
         for k, row in enumerate(selected)
     ]
     pairs = len(cands) * csr.shape[1]
@@ -431,20 +430,14 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
 
     timings = {k: round(v, 4) for k, v in result.timings_s.items()}
     plan = {
-        "schema": PLAN_SCHEMA,
         "method": settings.method,
         "gamma": settings.gamma,
         "seed": settings.seed,
         "input_hash": input_hash,
-        "scene": {
-            "name": scene.info.get("name"),
-            "scene_json": rel(scene.directory / "scene.json"),
-            "mesh": rel(scene.path("target")),
-            "patches": rel(scene.path("patches")),
-            "n_patches": int(csr.shape[1]),
-            "diagonal_m": scene.info.get("diagonal_m"),
-            "surface": scene.surface_summary,
-        },
+        "scene": PlanScene(name=scene.record.name, scene_json=rel(scene.directory / "scene.json"),
+                           mesh=rel(scene.path("target")), patches=rel(scene.path("patches")),
+                           n_patches=int(csr.shape[1]), diagonal_m=scene.record.diagonal_m,
+                           surface=scene.surface_summary),
         "camera": intrinsics.to_json(),
         "constraints": {"fod_min_m": settings.fod_min_m, "fod_max_m": settings.fod_max_m,
                         "max_incidence_deg": settings.max_incidence_deg,
@@ -485,7 +478,7 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
         "outputs": artifacts.output_digests(out_dir, [out_dir / "candidates.npz",
                                                       out_dir / "visibility.npz"]),
     }
-    return artifacts.write_json(out_dir / "plan.json", plan)
+    return PlanRecord(**plan).write(out_dir / PlanRecord.FILE)
 
 
 def _reported_cover(scene, settings: PlanSettings, result: PlanResult

@@ -23,16 +23,13 @@ import trimesh
 
 from vpsim.core import artifacts
 from vpsim.core.artifacts import (
-    check_outputs,
-    current_record,
     output_digests,
-    read_record,
     relative_path,
     settings_hash,
     write_bytes,
-    write_json,
 )
 from vpsim.core.errors import InputError
+from vpsim.core.records import SceneRecord
 from vpsim.core.settings import SceneSettings
 from vpsim.scene import exterior, remesh, texture
 from vpsim.scene.loading import load_mesh, normalise, one_line, referenced_files
@@ -56,7 +53,7 @@ class Scene:
     """
 
     directory: Path
-    info: dict
+    record: SceneRecord
     target: trimesh.Trimesh
     patches: trimesh.Trimesh
 
@@ -94,7 +91,7 @@ class Scene:
         the patches were made ("direct" | "proxy"), their distance to the target (m: median,
         p90, max) and the faces dropped as never visible from outside (count, area in m^2, by
         reason)."""
-        patches, hidden = self.info.get("patches", {}), self.info.get("hidden", {})
+        patches, hidden = self.record.patches, self.record.hidden
         distance = patches.get("distance_to_target_m") or {}
         return {
             "path": patches.get("path", "direct"),
@@ -103,28 +100,26 @@ class Scene:
             "hidden_area_m2": hidden.get("area_m2", 0.0),
             "hidden_enclosed_faces": hidden.get("enclosed_faces", 0),
             "hidden_below_ground_faces": hidden.get("below_ground_faces", 0),
-            "target_faces": self.info.get("repaired_faces"),
+            "target_faces": self.record.repaired_faces,
         }
 
     def path(self, key: str) -> Path:
         """Path of a mesh named in scene.json: "target", "patches" or "render"."""
-        return self.directory / self.info[key]["mesh"]
+        return self.directory / getattr(self.record, key)["mesh"]
 
 
 def load_scene(path: Path) -> Scene:
     """Load a scene folder (or its scene.json); the patch order of patches.ply is kept."""
-    path = Path(path)
-    json_path = path / "scene.json" if path.is_dir() else path
-    info = read_record(json_path, SCENE_SCHEMA, missing="no scene.json (run the scene stage first)")
-    check_outputs(json_path, info)
-    directory = json_path.parent
+    record = SceneRecord.read(path, missing="no scene.json (run the scene stage first)")
+    record.check_outputs()
+    directory = record.path.parent
     meshes = []
     for key in ("target", "patches"):
-        mesh_path = directory / info[key]["mesh"]
+        mesh_path = directory / str(getattr(record, key).get("mesh"))
         if not mesh_path.is_file():
             raise InputError(f"the scene's {key} mesh is missing", mesh_path)
         meshes.append(trimesh.load(mesh_path, process=False, force="mesh"))
-    return Scene(directory=directory, info=info, target=meshes[0], patches=meshes[1])
+    return Scene(directory=directory, record=record, target=meshes[0], patches=meshes[1])
 
 
 def ground_faces(mesh: trimesh.Trimesh, diagonal: float) -> np.ndarray:
@@ -154,13 +149,12 @@ def build_scene(
     missing = [name for _, name in references.missing]
     input_hash = settings_hash(mesh_path, *references.found, missing,
                                dataclasses.asdict(settings), SCENE_ALGORITHM_VERSION)
-    if current_record(json_path, SCENE_SCHEMA, input_hash) is not None:
-        log.info("scene %s is up to date (input hash %s); skipped", out_dir, input_hash)
+    if SceneRecord.current(json_path, input_hash, "scene") is not None:
         return json_path
 
-    for owner, name in references.missing:
+    for owner, missing_name in references.missing:
         log.warning("%s: the file %s it refers to is missing; a procedural texture is used "
-                    "instead", owner, name)
+                    "instead", owner, missing_name)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     loaded = load_mesh(mesh_path)
@@ -198,7 +192,6 @@ def build_scene(
     preview = _write_meshes(out_dir, target, patches, render)
 
     info: dict[str, Any] = {
-        "schema": SCENE_SCHEMA,
         "name": name or mesh_path.stem,
         "source": relative_path(mesh_path, out_dir),
         "source_files": [relative_path(p, out_dir) for p in references.found],
@@ -249,8 +242,7 @@ def build_scene(
     }
     names = ["target.ply", "patches.ply", "render.obj", "render.mtl", "texture.png"]
     info["outputs"] = output_digests(out_dir, [out_dir / n for n in names + [preview] if n])
-    write_json(json_path, info)
-    return json_path
+    return SceneRecord(**info).write(json_path)
 
 
 def _repaired(world: trimesh.Trimesh, mesh_path: Path

@@ -304,8 +304,8 @@ class Renderer:
                  ground_size_m: float | None = None) -> None:
         self.client = int(client)
         self.scene = scene
-        bounds = np.asarray(scene.info.get("bounds", scene.target.bounds), dtype=np.float64)
-        self.diagonal = float(scene.info.get("diagonal_m", np.linalg.norm(bounds[1] - bounds[0])))
+        bounds = np.asarray(scene.record.bounds or scene.target.bounds, dtype=np.float64)
+        self.diagonal = float(scene.record.diagonal_m or np.linalg.norm(bounds[1] - bounds[0]))
         if not self.diagonal > 0:
             raise ValueError("the scene has a zero diagonal")
         if ground_size_m is not None and not ground_size_m > 0:
@@ -333,7 +333,7 @@ class Renderer:
 
     def _load_target(self, scene: Scene) -> int:
         cid = self.client
-        render = scene.info.get("render", {})
+        render = scene.record.render
         obj = scene.directory / render.get("mesh", "render.obj")
         tex = scene.directory / render.get("texture", "texture.png")
         visual = pybullet.createVisualShape(
