@@ -123,7 +123,7 @@ def test_a_closed_shell_with_a_small_hole_has_no_space_inside_and_tests_few_posi
     holed = sphere.submesh([np.flatnonzero(sphere.face_normals[:, 2] < 0.995)], append=True)
     assert not holed.is_watertight
     space = sampling_space(holed, 0.5, 2.0, 0.0)
-    centres = space.voxel_centres(space.voxels)
+    centres = sampling.voxel_centres(space.voxels, space.origin, space.pitch)
     assert np.all(np.linalg.norm(centres - [0, 0, 4.0], axis=1) > 3.0)
     assert space.ambiguous is None
     tested = []

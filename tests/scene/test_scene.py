@@ -191,8 +191,8 @@ def test_ground_contact_faces_are_removed(tmp_path: Path) -> None:
     down = scene.patch_normals[:, 2] < -0.9
     assert not down.any()
     top = (scene.patch_normals[:, 2] > 0.9) & np.isclose(scene.patch_centroids[:, 2], 1.0)
-    assert scene.patch_areas[top].sum() == pytest.approx(4.0)
-    assert scene.patch_areas.sum() == pytest.approx(12.0)  # 4 sides + top
+    assert scene.patches.area_faces[top].sum() == pytest.approx(4.0)
+    assert scene.patches.area_faces.sum() == pytest.approx(12.0)  # 4 sides + top
     assert not scene.patches.is_watertight
 
 
@@ -225,7 +225,7 @@ def test_scene_folder_contents_and_round_trip(tmp_path: Path) -> None:
     assert np.array_equal(scene.patch_corners, again.patch_corners)
     assert scene.patch_corners.shape == (scene.n_patches, 3, 3)
     assert np.allclose(np.linalg.norm(scene.patch_normals, axis=1), 1.0)
-    assert scene.patch_areas.sum() == pytest.approx(info["patches"]["area_m2"])
+    assert scene.patches.area_faces.sum() == pytest.approx(info["patches"]["area_m2"])
     assert scene.patch_corners.dtype == np.float64
     # the order in the file is the stage's order: compare with a raw read of the binary PLY
     raw = _read_binary_ply(out / "patches.ply")

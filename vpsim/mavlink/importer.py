@@ -135,7 +135,7 @@ def _scored_plan(replayed: _Replayed, scene, camera: CameraSettings, settings: P
     positions = np.array([c.position for c in captures], dtype=np.float64)
     directions = np.array([c.direction for c in captures], dtype=np.float64)
     intrinsics = Intrinsics.from_settings(camera)
-    patches = PatchArrays(scene.patch_corners, scene.patch_centroids, scene.patch_normals)
+    patches = PatchArrays.from_corners(scene.patch_corners)
     model = VisibilityModel(scene.target, patches, intrinsics, plan_constraints(settings))
     scored = time.perf_counter()
     matrix = model.matrix(positions, directions)

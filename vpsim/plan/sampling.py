@@ -58,9 +58,11 @@ class SamplingSpace:
     def volume_m3(self) -> float:
         return float(self.mask.sum()) * self.pitch**3
 
-    def voxel_centres(self, index: np.ndarray) -> np.ndarray:
-        """Centres (K, 3) of voxels with integer indices (K, 3)."""
-        return self.origin + (np.asarray(index) + 0.5) * self.pitch
+
+def voxel_centres(index: np.ndarray, origin: np.ndarray, pitch: float) -> np.ndarray:
+    """Centres (..., 3) m of the voxels with integer indices (..., 3) of a grid whose voxel
+    (0, 0, 0) has its lower corner at ``origin`` (3,) m, of ``pitch`` m."""
+    return origin + (np.asarray(index) + 0.5) * pitch
 
 
 def auto_pitch(bounds: np.ndarray, fod_min_m: float, fod_max_m: float) -> float:
@@ -121,7 +123,7 @@ def _judge_pieces(mask: np.ndarray, mesh: trimesh.Trimesh, origin: np.ndarray, p
     per = int(np.clip(PIECE_BUDGET // count, 4, PIECE_SAMPLES))
     pick = start[:, None] + (np.arange(per)[None, :] * size[:, None]) // per
     index = np.stack(np.unravel_index(flat[order[pick.ravel()]], mask.shape), axis=1)
-    inside = winding_numbers(mesh, origin + (index + 0.5) * pitch).reshape(count, -1) > 0.5
+    inside = winding_numbers(mesh, voxel_centres(index, origin, pitch)).reshape(count, -1) > 0.5
     drop, mixed = inside.all(axis=1), inside.any(axis=1) & ~inside.all(axis=1)
     log.info("sampling space of an open mesh: %d pieces, %d inside (dropped), %d partly "
              "(tested exactly)", count, int(drop.sum()), int(mixed.sum()))

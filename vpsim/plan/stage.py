@@ -392,7 +392,7 @@ def run_plan(scene_dir: Path, out_dir: Path, camera: CameraSettings,
     if PlanRecord.current(plan_path, input_hash, "plan") is not None:
         return plan_path
     intrinsics = Intrinsics.from_settings(camera)
-    patches = PatchArrays(scene.patch_corners, scene.patch_centroids, scene.patch_normals)
+    patches = PatchArrays.from_corners(scene.patch_corners)
     start = time.perf_counter()
     planner = Planner(scene.target, patches, intrinsics, settings)
     result = planner.run()

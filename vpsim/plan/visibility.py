@@ -26,6 +26,7 @@ import trimesh
 from vpsim.core.camera import Intrinsics, look_rotations
 from vpsim.core.progress import progress
 from vpsim.core.raycast import RayCaster
+from vpsim.scene.stage import triangle_frames
 
 log = logging.getLogger(__name__)
 
@@ -49,10 +50,9 @@ class PatchArrays:
 
     @classmethod
     def from_corners(cls, corners: np.ndarray) -> PatchArrays:
+        """The patches of triangles with these corners (N, 3, 3) m."""
         corners = np.asarray(corners, dtype=np.float64)
-        normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-        length = np.linalg.norm(normals, axis=1, keepdims=True)
-        return cls(corners, corners.mean(axis=1), normals / np.where(length > 0, length, 1.0))
+        return cls(corners, *triangle_frames(corners))
 
     def __len__(self) -> int:
         return len(self.centroids)

@@ -65,21 +65,12 @@ class Scene:
     @cached_property
     def patch_centroids(self) -> np.ndarray:
         """(N, 3) float64 centroids (m)."""
-        return self.patch_corners.mean(axis=1)
+        return triangle_frames(self.patch_corners)[0]
 
     @cached_property
     def patch_normals(self) -> np.ndarray:
         """(N, 3) float64 unit outward normals (right-hand rule on the corners)."""
-        c = self.patch_corners
-        n = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
-        length = np.linalg.norm(n, axis=1, keepdims=True)
-        return n / np.where(length > 0, length, 1.0)
-
-    @cached_property
-    def patch_areas(self) -> np.ndarray:
-        """(N,) float64 areas (m^2)."""
-        c = self.patch_corners
-        return 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1)
+        return triangle_frames(self.patch_corners)[1]
 
     @property
     def n_patches(self) -> int:
@@ -106,6 +97,15 @@ class Scene:
     def path(self, key: str) -> Path:
         """Path of a mesh named in scene.json: "target", "patches" or "render"."""
         return self.directory / getattr(self.record, key)["mesh"]
+
+
+def triangle_frames(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids (N, 3) and unit normals (N, 3) (right-hand rule; zero for a degenerate
+    triangle) of triangles given by their corners (N, 3, 3), float64."""
+    corners = np.asarray(corners, dtype=np.float64)
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return corners.mean(axis=1), normals / np.where(length > 0, length, 1.0)
 
 
 def load_scene(path: Path) -> Scene:
