@@ -477,7 +477,7 @@ def _failures(data: ReportData) -> str:
 
 def _surface_note(surface: dict, n_patches: int) -> str:
     """One paragraph on the surface to cover: how the patches were made and what of the mesh
-    can never be seen from outside (scene.Scene.surface_summary, through plan.json)."""
+    can never be seen from outside (vpsim.scene.stage.Scene.surface_summary, through plan.json)."""
     text = f"The surface to cover: {n_patches} patches"
     distance = (surface.get("distance_to_target_m") or {}).get("median")
     if surface.get("path") == "proxy":

@@ -1,2 +1,4 @@
-"""Stage 4, reconstruct: structure from motion with pycolmap, alignment to the world, and
-dense stereo on the CPU or with COLMAP's CUDA PatchMatch (``stage.run_reconstruction``)."""
+"""Stage 4, reconstruct (``stage.run_reconstruction``): the flight folder read (``flight``),
+structure from motion with pycolmap (``sfm``), alignment to the world (``align``), dense stereo
+on the CPU (``mvs``) or with COLMAP's CUDA PatchMatch (``mvs_cuda``); the steps share one
+context (``run``)."""

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,15 @@ MIN_ALIGNMENT_ERROR_M = 0.05  # Sim3 RANSAC inlier threshold: max(3 x GNSS noise
 Sim3 = tuple[float, np.ndarray, np.ndarray]  # (scale s, rotation R (3, 3), translation t (3,))
 
 
+@dataclass(frozen=True)
+class _Centres:
+    """The registered images' camera centres in the model and their telemetry positions."""
+
+    names: list[str]  # N image names
+    model: np.ndarray  # (N, 3), model frame
+    telemetry: np.ndarray  # (N, 3) m, world frame
+
+
 def align(run: Run, rec: Any) -> bool:
     """Robust Sim3 from the model's camera centres to the telemetry positions, its rotation
     refined with the telemetry attitudes when the flight records their noise; applied to
@@ -29,71 +39,72 @@ def align(run: Run, rec: Any) -> bool:
     t = time.perf_counter()
     images = [rec.image(i) for i in sorted(rec.reg_image_ids())]
     names = [image.name for image in images]
-    centres = np.array([image.projection_center() for image in images])
-    targets = np.array([run.by_name[n].position for n in names])
+    centres = _Centres(names, np.array([image.projection_center() for image in images]),
+                       np.array([run.by_name[n].position for n in names]))
     max_error = max(3.0 * run.flight.gnss_noise_m, MIN_ALIGNMENT_ERROR_M)
-    fit, method = _robust_fit(run, rec, names, centres, targets, max_error)
+    fit, method = _robust_fit(run, rec, centres, max_error)
     if fit is None:
         run.timings["alignment"] = time.perf_counter() - t
         run.summary["alignment"] = {"method": method, "target": "telemetry",
                                     "max_error_m": max_error, "failed": True}
         return False
-    inliers = _inliers(fit, centres, targets, max_error)
+    inliers = _residuals(fit, centres) <= max_error
     if np.isfinite(run.flight.attitude_noise_deg) and inliers.sum() >= 3:
         method += " refined with the telemetry attitudes"
         model_rotations = np.array([image.cam_from_world().rotation.matrix() for image, ok
                                     in zip(images, inliers, strict=True) if ok])
-        fit = _refined(run, fit, names, inliers, centres, targets, model_rotations)
+        fit = _refined(run, fit, centres, inliers, model_rotations)
     scale, rotation, translation = fit
     rec.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(rotation), translation[:, None]))
     run.timings["alignment"] = time.perf_counter() - t
-    run.summary["alignment"] = _alignment_record(run, fit, method, names, centres, targets,
-                                                 max_error)
+    run.summary["alignment"] = _alignment_record(run, fit, method, centres, max_error)
     return True
 
 
-def _robust_fit(run: Run, rec: Any, names: list[str], centres: np.ndarray, targets: np.ndarray,
+def _robust_fit(run: Run, rec: Any, centres: _Centres,
                 max_error: float) -> tuple[Sim3 | None, str]:
-    """pycolmap's LO-RANSAC alignment of the model's centres (N, 3) to the ``targets`` (N, 3),
-    else RANSAC over Umeyama fits; and the method's name."""
+    """pycolmap's LO-RANSAC alignment of the model's centres to the telemetry positions, else
+    RANSAC over Umeyama fits; and the method's name."""
     import pycolmap
 
     ransac = pycolmap.RANSACOptions()
     ransac.max_error = max_error
     ransac.random_seed = run.settings.seed
-    sim = pycolmap.align_reconstruction_to_locations(rec, names, targets, 3, ransac)
+    sim = pycolmap.align_reconstruction_to_locations(rec, centres.names, centres.telemetry, 3,
+                                                     ransac)
     if sim is not None:
         return ((float(sim.scale), np.asarray(sim.rotation.matrix()),
                  np.asarray(sim.translation).reshape(3)),
                 "pycolmap.align_reconstruction_to_locations (LO-RANSAC)")
     log.warning("pycolmap found no Sim3 alignment; trying RANSAC over Umeyama fits")
-    return (ransac_sim3(centres, targets, max_error, seed=run.settings.seed),
+    return (ransac_sim3(centres.model, centres.telemetry, max_error, seed=run.settings.seed),
             "RANSAC over Umeyama fits")
 
 
-def _inliers(fit: Sim3, centres: np.ndarray, targets: np.ndarray,
-             max_error: float) -> np.ndarray:
-    """(N,) bool: the centres (N, 3) that ``fit`` takes within ``max_error`` of the targets."""
+def _residuals(fit: Sim3, centres: _Centres) -> np.ndarray:
+    """(N,) m: how far ``fit`` takes each model centre from its telemetry position."""
     scale, rotation, translation = fit
-    return np.linalg.norm(centres @ rotation.T * scale + translation - targets,
-                          axis=1) <= max_error
+    return np.linalg.norm(centres.model @ rotation.T * scale + translation - centres.telemetry,
+                          axis=1)
 
 
-def _refined(run: Run, fit: Sim3, names: list[str], inliers: np.ndarray, centres: np.ndarray,
-             targets: np.ndarray, model_rotations: np.ndarray) -> Sim3:
-    """``fit`` refined with the attitudes of the inlier images (their model cam_from_world
-    rotations (I, 3, 3) against the telemetry's)."""
+def _refined(run: Run, fit: Sim3, centres: _Centres, inliers: np.ndarray,
+             model_rotations: np.ndarray) -> Sim3:
+    """``fit`` refined with the attitudes of the ``inliers`` (N,) bool: their model
+    cam_from_world rotations (I, 3, 3) against the telemetry's."""
     return refine_sim3_with_attitudes(
-        centres[inliers], targets[inliers], model_rotations,
-        np.array([run.by_name[n].rotation for n, ok in zip(names, inliers, strict=True) if ok]),
+        centres.model[inliers], centres.telemetry[inliers], model_rotations,
+        np.array([run.by_name[n].rotation for n, ok
+                  in zip(centres.names, inliers, strict=True) if ok]),
         fit[1], run.flight.gnss_noise_m, run.flight.attitude_noise_deg)
 
 
-def _alignment_record(run: Run, fit: Sim3, method: str, names: list[str], centres: np.ndarray,
-                      targets: np.ndarray, max_error: float) -> dict:
+def _alignment_record(run: Run, fit: Sim3, method: str, centres: _Centres,
+                      max_error: float) -> dict:
     """summary.json's "alignment": the Sim3, its inliers and residuals (logged too)."""
     scale, rotation, translation = fit
-    residuals = np.linalg.norm(centres @ rotation.T * scale + translation - targets, axis=1)
+    names = centres.names
+    residuals = _residuals(fit, centres)
     inliers = residuals <= max_error
     log.info("alignment: scale %.4g, %d of %d inliers, residual median %.3f m, max %.3f m",
              scale, inliers.sum(), len(names), np.median(residuals), residuals.max())
