@@ -18,10 +18,11 @@ Crop (the region of interest, decided before any metric): a reconstructed point 
 it lies outside the target's bounding box grown by tau on every side, or when it is ground: below
 z = tau and farther than tau from the target. What was dropped is counted in metrics.json.
 
-The steps: the inputs (:func:`read_inputs`: plan, scene, reconstruction summary, their hash),
-the data (meshes, tau, flight record, points, sparse model), the surface samples, the point
-metrics, the patch metrics, the camera metrics, then patches.csv, report.html and the record
-(metrics.json, last).
+The steps: the inputs (:func:`read_inputs`: plan, scene, reconstruction summary; their hash,
+:func:`input_hash_of`, against metrics.json's to skip a current evaluation), the data (meshes,
+tau, flight record, points, sparse model), the surface samples, the point metrics, the patch
+metrics, the camera metrics, then patches.csv, report.html and the record (:func:`write_metrics`,
+metrics.json, last).
 """
 
 from __future__ import annotations
@@ -246,6 +247,23 @@ def read_inputs(plan_path: Path, recon_dir: Path, out_dir: Path) -> EvalInputs:
     of the points, the flight record and metrics.json. Bad input raises InputError."""
     plan_path = artifacts.plan_json_path(plan_path)
     recon_dir, out_dir = Path(recon_dir), Path(out_dir)
+    plan, gamma, counts, mesh_path, patches_path, scene_path = _read_plan(plan_path)
+    if scene_path.is_file():  # the meshes read later are as the scene stage wrote them
+        _check_scene(scene_path)
+    summary = _read_summary(recon_dir)
+    flight_dir = (recon_dir / summary["flight"]) if summary.get("flight") else None
+    points_path = recon_dir / "points.ply"
+    if not points_path.is_file() and (recon_dir / "sparse.ply").is_file():
+        points_path = recon_dir / "sparse.ply"
+    return EvalInputs(plan_path, recon_dir, out_dir, plan, gamma, counts, mesh_path,
+                      patches_path, summary, flight_dir,
+                      flight_dir / "captures.json" if flight_dir else None, points_path,
+                      out_dir / "metrics.json")
+
+
+def _read_plan(plan_path: Path) -> tuple[dict, int, np.ndarray, Path, Path, Path]:
+    """plan.json, its gamma, patch counts (P,) and the paths of the target mesh, patches.ply
+    and the scene record it names."""
     plan = artifacts.read_record(plan_path, artifacts.PLAN_SCHEMA,
                                  missing="no plan.json (run the plan stage first)")
     try:
@@ -257,18 +275,12 @@ def read_inputs(plan_path: Path, recon_dir: Path, out_dir: Path) -> EvalInputs:
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"plan.json lacks gamma, patch_counts or scene paths ({exc})",
                          plan_path) from exc
-    if scene_path.is_file():  # the meshes read later are as the scene stage wrote them
-        artifacts.check_outputs(scene_path, artifacts.read_record(scene_path,
-                                                                  artifacts.SCENE_SCHEMA))
-    summary = _read_summary(recon_dir)
-    flight_dir = (recon_dir / summary["flight"]) if summary.get("flight") else None
-    points_path = recon_dir / "points.ply"
-    if not points_path.is_file() and (recon_dir / "sparse.ply").is_file():
-        points_path = recon_dir / "sparse.ply"
-    return EvalInputs(plan_path, recon_dir, out_dir, plan, gamma, counts, mesh_path,
-                      patches_path, summary, flight_dir,
-                      flight_dir / "captures.json" if flight_dir else None, points_path,
-                      out_dir / "metrics.json")
+    return plan, gamma, counts, mesh_path, patches_path, scene_path
+
+
+def _check_scene(scene_path: Path) -> None:
+    """Raise InputError when the scene stage's outputs (the meshes) changed since scene.json."""
+    artifacts.check_outputs(scene_path, artifacts.read_record(scene_path, artifacts.SCENE_SCHEMA))
 
 
 def _read_summary(recon_dir: Path) -> dict:
