@@ -378,10 +378,6 @@ def _read_points(points_path: Path, failure: str | None) -> tuple[np.ndarray, st
     return points, None
 
 
-def _image_key(name: str) -> str:
-    return Path(str(name)).name
-
-
 # -- metrics ----------------------------------------------------------------------------------
 
 def _sample_surface(data: _Data, samples: int, seed: int) -> _Surface:
@@ -456,6 +452,11 @@ def _camera_metrics(inputs: EvalInputs, data: _Data, surface: _Surface,
     if failure and model is None:
         registered = int(summary.get("registered") or 0)
     return _Cameras(observing, n_sparse, images, pose_pos, pose_rot, n_images, registered)
+
+
+def _image_key(name: str) -> str:
+    """An image's file name: how the flight record, the summary and the model are matched."""
+    return Path(str(name)).name
 
 
 def _registered_poses(model: Any) -> dict[str, tuple[np.ndarray, np.ndarray]]:
