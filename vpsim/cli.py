@@ -462,15 +462,19 @@ def cmd_mission(args: argparse.Namespace) -> int:
 
 
 def cmd_sitl(args: argparse.Namespace) -> int:
-    from vpsim.mavlink.sitl import LinkLoss, read_signing_key, run_sitl
+    from vpsim.mavlink.sitl import run_sitl
+    from vpsim.mavlink.sitl_failsafe import LinkLoss
+    from vpsim.mavlink.sitl_link import read_signing_key
+    from vpsim.mavlink.sitl_vehicle import SitlOptions
 
     key = read_signing_key(args.signing_key) if args.signing_key is not None else None
     settings = _override(fly_settings_from_args(args), {"seed": args.seed})
     link_loss = _override(LinkLoss(), {"timeout_s": args.link_loss_timeout,
                                        "action": args.link_loss_action}).validate()
+    options = SitlOptions(args.listen, args.home, args.realtime, key, settings,
+                          link_loss=link_loss)
     try:
-        captures = run_sitl(args.target, args.output, args.listen, args.home, args.realtime,
-                            key, args.timeout, settings, link_loss=link_loss)
+        captures = run_sitl(args.target, args.output, options, args.timeout)
     except TimeoutError as exc:
         print(f"vpsim: sitl: {exc}", file=sys.stderr)
         return 1

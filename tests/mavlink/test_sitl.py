@@ -19,11 +19,13 @@ import pytest
 
 from vpsim.core.errors import InputError
 from vpsim.core.settings import FlySettings
-from vpsim.mavlink import sitl
+from vpsim.mavlink import sitl, sitl_failsafe, sitl_link, sitl_vehicle
+from vpsim.mavlink import sitl_constants as sc
 from vpsim.mavlink.export import plan_to_items
 from vpsim.mavlink.geodesy import Home, enu_to_geodetic
 from vpsim.mavlink.items import MissionItem, item_from_message, item_to_wire
 from vpsim.mavlink.replay import items_to_captures
+from vpsim.mavlink.sitl_vehicle import SitlOptions
 
 os.environ.setdefault("MAVLINK20", "1")  # the ground station speaks MAVLink 2 (mavutil below)
 from pymavlink import mavutil  # noqa: E402  # isort: skip
@@ -108,7 +110,7 @@ class Gcs:
 class Running:
     """A vehicle serving in a background thread."""
 
-    def __init__(self, vehicle: sitl.SitlVehicle, timeout_s: float, linger_s: float = 0.5):
+    def __init__(self, vehicle: sitl_vehicle.SitlVehicle, timeout_s: float, linger_s: float = 0.5):
         self.vehicle = vehicle
         self.result: list = []
         self.error: list = []
@@ -131,10 +133,10 @@ class Running:
         return self.result[0] if self.result else None
 
 
-def vehicle_for(plan_dir, out, port, **kwargs) -> sitl.SitlVehicle:
+def vehicle_for(plan_dir, out, port, **kwargs) -> sitl_vehicle.SitlVehicle:
     kwargs.setdefault("settings", FAST)
-    return sitl.SitlVehicle(plan_dir, out, listen=f"udpin:127.0.0.1:{port}", home=HOME,
-                            **kwargs)
+    return sitl_vehicle.SitlVehicle(plan_dir, out, SitlOptions(
+        listen=f"udpin:127.0.0.1:{port}", home=HOME, **kwargs))
 
 
 def connect(gcs: Gcs) -> None:
@@ -235,8 +237,8 @@ def test_mission_upload_fly_capture_download(tmp_path, box_plan):
         assert upload(gcs, items, out_of_order=True, ignore_seq=3) == \
             mavutil.mavlink.MAV_MISSION_ACCEPTED
         upload_s = time.perf_counter() - t0
-        assert vehicle.stats["out_of_order_items"] >= 1
-        assert vehicle.stats["item_rerequests"] >= 1
+        assert vehicle.radio.stats["out_of_order_items"] >= 1
+        assert vehicle.radio.stats["item_rerequests"] >= 1
         back = download(gcs)
         assert len(back) == len(items)
         # exactly the uploaded wire values (float32 params, degE7 integers)
@@ -369,7 +371,7 @@ def test_bad_traffic_does_not_hurt_and_legacy_protocol(tmp_path, box_plan):
         with_home = [home_item] + [dataclasses.replace(i, seq=i.seq + 1)
                                    for i in plan_to_items(box_plan, HOME)]
         assert upload(gcs, with_home) == mavutil.mavlink.MAV_MISSION_ACCEPTED
-        _, steps, notes = vehicle._checked_mission()
+        _, steps, notes = vehicle.protocol.snapshot()
         assert "home" in notes[0] and steps[0].kind == "takeoff" and steps[0].seq == 1
         n_views = json.loads((box_plan / "plan.json").read_text())["n_viewpoints"]
         assert sum(step.kind == "capture" for step in steps) == n_views
@@ -391,7 +393,7 @@ def test_bad_traffic_does_not_hurt_and_legacy_protocol(tmp_path, box_plan):
         raw.close()
         gcs.close()
         assert running.finish() is None
-    stats = vehicle.stats
+    stats = vehicle.radio.stats
     assert stats["truncated"] >= 2 and stats["bad_crc"] >= 1 and stats["bad_prefix"] >= 1
     assert stats["other_target"] >= 2 and stats["unexpected_items"] >= 1
     assert stats["handler_errors"] == 0
@@ -434,7 +436,7 @@ def test_an_unflyable_upload_is_refused_and_the_stored_mission_kept(tmp_path, bo
         assert ack is not None and ack.type == mavutil.mavlink.MAV_MISSION_INVALID_PARAM5_X
         back = download(gcs)
         assert len(back) == len(good) and all(map(same_wire, back, good))
-        steps = vehicle._checked_mission()[1]
+        steps = vehicle.protocol.snapshot()[1]
         assert sum(s.kind == "capture" for s in steps) == \
             len(items_to_captures(good, HOME)[0])
         roi = MissionItem(1, 2, 201, nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -444,7 +446,7 @@ def test_an_unflyable_upload_is_refused_and_the_stored_mission_kept(tmp_path, bo
     finally:
         gcs.close()
         assert running.finish() is None
-    assert vehicle.stats["handler_errors"] == 0
+    assert vehicle.radio.stats["handler_errors"] == 0
 
 
 def partial_upload(gcs: Gcs, items, n: int) -> None:
@@ -487,7 +489,7 @@ def test_interrupted_uploads(tmp_path, box_plan):
         assert cancelled is not None and \
             cancelled.type == mavutil.mavlink.MAV_MISSION_OPERATION_CANCELLED
         assert waited >= timeout_s * (retries + 1) - 0.05 and waited < 4.0
-        assert vehicle.stats["item_rerequests"] == retries
+        assert vehicle.radio.stats["item_rerequests"] == retries
         back = download(gcs)  # the mission stored before
         assert len(back) == len(first) and all(map(same_wire, back, first))
         assert upload(gcs, second) == mavutil.mavlink.MAV_MISSION_ACCEPTED
@@ -499,17 +501,17 @@ def test_interrupted_uploads(tmp_path, box_plan):
         assert time.monotonic() - t0 < timeout_s
         back = download(gcs)
         assert len(back) == len(third) and all(map(same_wire, back, third))
-        assert vehicle.stats["upload_restarts"] == 1
+        assert vehicle.radio.stats["upload_restarts"] == 1
         assert other.wait("MISSION_ACK", 0.5, other.addressed) is None  # no stray acks
     finally:
         gcs.close()
         other.close()
         assert running.finish() is None
-    assert vehicle.stats["handler_errors"] == 0
+    assert vehicle.radio.stats["handler_errors"] == 0
 
 
 def test_signing_required(tmp_path, box_plan):
-    key = sitl.read_signing_key(_write(tmp_path / "key.txt", b"correct horse battery\n"))
+    key = sitl_link.read_signing_key(_write(tmp_path / "key.txt", b"correct horse battery\n"))
     port = free_port()
     vehicle = vehicle_for(box_plan, tmp_path / "flight", port, signing_key=key)
     running = Running(vehicle, timeout_s=60.0)
@@ -524,7 +526,7 @@ def test_signing_required(tmp_path, box_plan):
         assert wrong.command(arm, 1, timeout=1.0) is None  # wrongly signed: ignored
         assert plain.wait("HEARTBEAT", 3.0, lambda m: m.get_srcComponent() == 1 and not (
             m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)) is not None
-        assert not vehicle.armed
+        assert not vehicle.autopilot.armed
         assert signed.command(arm, 1).result == mavutil.mavlink.MAV_RESULT_ACCEPTED
         assert signed.wait("HEARTBEAT", 3.0, lambda m: m.get_srcComponent() == 1 and (
             m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)) is not None
@@ -533,16 +535,16 @@ def test_signing_required(tmp_path, box_plan):
                               ).result == mavutil.mavlink.MAV_RESULT_ACCEPTED
         assert signed.wait("GLOBAL_POSITION_INT", 20.0,
                            lambda m: m.relative_alt > 1800) is not None
-        assert signed.wait("HEARTBEAT", 5.0, lambda m: m.custom_mode == sitl.HOLD) is not None
+        assert signed.wait("HEARTBEAT", 5.0, lambda m: m.custom_mode == sc.HOLD) is not None
         assert signed.command(mavutil.mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH).result == \
             mavutil.mavlink.MAV_RESULT_ACCEPTED
-        assert signed.wait("HEARTBEAT", 30.0, lambda m: m.custom_mode == sitl.STANDBY and not (
+        assert signed.wait("HEARTBEAT", 30.0, lambda m: m.custom_mode == sc.STANDBY and not (
             m.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)) is not None
     finally:
         for gcs in (plain, wrong, signed):
             gcs.close()
         assert running.finish() is None  # no mission flown: no flight folder
-    assert vehicle.stats["bad_signature"] >= 3
+    assert vehicle.radio.stats["bad_signature"] >= 3
     assert not (tmp_path / "flight" / "captures.json").exists()
 
 
@@ -556,20 +558,22 @@ def test_port_in_use_and_addresses(tmp_path, box_plan, caplog):
         busy.bind(("127.0.0.1", 0))
         port = busy.getsockname()[1]
         with pytest.raises(InputError, match=f"port {port} already in use") as info:
-            sitl.SitlVehicle(box_plan, tmp_path / "f", listen=f"udpin:127.0.0.1:{port}")
+            sitl_vehicle.SitlVehicle(box_plan, tmp_path / "f",
+                                     SitlOptions(listen=f"udpin:127.0.0.1:{port}"))
         assert "\n" not in str(info.value)
         with pytest.raises(InputError, match="already in use"):
-            sitl.run_sitl(box_plan, tmp_path / "f", listen=f"udpin:127.0.0.1:{port}",
-                          timeout_s=1)
+            sitl.run_sitl(box_plan, tmp_path / "f",
+                          SitlOptions(listen=f"udpin:127.0.0.1:{port}"), timeout_s=1)
     for bad in ("tcp:127.0.0.1:5760", "udpin:127.0.0.1", "udpin:127.0.0.1:99999", "serial"):
         with pytest.raises(InputError, match="listen address"):
-            sitl.parse_listen(bad)
-    assert sitl.parse_listen("127.0.0.1:14550") == sitl.Endpoint("udpin", "127.0.0.1", 14550)
-    with caplog.at_level(logging.WARNING, logger="vpsim.mavlink.sitl"):
-        sitl.MavlinkLink(f"udpin:0.0.0.0:{free_port()}").close()
+            sitl_link.parse_listen(bad)
+    assert sitl_link.parse_listen("127.0.0.1:14550") == \
+        sitl_link.Endpoint("udpin", "127.0.0.1", 14550)
+    with caplog.at_level(logging.WARNING, logger="vpsim.mavlink.sitl_link"):
+        sitl_link.MavlinkLink(f"udpin:0.0.0.0:{free_port()}").close()
     assert "not on loopback" in caplog.text
     with pytest.raises(InputError, match="scene folder has no camera"):
-        sitl.resolve_target(box_plan / "scene")
+        sitl_vehicle.resolve_target(box_plan / "scene")
 
 
 def _connected_clients() -> set[int]:
@@ -589,17 +593,19 @@ def test_a_failed_start_releases_the_socket_and_the_simulation(tmp_path, box_pla
     port = free_port()
     listen = f"udpin:127.0.0.1:{port}"
     with monkeypatch.context() as patch:
-        patch.setattr(sitl, "MAX_RANGE_M", 0.01)
+        patch.setattr(sitl_vehicle, "MAX_RANGE_M", 0.01)
         with pytest.raises(InputError, match="launch point is .* from the world origin"):
-            sitl.SitlVehicle(box_plan, tmp_path / "f", listen=listen, settings=FAST)
+            sitl_vehicle.SitlVehicle(box_plan, tmp_path / "f",
+                                     SitlOptions(listen=listen, settings=FAST))
     assert _connected_clients() == before
     with monkeypatch.context() as patch:
         def fail(*args, **kwargs):
             raise RuntimeError("injected")
 
-        patch.setattr(sitl, "enu_to_geodetic", fail)  # the constructor's last step
+        patch.setattr(sitl_vehicle, "enu_to_geodetic", fail)  # the constructor's last step
         with pytest.raises(RuntimeError, match="injected"):
-            sitl.SitlVehicle(box_plan, tmp_path / "f", listen=listen, settings=FAST)
+            sitl_vehicle.SitlVehicle(box_plan, tmp_path / "f",
+                                     SitlOptions(listen=listen, settings=FAST))
     assert _connected_clients() == before
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as again:
         again.bind(("127.0.0.1", port))  # free
@@ -608,22 +614,22 @@ def test_a_failed_start_releases_the_socket_and_the_simulation(tmp_path, box_pla
     bad.mkdir()
     (bad / "plan.json").write_text("{")
     with pytest.raises(InputError):
-        sitl.SitlVehicle(bad, tmp_path / "f", listen=listen)
+        sitl_vehicle.SitlVehicle(bad, tmp_path / "f", SitlOptions(listen=listen))
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as again:
         again.bind(("127.0.0.1", port))
 
 
 def test_signing_key_files(tmp_path):
     raw = bytes(range(32))
-    assert sitl.read_signing_key(_write(tmp_path / "raw", raw)) == raw
-    assert sitl.read_signing_key(_write(tmp_path / "hex", raw.hex().encode() + b"\n")) == raw
+    assert sitl_link.read_signing_key(_write(tmp_path / "raw", raw)) == raw
+    assert sitl_link.read_signing_key(_write(tmp_path / "hex", raw.hex().encode() + b"\n")) == raw
     import hashlib
-    assert sitl.read_signing_key(_write(tmp_path / "pass", b"secret\n")) == \
+    assert sitl_link.read_signing_key(_write(tmp_path / "pass", b"secret\n")) == \
         hashlib.sha256(b"secret").digest()
     with pytest.raises(InputError, match="empty"):
-        sitl.read_signing_key(_write(tmp_path / "empty", b"\n"))
+        sitl_link.read_signing_key(_write(tmp_path / "empty", b"\n"))
     with pytest.raises(InputError, match="no such file"):
-        sitl.read_signing_key(tmp_path / "missing")
+        sitl_link.read_signing_key(tmp_path / "missing")
 
 
 def test_start_later_and_return_to_launch_midway(tmp_path, box_plan):
@@ -649,7 +655,7 @@ def test_start_later_and_return_to_launch_midway(tmp_path, box_plan):
             images.append(msg)
         assert gcs.command(mavutil.mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH).result == \
             mavutil.mavlink.MAV_RESULT_ACCEPTED
-        assert gcs.wait_mode(sitl.STANDBY, 30.0)
+        assert gcs.wait_mode(sc.STANDBY, 30.0)
         running.thread.join(30.0)
     finally:
         gcs.close()
@@ -727,7 +733,7 @@ def test_lost_link_failsafe(tmp_path, box_plan, action):
     port = free_port()
     timeout = 1.0
     vehicle = vehicle_for(box_plan, tmp_path / "flight", port,
-                          link_loss=sitl.LinkLoss(timeout, action))
+                          link_loss=sitl_failsafe.LinkLoss(timeout, action))
     running = Running(vehicle, timeout_s=90.0)
     gcs = Gcs(port, beat_s=0.25)
     try:
@@ -738,9 +744,9 @@ def test_lost_link_failsafe(tmp_path, box_plan, action):
         assert time.monotonic() - silent_from >= timeout
         assert text.text == ("data link lost: returning to launch" if action == "rtl"
                              else "data link lost: landing")
-        mode = sitl.RTL if action == "rtl" else sitl.LAND
+        mode = sc.RTL if action == "rtl" else sc.LAND
         assert gcs.wait_mode(mode, 5.0)
-        assert gcs.wait_mode(sitl.STANDBY, 30.0)
+        assert gcs.wait_mode(sc.STANDBY, 30.0)
         running.thread.join(30.0)
     finally:
         gcs.close()
@@ -771,19 +777,20 @@ def test_lost_link_continue_and_regained(tmp_path, box_plan):
     long hold and every capture is taken."""
     port = free_port()
     vehicle = vehicle_for(box_plan, tmp_path / "flight", port,
-                          link_loss=sitl.LinkLoss(0.5, "continue"))
+                          link_loss=sitl_failsafe.LinkLoss(0.5, "continue"))
     running = Running(vehicle, timeout_s=90.0)
     gcs = Gcs(port, beat_s=0.2)
     try:
         items = _fly_until_silent(gcs, box_plan)
         lost = gcs.wait("STATUSTEXT", 10.0, lambda m: "data link lost" in m.text)
         assert lost is not None and lost.text == "data link lost: continuing (mission)"
-        assert vehicle.mode == sitl.MISSION and vehicle.current_seq == LONG_HOLD_SEQ
+        assert vehicle.autopilot.mode == sc.MISSION and \
+            vehicle.protocol.current_seq == LONG_HOLD_SEQ
         gcs.beat_s = 0.2
         back = gcs.wait("STATUSTEXT", 5.0, lambda m: "data link regained" in m.text)
         assert back is not None and back.text == "data link regained (mission)"
         gcs.mav.mission_set_current_send(1, 1, LONG_HOLD_SEQ + 1)  # on to the capture
-        assert gcs.wait_mode(sitl.STANDBY, 60.0)
+        assert gcs.wait_mode(sc.STANDBY, 60.0)
         running.thread.join(30.0)
     finally:
         gcs.close()
@@ -807,7 +814,7 @@ def test_link_loss_options_are_checked(tmp_path, box_plan, capsys):
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1
     with pytest.raises(InputError, match="link-loss action must be one of rtl, land"):
-        sitl.LinkLoss(5.0, "hover").validate()
+        sitl_failsafe.LinkLoss(5.0, "hover").validate()
 
 
 def test_the_vpsim_sitl_command_flies_an_uploaded_mission(tmp_path, box_plan):

@@ -26,9 +26,11 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mavlink
 from test_sitl import FAST, HOME, Gcs, Running, connect, free_port, upload
 
-from vpsim.mavlink import sitl
+from vpsim.mavlink import sitl_constants as sc
+from vpsim.mavlink import sitl_link, sitl_vehicle
 from vpsim.mavlink.export import plan_to_items
 from vpsim.mavlink.replay import items_to_captures
+from vpsim.mavlink.sitl_vehicle import SitlOptions
 
 KEY = hashlib.sha256(b"vpsim hostile mavlink test").digest()
 KINDS = ("random", "bitflip", "bad_crc", "wrong_length", "truncated", "unknown_id",
@@ -181,13 +183,17 @@ class Fuzzer:
         return self.message(self.by_name["MISSION_SET_CURRENT"], True, seq=rng.randint(0, 5))
 
 
-def memory_tables(vehicle: sitl.SitlVehicle) -> dict[str, int]:
-    """The size of every dict, list, set and buffer (what can grow) the vehicle, its link and
-    its MAVLink parsers hold (name -> length)."""
+def memory_tables(vehicle: sitl_vehicle.SitlVehicle) -> dict[str, int]:
+    """The size of every dict, list, set and buffer (what can grow) the vehicle, its parts,
+    its link and its MAVLink parsers hold (name -> length)."""
     out = {}
-    owners = {"vehicle": vehicle, "link": vehicle.link, "mav": vehicle.mav,
-              "mav.signing": vehicle.mav.signing, "camera_mav": vehicle.camera_mav,
-              "camera_mav.signing": vehicle.camera_mav.signing}
+    radio = vehicle.radio
+    owners = {"vehicle": vehicle, "radio": radio, "link": radio.link, "mav": radio.mav,
+              "mav.signing": radio.mav.signing, "camera_mav": radio.camera_mav,
+              "camera_mav.signing": radio.camera_mav.signing, "protocol": vehicle.protocol,
+              "streams": vehicle.streams, "commands": vehicle.commands,
+              "autopilot": vehicle.autopilot, "failsafe": vehicle.failsafe,
+              "recorder": vehicle.recorder}
     for owner, obj in owners.items():
         for name, value in vars(obj).items():
             if isinstance(value, (dict, list, set, bytearray)):
@@ -245,8 +251,9 @@ def run_fuzz(plan_dir: Path, out_dir: Path, packets: int, rate_hz: float, seed: 
     With ``signing`` the vehicle requires a key the ground station has and the fuzzer not."""
     key = KEY if signing else None
     port = free_port()
-    vehicle = sitl.SitlVehicle(plan_dir, out_dir, listen=f"udpin:127.0.0.1:{port}", home=HOME,
-                               realtime=realtime, signing_key=key, settings=FAST)
+    vehicle = sitl_vehicle.SitlVehicle(plan_dir, out_dir, SitlOptions(
+        listen=f"udpin:127.0.0.1:{port}", home=HOME, realtime=realtime, signing_key=key,
+        settings=FAST))
     running = Running(vehicle, timeout_s=time_limit_s, linger_s=0.3)
     gcs = Gcs(port, key=key, link_id=1, beat_s=0.5)
     recorded: list[bytes] = []
@@ -267,8 +274,8 @@ def run_fuzz(plan_dir: Path, out_dir: Path, packets: int, rate_hz: float, seed: 
         assert gcs.wait("MISSION_ACK", 3.0, gcs.addressed) is not None
         assert upload(gcs, items[:3]) == mavlink.MAV_MISSION_ACCEPTED  # a decoy to replay
         assert upload(gcs, items) == mavlink.MAV_MISSION_ACCEPTED
-        stored = vehicle.items
-        intervals = dict(vehicle._intervals)
+        stored = vehicle.protocol.items
+        intervals = dict(vehicle.streams.intervals)
         assert gcs.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
         datagrams = Fuzzer(seed, recorded, signing).datagrams(packets)
         rss0 = _rss_mb()[0]
@@ -297,15 +304,15 @@ def run_fuzz(plan_dir: Path, out_dir: Path, packets: int, rate_hz: float, seed: 
         sender.start()
         asked = answered = 0
         worst = 0.0
-        modes = [vehicle.mode]
+        modes = [vehicle.autopilot.mode]
         skipped = False
         deadline = time.monotonic() + time_limit_s
-        seq = vehicle.current_seq
+        seq = vehicle.protocol.current_seq
 
         def skip_the_hold() -> None:
             """The fuzz over, skip the rest of the hold at once."""
             nonlocal skipped
-            if not sender.is_alive() and vehicle.current_seq == hold and not skipped:
+            if not sender.is_alive() and vehicle.protocol.current_seq == hold and not skipped:
                 gcs.mav.mission_set_current_send(1, 1, hold + 1)
                 skipped = True
 
@@ -338,21 +345,22 @@ def run_fuzz(plan_dir: Path, out_dir: Path, packets: int, rate_hz: float, seed: 
                 break
             worst = max(worst, time.monotonic() - t)
             gcs.wait((), 0.1)  # listen a little between requests
-            if vehicle.mode != modes[-1]:
-                modes.append(vehicle.mode)
-            if vehicle.mode == sitl.MISSION and vehicle.current_seq < seq:
+            if vehicle.autopilot.mode != modes[-1]:
+                modes.append(vehicle.autopilot.mode)
+            if vehicle.autopilot.mode == sc.MISSION and \
+                    vehicle.protocol.current_seq < seq:
                 violations.append(f"the mission jumped back from item {seq}")
-            seq = vehicle.current_seq
-            if vehicle.items is not stored:
+            seq = vehicle.protocol.current_seq
+            if vehicle.protocol.items is not stored:
                 violations.append("the mission store changed")
-                stored = vehicle.items
-            if vehicle._upload is not None and signing:
+                stored = vehicle.protocol.items
+            if vehicle.protocol.upload is not None and signing:
                 violations.append("an upload was started")
-            if vehicle._intervals != intervals:
-                violations.append(f"stream intervals changed: {vehicle._intervals}")
-                intervals = dict(vehicle._intervals)
-            if not vehicle.armed and vehicle.mode != sitl.STANDBY:
-                violations.append(f"disarmed in mode {vehicle.mode}")
+            if vehicle.streams.intervals != intervals:
+                violations.append(f"stream intervals changed: {vehicle.streams.intervals}")
+                intervals = dict(vehicle.streams.intervals)
+            if not vehicle.autopilot.armed and vehicle.autopilot.mode != sc.STANDBY:
+                violations.append(f"disarmed in mode {vehicle.autopilot.mode}")
         sender.join(30.0)
         heartbeats = gcs.counts["HEARTBEAT"]
         tables = memory_tables(vehicle)
@@ -364,14 +372,14 @@ def run_fuzz(plan_dir: Path, out_dir: Path, packets: int, rate_hz: float, seed: 
         gcs.close()
         if running.thread.is_alive():
             running.finish()
-    flow = iter([sitl.STANDBY, sitl.MISSION, sitl.RTL, sitl.STANDBY])
+    flow = iter([sc.STANDBY, sc.MISSION, sc.RTL, sc.STANDBY])
     if not all(mode in flow for mode in modes):  # in this order, each at most once
-        violations.append(f"modes {[sitl.MODE_NAMES[m] for m in modes]}")
+        violations.append(f"modes {[sc.MODE_NAMES[m] for m in modes]}")
     n_planned = len(items_to_captures(items, HOME)[0])
     n_captured = json.loads(path.read_text())["summary"]["n_captured"] if path else 0
-    return FuzzResult(sent, sending["done_s"], vehicle.datagrams, dict(vehicle.stats), asked,
-                      answered, worst, heartbeats, n_captured, n_planned, violations, tables,
-                      (rss0, rss1), peak, wall, path)
+    return FuzzResult(sent, sending["done_s"], vehicle.radio.datagrams,
+                      dict(vehicle.radio.stats), asked, answered, worst, heartbeats, n_captured,
+                      n_planned, violations, tables, (rss0, rss1), peak, wall, path)
 
 
 def _check(result: FuzzResult, packets: int) -> None:
@@ -383,7 +391,7 @@ def _check(result: FuzzResult, packets: int) -> None:
     assert result.dropped.get("send_errors", 0) == 0
     bound = len(mavlink.mavlink_map)  # a table per message type at most
     assert max(result.tables.values()) <= bound, result.tables
-    assert result.tables["link.peers"] <= sitl.MAX_PEERS
+    assert result.tables["link.peers"] <= sc.MAX_PEERS
 
 
 def test_hostile_packets_while_a_signed_mission_flies(tmp_path, box_plan):
@@ -412,41 +420,41 @@ def test_every_handler_survives_random_fields(tmp_path, box_plan):
     """Every message the vehicle handles, 300 times with random fields (NaN, infinities,
     extremes), addressed to it, plus random uploads completed in order (random items the
     replay must read or refuse): no handler fails, each upload is answered."""
-    vehicle = sitl.SitlVehicle(box_plan, tmp_path / "flight", settings=FAST,
-                               listen=f"udpin:127.0.0.1:{free_port()}", home=HOME)
+    vehicle = sitl_vehicle.SitlVehicle(box_plan, tmp_path / "flight", SitlOptions(
+        settings=FAST, listen=f"udpin:127.0.0.1:{free_port()}", home=HOME))
     fuzzer = Fuzzer(3)
     parse = mavlink.MAVLink(None, 0, 0)
     parse.robust_parsing = True
     commands = (16, 17, 19, 20, 21, 22, 115, 178, 195, 201, 205, 1000, 2000)
     try:
-        for name in sorted(vehicle._handlers):
+        for name in sorted(vehicle.handlers):
             for _ in range(300):
                 extra = {"command": fuzzer.rng.choice(_READ_ONLY_COMMANDS + _STATE_COMMANDS)} \
                     if name.startswith("COMMAND") else {}
-                vehicle._handle(_decoded(parse, fuzzer.message(fuzzer.by_name[name], True,
-                                                               **extra)))
-        vehicle._upload = None  # (the random MISSION_COUNTs above may have left one open)
+                vehicle.handle(_decoded(parse, fuzzer.message(fuzzer.by_name[name], True,
+                                                              **extra)))
+        vehicle.protocol.upload = None  # (the random MISSION_COUNTs above may have left one open)
         acks = 0
         for n in range(60):
             count = 1 + n % 5
             addressed = {"source": (255, 190), "mission_type": 0, "target_system": 1,
                          "target_component": 1}
-            vehicle._handle(_decoded(parse, fuzzer.message(
+            vehicle.handle(_decoded(parse, fuzzer.message(
                 fuzzer.by_name["MISSION_COUNT"], True, count=count, **addressed)))
             for seq in range(count):
                 kind = "MISSION_ITEM_INT" if seq % 2 else "MISSION_ITEM"
-                before = vehicle.sent["MISSION_ACK"]
-                vehicle._handle(_decoded(parse, fuzzer.message(
+                before = vehicle.radio.sent["MISSION_ACK"]
+                vehicle.handle(_decoded(parse, fuzzer.message(
                     fuzzer.by_name[kind], True, seq=seq, command=fuzzer.rng.choice(commands),
                     frame=fuzzer.rng.choice((0, 2, 3, 6, 10)), **addressed)))
-                if vehicle.sent["MISSION_ACK"] > before:
+                if vehicle.radio.sent["MISSION_ACK"] > before:
                     acks += 1
                     break
         assert acks == 60  # every upload ended with an answer (accepted or refused)
     finally:
         vehicle.close()
-    assert vehicle.stats["handler_errors"] == 0
-    assert vehicle.stats["send_errors"] == 0
+    assert vehicle.radio.stats["handler_errors"] == 0
+    assert vehicle.radio.stats["send_errors"] == 0
 
 
 def _decoded(parse: mavlink.MAVLink, packet: bytes):
@@ -457,16 +465,16 @@ def _decoded(parse: mavlink.MAVLink, packet: bytes):
 def test_peers_are_bounded_and_the_ground_station_kept():
     """A flood from many addresses: the vehicle sends to at most MAX_PEERS of them, and
     addresses that sent only badly signed packets never displace one that sent valid ones."""
-    link = sitl.MavlinkLink(f"udpin:127.0.0.1:{free_port()}")
+    link = sitl_link.MavlinkLink(f"udpin:127.0.0.1:{free_port()}")
     try:
         gcs = ("127.0.0.1", 1)
         link.heard(gcs)
         for port in range(1000, 1500):
             link.heard(("127.0.0.1", port), valid=False)
-            assert len(link.peers) <= sitl.MAX_PEERS and gcs in link.peers
+            assert len(link.peers) <= sc.MAX_PEERS and gcs in link.peers
         for port in range(2000, 2100):  # valid newcomers take the oldest places
             link.heard(("127.0.0.1", port))
-        assert len(link.peers) == sitl.MAX_PEERS and gcs not in link.peers
+        assert len(link.peers) == sc.MAX_PEERS and gcs not in link.peers
     finally:
         link.close()
 
