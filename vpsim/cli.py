@@ -463,9 +463,9 @@ def cmd_mission(args: argparse.Namespace) -> int:
 
 def cmd_sitl(args: argparse.Namespace) -> int:
     from vpsim.mavlink.sitl import run_sitl
-    from vpsim.mavlink.sitl_failsafe import LinkLoss
-    from vpsim.mavlink.sitl_link import read_signing_key
-    from vpsim.mavlink.sitl_vehicle import SitlOptions
+    from vpsim.mavlink.sitl.failsafe import LinkLoss
+    from vpsim.mavlink.sitl.link import read_signing_key
+    from vpsim.mavlink.sitl.vehicle import SitlOptions
 
     key = read_signing_key(args.signing_key) if args.signing_key is not None else None
     settings = _override(fly_settings_from_args(args), {"seed": args.seed})

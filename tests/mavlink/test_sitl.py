@@ -19,13 +19,16 @@ import pytest
 
 from vpsim.core.errors import InputError
 from vpsim.core.settings import FlySettings
-from vpsim.mavlink import sitl, sitl_failsafe, sitl_link, sitl_vehicle
-from vpsim.mavlink import sitl_constants as sc
+from vpsim.mavlink import constants as sc
+from vpsim.mavlink import sitl
 from vpsim.mavlink.export import plan_to_items
 from vpsim.mavlink.geodesy import Home, enu_to_geodetic
 from vpsim.mavlink.items import MissionItem, item_from_message, item_to_wire
 from vpsim.mavlink.replay import items_to_captures
-from vpsim.mavlink.sitl_vehicle import SitlOptions
+from vpsim.mavlink.sitl import failsafe as sitl_failsafe
+from vpsim.mavlink.sitl import link as sitl_link
+from vpsim.mavlink.sitl import vehicle as sitl_vehicle
+from vpsim.mavlink.sitl.vehicle import SitlOptions
 
 os.environ.setdefault("MAVLINK20", "1")  # the ground station speaks MAVLink 2 (mavutil below)
 from pymavlink import mavutil  # noqa: E402  # isort: skip
@@ -569,7 +572,7 @@ def test_port_in_use_and_addresses(tmp_path, box_plan, caplog):
             sitl_link.parse_listen(bad)
     assert sitl_link.parse_listen("127.0.0.1:14550") == \
         sitl_link.Endpoint("udpin", "127.0.0.1", 14550)
-    with caplog.at_level(logging.WARNING, logger="vpsim.mavlink.sitl_link"):
+    with caplog.at_level(logging.WARNING, logger="vpsim.mavlink.sitl.link"):
         sitl_link.MavlinkLink(f"udpin:0.0.0.0:{free_port()}").close()
     assert "not on loopback" in caplog.text
     with pytest.raises(InputError, match="scene folder has no camera"):

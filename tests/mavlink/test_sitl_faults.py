@@ -26,11 +26,12 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mavlink
 from test_sitl import FAST, HOME, Gcs, Running, connect, free_port, upload
 
-from vpsim.mavlink import sitl_constants as sc
-from vpsim.mavlink import sitl_link, sitl_vehicle
+from vpsim.mavlink import constants as sc
 from vpsim.mavlink.export import plan_to_items
 from vpsim.mavlink.replay import items_to_captures
-from vpsim.mavlink.sitl_vehicle import SitlOptions
+from vpsim.mavlink.sitl import link as sitl_link
+from vpsim.mavlink.sitl import vehicle as sitl_vehicle
+from vpsim.mavlink.sitl.vehicle import SitlOptions
 
 KEY = hashlib.sha256(b"vpsim hostile mavlink test").digest()
 KINDS = ("random", "bitflip", "bad_crc", "wrong_length", "truncated", "unknown_id",

@@ -20,8 +20,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from vpsim import __version__
-from vpsim.mavlink.geodesy import enu_to_geodetic
-from vpsim.mavlink.sitl_constants import (
+from vpsim.mavlink.constants import (
     CAMERA,
     CAPABILITIES,
     DEFAULT_STREAMS_HZ,
@@ -34,9 +33,10 @@ from vpsim.mavlink.sitl_constants import (
     SENSORS,
     TAKEOFF,
 )
+from vpsim.mavlink.geodesy import enu_to_geodetic
 
 if TYPE_CHECKING:
-    from vpsim.mavlink.sitl_vehicle import SitlVehicle
+    from vpsim.mavlink.sitl.vehicle import SitlVehicle
 
 
 class Streams:

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING
 from pymavlink.dialects.v20 import common as mavlink
 
 from vpsim.core.errors import InputError
-from vpsim.mavlink.sitl_constants import (
+from vpsim.mavlink.constants import (
     HOLD,
     LINK_LOSS_ACTIONS,
     LINK_LOSS_TIMEOUT_S,
@@ -46,7 +46,7 @@ from vpsim.mavlink.sitl_constants import (
 )
 
 if TYPE_CHECKING:
-    from vpsim.mavlink.sitl_vehicle import SitlVehicle
+    from vpsim.mavlink.sitl.vehicle import SitlVehicle
 
 log = logging.getLogger(__name__)
 

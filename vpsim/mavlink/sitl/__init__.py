@@ -7,12 +7,12 @@ writes a flight folder in the format of ``vpsim fly`` (captures.json, images/, m
 telemetry.csv, route.json, route.png, plus mission.plan: the mission as flown), so that
 ``vpsim reconstruct`` and ``vpsim evaluate`` take it as they take any flight.
 
-The vehicle lives in the ``sitl_*`` modules, one per job: ``sitl_vehicle`` (the parts put
-together, the target, the serving loop), ``sitl_link`` (the UDP link, signing, parsing),
-``sitl_protocol`` (the mission store and protocol), ``sitl_steps`` (the mission as flown),
-``sitl_commands`` (commands, parameters), ``sitl_streams`` (telemetry), ``sitl_autopilot``
-(the flight state machine), ``sitl_flight`` (the simulated body), ``sitl_failsafe`` (data
-link loss), ``sitl_recorder`` (the flight folder) and ``sitl_constants`` (identity, modes,
+The vehicle lives in this package's modules, one per job: ``vehicle`` (the parts put
+together, the target, the serving loop), ``link`` (the UDP link, signing, parsing),
+``protocol`` (the mission store and protocol), ``steps`` (the mission as flown),
+``commands`` (commands, parameters), ``streams`` (telemetry), ``autopilot``
+(the flight state machine), ``flight`` (the simulated body), ``failsafe`` (data
+link loss), ``recorder`` (the flight folder) and ``vpsim.mavlink.constants`` (identity, modes,
 limits).
 """
 
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from vpsim.mavlink.sitl_vehicle import SitlOptions, SitlVehicle
+from vpsim.mavlink.sitl.vehicle import SitlOptions, SitlVehicle
 
 
 def run_sitl(target: str | Path, out_dir: str | Path, options: SitlOptions | None = None,

@@ -1,10 +1,10 @@
 """The SITL vehicle: its parts put together and the loop that serves MAVLink.
 
-``SitlVehicle`` holds, one per job: the link (``sitl_link.Radio``), the body in the
-simulation (``sitl_flight.SitlFlight``), the mission store and protocol
-(``sitl_protocol``), the telemetry streams (``sitl_streams``), the commands
-(``sitl_commands``), the autopilot's state machine (``sitl_autopilot``), the link-loss
-failsafe (``sitl_failsafe``) and the flight recorder (``sitl_recorder``); each part reaches
+``SitlVehicle`` holds, one per job: the link (``link.Radio``), the body in the
+simulation (``flight.SitlFlight``), the mission store and protocol
+(``protocol``), the telemetry streams (``streams``), the commands
+(``commands``), the autopilot's state machine (``autopilot``), the link-loss
+failsafe (``failsafe``) and the flight recorder (``recorder``); each part reaches
 the others through the vehicle. Each received message goes to its handler; between control
 steps of a flight (and while idle on the ground) the vehicle reads what came, runs the
 mission-protocol timeouts and the failsafe, and sends the streams that are due.
@@ -40,10 +40,7 @@ from vpsim.core.errors import InputError
 from vpsim.core.settings import FlySettings
 from vpsim.fly.control import QuadParams
 from vpsim.fly.tour import load_plan
-from vpsim.mavlink.geodesy import Home, enu_to_geodetic, parse_home
-from vpsim.mavlink.sitl_autopilot import Autopilot
-from vpsim.mavlink.sitl_commands import Commands
-from vpsim.mavlink.sitl_constants import (
+from vpsim.mavlink.constants import (
     AUTOPILOT,
     CAMERA,
     DEFAULT_HOME,
@@ -54,19 +51,22 @@ from vpsim.mavlink.sitl_constants import (
     MAX_RANGE_M,
     SYSTEM_ID,
 )
-from vpsim.mavlink.sitl_failsafe import LinkLoss, LinkWatch
-from vpsim.mavlink.sitl_flight import SitlFlight
-from vpsim.mavlink.sitl_link import Radio
-from vpsim.mavlink.sitl_protocol import MissionProtocol
-from vpsim.mavlink.sitl_recorder import FlightRecorder
-from vpsim.mavlink.sitl_streams import Streams
+from vpsim.mavlink.geodesy import Home, enu_to_geodetic, parse_home
+from vpsim.mavlink.sitl.autopilot import Autopilot
+from vpsim.mavlink.sitl.commands import Commands
+from vpsim.mavlink.sitl.failsafe import LinkLoss, LinkWatch
+from vpsim.mavlink.sitl.flight import SitlFlight
+from vpsim.mavlink.sitl.link import Radio
+from vpsim.mavlink.sitl.protocol import MissionProtocol
+from vpsim.mavlink.sitl.recorder import FlightRecorder
+from vpsim.mavlink.sitl.streams import Streams
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class SitlOptions:
-    """How a SITL vehicle runs: its MAVLink link (``listen``, see ``sitl_link``), the WGS84
+    """How a SITL vehicle runs: its MAVLink link (``listen``, see ``link``), the WGS84
     ``home`` of the world origin ("LAT,LON,ALT" or a Home; None: ``DEFAULT_HOME``),
     ``realtime`` (pace the flight to the wall clock), the 32-byte ``signing_key`` that
     MAVLink 2 signing requires (None: no signing), the flight ``settings`` and vehicle

@@ -27,8 +27,7 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from vpsim.mavlink.items import command_name
-from vpsim.mavlink.sitl_constants import (
+from vpsim.mavlink.constants import (
     ACCEPTED,
     AUTOPILOT,
     CAMERA,
@@ -41,9 +40,10 @@ from vpsim.mavlink.sitl_constants import (
     RTL,
     UNSUPPORTED,
 )
+from vpsim.mavlink.items import command_name
 
 if TYPE_CHECKING:
-    from vpsim.mavlink.sitl_vehicle import SitlVehicle
+    from vpsim.mavlink.sitl.vehicle import SitlVehicle
 
 log = logging.getLogger(__name__)
 

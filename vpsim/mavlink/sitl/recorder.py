@@ -24,13 +24,13 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from vpsim.core import artifacts
 from vpsim.fly.tour import PlannedView
+from vpsim.mavlink.constants import SITL_ALGORITHM_VERSION
 from vpsim.mavlink.files import write_qgc_plan
-from vpsim.mavlink.sitl_constants import SITL_ALGORITHM_VERSION
-from vpsim.mavlink.sitl_protocol import StoredItem
-from vpsim.mavlink.sitl_steps import Step
+from vpsim.mavlink.sitl.protocol import StoredItem
+from vpsim.mavlink.sitl.steps import Step
 
 if TYPE_CHECKING:
-    from vpsim.mavlink.sitl_vehicle import SitlVehicle
+    from vpsim.mavlink.sitl.vehicle import SitlVehicle
 
 log = logging.getLogger(__name__)
 

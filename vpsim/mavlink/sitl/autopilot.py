@@ -1,7 +1,7 @@
 """The SITL vehicle's autopilot: its flight state machine (take-off, hold, mission, return to
-launch, land) over the legs :class:`vpsim.mavlink.sitl_flight.SitlFlight` flies.
+launch, land) over the legs :class:`vpsim.mavlink.sitl.flight.SitlFlight` flies.
 
-The vehicle flies the stored mission's steps (``sitl_steps``) item by item: NAV_TAKEOFF
+The vehicle flies the stored mission's steps (``steps``) item by item: NAV_TAKEOFF
 climbs straight up (a mission without one starts with that climb too), NAV_WAYPOINT (and the
 LOITER kinds) flies the straight segment and holds for param1 s, a capture command settles
 the camera on its viewpoint and direction (``vpsim fly``'s settle thresholds and timeout) and
@@ -27,7 +27,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from vpsim.fly.control import QuadState
 from vpsim.fly.session import LANDING_HEIGHT_M
-from vpsim.mavlink.sitl_constants import (
+from vpsim.mavlink.constants import (
     HOLD,
     HOLD_TIMEOUT_S,
     LAND,
@@ -36,10 +36,10 @@ from vpsim.mavlink.sitl_constants import (
     STANDBY,
     TAKEOFF,
 )
-from vpsim.mavlink.sitl_steps import Step
+from vpsim.mavlink.sitl.steps import Step
 
 if TYPE_CHECKING:
-    from vpsim.mavlink.sitl_vehicle import SitlVehicle
+    from vpsim.mavlink.sitl.vehicle import SitlVehicle
 
 log = logging.getLogger(__name__)
 

@@ -54,7 +54,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from vpsim.core import artifacts
 from vpsim.core.errors import InputError
-from vpsim.mavlink.sitl_constants import (
+from vpsim.mavlink.constants import (
     AUTOPILOT,
     CAMERA,
     MAX_DATAGRAMS_PER_POLL,

@@ -8,7 +8,7 @@ Upload
     last retry (MISSION_ACK MAV_MISSION_OPERATION_CANCELLED); a new MISSION_COUNT from the
     same ground station restarts it at once (as ArduPilot does), one from another is denied
     (MAV_MISSION_DENIED) until the upload ends or is abandoned; MISSION_ACK at the end:
-    MAV_MISSION_ACCEPTED once the mission replays as flyable (``sitl_steps``), else the
+    MAV_MISSION_ACCEPTED once the mission replays as flyable (``steps``), else the
     MAV_MISSION_RESULT saying why (MAV_MISSION_INVALID: an item the replay cannot read, a
     position not finite or farther than ``MAX_RANGE_M`` from home;
     MAV_MISSION_INVALID_PARAM5_X / PARAM6_Y: a latitude / longitude off the globe, or a
@@ -34,19 +34,19 @@ from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from vpsim.mavlink.constants import GLOBAL_FRAMES
-from vpsim.mavlink.items import MissionItem, has_location, item_from_message
-from vpsim.mavlink.sitl_constants import (
+from vpsim.mavlink.constants import (
     AUTOPILOT,
+    GLOBAL_FRAMES,
     INT32_MAX,
     MAX_MISSION_ITEMS,
     MISSION,
     MISSION_TYPE,
 )
-from vpsim.mavlink.sitl_steps import MissionRejected, Step, replay_mission
+from vpsim.mavlink.items import MissionItem, has_location, item_from_message
+from vpsim.mavlink.sitl.steps import MissionRejected, Step, replay_mission
 
 if TYPE_CHECKING:
-    from vpsim.mavlink.sitl_vehicle import SitlVehicle
+    from vpsim.mavlink.sitl.vehicle import SitlVehicle
 
 log = logging.getLogger(__name__)
 
@@ -248,7 +248,7 @@ class MissionProtocol:
 
     def store(self, items: list[StoredItem],
               replayed: tuple[list[Step], list[str]] | None = None) -> None:
-        """Store a mission (its items and :func:`sitl_steps.replay_mission`'s steps and
+        """Store a mission (its items and :func:`steps.replay_mission`'s steps and
         notes); [] clears."""
         self.items = list(items)
         self.replayed = replayed or ([], [])

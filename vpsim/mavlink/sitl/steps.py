@@ -31,12 +31,13 @@ from vpsim.mavlink.constants import (
     CMD_NAV_TAKEOFF,
     CMD_NAV_WAYPOINT,
     FRAME_MISSION,
+    MAX_RANGE_M,
     NAV_POSITION_COMMANDS,
+    PROBE_SEQ,
 )
 from vpsim.mavlink.geodesy import Home, geodetic_to_enu
 from vpsim.mavlink.items import MissionItem
 from vpsim.mavlink.replay import items_to_captures
-from vpsim.mavlink.sitl_constants import MAX_RANGE_M, PROBE_SEQ
 
 log = logging.getLogger(__name__)
 
