@@ -724,7 +724,7 @@ def draw_route(drawing: RouteDrawing):
         ax = fig.add_subplot(1, 2, panel + 1)
         _route_panel(ax, drawing, (ax_i, ax_j), arrow)
         ax.set_title(name)
-        if panel == 0:
+        if panel == 0 and ax.get_legend_handles_labels()[0]:  # nothing labelled: no legend
             ax.legend(loc="upper right", fontsize=7)
     fig.suptitle(drawing.title)
     fig.tight_layout()
