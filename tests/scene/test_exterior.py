@@ -8,8 +8,8 @@ import trimesh
 from mesh_builders import cavity_box, grid_box, overlapping_boxes, site_soup
 
 from vpsim.scene import exterior
+from vpsim.scene.exterior import ground_faces
 from vpsim.scene.repair import repair
-from vpsim.scene.stage import ground_faces
 
 
 def _not_ground(mesh: trimesh.Trimesh) -> np.ndarray:

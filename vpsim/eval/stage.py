@@ -59,7 +59,7 @@ from vpsim.eval.metrics import (
     surface_samples,
 )
 from vpsim.recon.stage import load_sparse_model, read_points_ply
-from vpsim.scene.stage import ground_faces
+from vpsim.scene.exterior import ground_faces
 
 log = logging.getLogger(__name__)
 

@@ -22,6 +22,9 @@ thin walls become slabs of thickness 2 h, everything enclosed is filled. It is c
 by a cap at z ~ 0, which :mod:`vpsim.scene.patches` drops after remeshing (as it drops the ground
 faces of any target): remeshing a closed surface leaves no boundary to crowd small triangles
 against.
+
+Ground contact (:func:`ground_faces`): faces that face down and lie on z = 0 rest on the ground;
+no camera sees them, and they are not part of the surface to cover.
 """
 
 from __future__ import annotations
@@ -63,6 +66,9 @@ MAX_GRID_POINTS = 40_000_000
 #: surface samples per h^2 of area (mean spacing ~ h / 3)
 SAMPLES_PER_H2 = 9.0
 
+
+GROUND_NORMAL_Z = -0.9  # faces with n_z below this ...
+GROUND_TOLERANCE = 1e-3  # ... and all vertices within this fraction of the diagonal of z = 0
 
 HIDDEN_DEFINITION = (
     "faces no camera outside the target can see: no ray from the face (centroid and three "
@@ -368,3 +374,11 @@ def ground_cap(vertices: np.ndarray, faces: np.ndarray, height_m: float) -> np.n
     length = np.linalg.norm(normal, axis=1)
     down = normal[:, 2] < -0.9 * np.where(length > 0, length, np.inf)
     return down & np.all(tri[:, :, 2] < height_m, axis=1)
+
+
+def ground_faces(mesh: trimesh.Trimesh, diagonal: float) -> np.ndarray:
+    """Mask (F,) of faces that face down (n_z < -0.9) and lie on z = 0 (within 1e-3 diagonal)."""
+    tolerance = GROUND_TOLERANCE * diagonal
+    normals = mesh.face_normals
+    on_ground = np.all(np.abs(mesh.vertices[mesh.faces][:, :, 2]) <= tolerance, axis=1)
+    return (normals[:, 2] < GROUND_NORMAL_Z) & on_ground

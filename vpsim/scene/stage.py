@@ -40,8 +40,6 @@ log = logging.getLogger(__name__)
 
 SCENE_SCHEMA = artifacts.SCENE_SCHEMA
 SCENE_ALGORITHM_VERSION = 3  # bump when the scene stage's output for the same inputs changes
-GROUND_NORMAL_Z = -0.9  # faces with n_z below this ...
-GROUND_TOLERANCE = 1e-3  # ... and all vertices within this fraction of the diagonal of z = 0
 
 
 @dataclass
@@ -120,14 +118,6 @@ def load_scene(path: Path) -> Scene:
             raise InputError(f"the scene's {key} mesh is missing", mesh_path)
         meshes.append(trimesh.load(mesh_path, process=False, force="mesh"))
     return Scene(directory=directory, record=record, target=meshes[0], patches=meshes[1])
-
-
-def ground_faces(mesh: trimesh.Trimesh, diagonal: float) -> np.ndarray:
-    """Mask (F,) of faces that face down (n_z < -0.9) and lie on z = 0 (within 1e-3 diagonal)."""
-    tolerance = GROUND_TOLERANCE * diagonal
-    normals = mesh.face_normals
-    on_ground = np.all(np.abs(mesh.vertices[mesh.faces][:, :, 2]) <= tolerance, axis=1)
-    return (normals[:, 2] < GROUND_NORMAL_Z) & on_ground
 
 
 def build_scene(
@@ -254,7 +244,7 @@ def _repaired(world: trimesh.Trimesh, mesh_path: Path
         raise InputError("no faces are left after removing degenerate ones", mesh_path)
     bounds = np.array([repaired.mesh.vertices.min(axis=0), repaired.mesh.vertices.max(axis=0)])
     diagonal = float(np.linalg.norm(bounds[1] - bounds[0]))
-    ground = ground_faces(repaired.mesh, diagonal)
+    ground = exterior.ground_faces(repaired.mesh, diagonal)
     if ground.all() or not repaired.mesh.area_faces[~ground].sum() > 0:
         raise InputError(
             "nothing is left to cover: every face lies face-down on the ground", mesh_path
