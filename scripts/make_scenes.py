@@ -71,23 +71,6 @@ def zcyl(center_xy: Sequence[float], z0: float, z1: float, r0: float, r1: float 
     return Manifold.cylinder(z1 - z0, r0, r1, seg).translate((center_xy[0], center_xy[1], z0))
 
 
-def revolved_shell(z_top: float, z_bot: float, r_top: float, r_bot: float, thick: float,
-                   n_prof: int, seg: int, degrees: float = 360.0, flare: float = 1.0) -> Manifold:
-    """Thin surface of revolution about the z axis (open at both ends), r growing downwards."""
-    t = np.linspace(0.0, 1.0, n_prof)
-    r_out = r_top + (r_bot - r_top) * t**flare
-    z = z_top + (z_bot - z_top) * t
-    outer = np.column_stack([r_out, z])
-    inner = np.column_stack([r_out - thick, z])[::-1]
-    poly = np.vstack([outer, inner])
-    # CrossSection wants counter-clockwise contours
-    area = 0.5 * np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])
-    if area < 0:
-        poly = poly[::-1]
-    cs = mf.CrossSection([poly])
-    return Manifold.revolve(cs, seg, degrees)
-
-
 def revolved_solid(z_top: float, z_bot: float, r_top: float, r_bot: float, n_prof: int, seg: int,
                    flare: float = 1.0) -> Manifold:
     """Closed, filled surface of revolution about the z axis (a bell), r growing downwards.
