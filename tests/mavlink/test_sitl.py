@@ -218,7 +218,7 @@ def same_wire(msg, item) -> bool:
 
 
 def test_mission_upload_fly_capture_download(tmp_path, box_plan):
-    from vpsim.recon.stage import load_flight
+    from vpsim.recon.flight import load_flight
 
     items = plan_to_items(box_plan, HOME)
     shots, _ = items_to_captures(items, HOME)
@@ -731,7 +731,7 @@ def test_lost_link_failsafe(tmp_path, box_plan, action):
     timeout (wall clock) the vehicle says so by STATUSTEXT, returns to launch (or lands where
     it is), and writes a valid flight folder with the captures it took; captures.json
     records the event (time, action, the item it was at) and why the rest were not flown."""
-    from vpsim.recon.stage import load_flight
+    from vpsim.recon.flight import load_flight
 
     port = free_port()
     timeout = 1.0

@@ -24,6 +24,7 @@ import numpy as np
 
 from vpsim.core import artifacts
 from vpsim.core.camera import camera_centre
+from vpsim.core.records import Capture, CapturesRecord
 from vpsim.core.settings import FlySettings
 from vpsim.fly.control import (
     CascadedController,
@@ -37,7 +38,6 @@ from vpsim.fly.route import Route
 from vpsim.fly.tour import LoadedPlan, PlannedView, Tour, flight_limits, plan_tour
 from vpsim.fly.wind import Wind
 
-CAPTURES_SCHEMA = artifacts.CAPTURES_SCHEMA
 LANDING_HEIGHT_M = 0.15  # a flight ends hovering this low over the take-off point
 ACCELERATION_MPS2 = 1.5  # of the setpoint's speed profile (gentle, as for photography)
 
@@ -48,12 +48,12 @@ TELEMETRY_COLUMNS = ["time_s", "x", "y", "z", "roll_deg", "pitch_deg", "yaw_deg"
 
 @dataclass(frozen=True)
 class FlightOutcome:
-    """What a flight did, for captures.json: its ``captures`` (``FlightSession.capture``'s
-    records), ``missed`` and ``skipped`` views ({"viewpoint_id", "reason"}), the ``route``
+    """What a flight did, for captures.json: its ``captures`` (``FlightSession.capture``'s),
+    ``missed`` and ``skipped`` views ({"viewpoint_id", "reason"}), the ``route``
     written to route.json, the number of views planned, the simulated time (s) and the wall
     time (s) of the flight loop, rendering included."""
 
-    captures: list[dict]
+    captures: list[Capture]
     missed: list[dict]
     skipped: list[dict]
     route: Route
@@ -184,7 +184,7 @@ class FlightSession:
                 and np.linalg.norm(state.velocity) <= s.settle_velocity_mps
                 and axis_error <= s.settle_gimbal_deg)
 
-    def capture(self, view: PlannedView) -> dict:
+    def capture(self, view: PlannedView) -> Capture:
         """Render the camera's view now as ``view``'s image and mask (images/, masks/) and
         return its captures.json entry: planned, actual and noisy telemetry poses."""
         s = self.settings
@@ -203,19 +203,18 @@ class FlightSession:
             0.0, [s.gnss_noise_m, s.gnss_noise_m, s.gnss_vertical_noise_m])
         tel_rotation = _perturb(rotation, np.radians(s.attitude_noise_deg), self.rng)
         axis_error = np.degrees(np.arccos(np.clip(rotation[2] @ view.direction, -1.0, 1.0)))
-        return {
-            "viewpoint_id": view.id,
-            "image": f"images/{name}",
-            "mask": f"masks/{name}",
-            "planned": {"position": view.position, "direction": view.direction},
-            "actual": {"position": position,
-                       "cam_from_world": {"R": rotation, "t": translation}},
-            "telemetry": {"position": tel_position,
-                          "cam_from_world": {"R": tel_rotation, "t": -tel_rotation @ tel_position}},
-            "time_s": self.world.time_s,
-            "error": {"position_m": float(np.linalg.norm(position - view.position)),
-                      "direction_deg": float(axis_error)},
-        }
+        return Capture(
+            viewpoint_id=view.id,
+            image=f"images/{name}",
+            mask=f"masks/{name}",
+            planned={"position": view.position, "direction": view.direction},
+            actual={"position": position, "cam_from_world": {"R": rotation, "t": translation}},
+            telemetry={"position": tel_position,
+                       "cam_from_world": {"R": tel_rotation, "t": -tel_rotation @ tel_position}},
+            time_s=self.world.time_s,
+            error={"position_m": float(np.linalg.norm(position - view.position)),
+                   "direction_deg": float(axis_error)},
+        )
 
     def _log_row(self, state: QuadState, leg: int) -> None:
         r = state.rotation
@@ -236,31 +235,31 @@ class FlightSession:
         artifacts.write_bytes(self.out_dir / "telemetry.csv", buffer.getvalue().encode())
 
     def captures_record(self, outcome: FlightOutcome, input_hash: str, wall_time_s: float,
-                        extra: dict | None = None) -> dict:
+                        mission: str | None = None, sitl: dict | None = None
+                        ) -> CapturesRecord:
         """captures.json of this flight: the plan, camera and settings, ``outcome``'s lists
-        and summary, ``extra``'s entries (the SITL vehicle's), ``input_hash``, the whole
-        command's ``wall_time_s`` and the digests of the files it lists (``flight_outputs``;
-        written last, so every file is written before)."""
+        and summary, the SITL vehicle's ``mission`` file and ``sitl`` block (None for
+        ``vpsim fly``), ``input_hash``, the whole command's ``wall_time_s`` and the digests of
+        the files it lists (``flight_outputs``; written last, so every file is written
+        before)."""
         s = self.settings
-        k = self.plan.intrinsics
-        pos_err = [c["error"]["position_m"] for c in outcome.captures]
-        dir_err = [c["error"]["direction_deg"] for c in outcome.captures]
+        pos_err = [c.error["position_m"] for c in outcome.captures]
+        dir_err = [c.error["direction_deg"] for c in outcome.captures]
         loop_wall_s = outcome.flight_wall_s - self.render_wall_s
-        record = {
-            "schema": CAPTURES_SCHEMA,
-            "plan": artifacts.relative_path(self.plan.path, self.out_dir),
-            "camera": k.to_json(),
-            "distortion": ({"model": "opencv_radial", "k1": s.distortion_k1,
-                            "k2": s.distortion_k2} if (s.distortion_k1 or s.distortion_k2)
-                           else None),
-            "image_scale": s.image_scale,
-            "captures": outcome.captures,
-            "missed": outcome.missed,
-            "skipped": outcome.skipped,
-            "route": "route.json",
-            "route_figure": "route.png",
-            "telemetry": "telemetry.csv",
-            "summary": {
+        record = CapturesRecord(
+            plan=artifacts.relative_path(self.plan.path, self.out_dir),
+            camera=self.plan.intrinsics.to_json(),
+            distortion=({"model": "opencv_radial", "k1": s.distortion_k1,
+                         "k2": s.distortion_k2} if (s.distortion_k1 or s.distortion_k2)
+                        else None),
+            image_scale=s.image_scale,
+            captures=outcome.captures,
+            missed=outcome.missed,
+            skipped=outcome.skipped,
+            route="route.json",
+            route_figure="route.png",
+            telemetry="telemetry.csv",
+            summary={
                 "n_planned": outcome.n_planned,
                 "n_captured": len(outcome.captures),
                 "n_missed": len(outcome.missed),
@@ -276,21 +275,20 @@ class FlightSession:
                 "wall_time_s": wall_time_s,
                 "realtime_factor": outcome.sim_time_s / wall_time_s,
             },
-            "settings": dataclasses.asdict(s),
-            "vehicle": dataclasses.asdict(self.params),
-            **(extra or {}),
-            "input_hash": input_hash,
-        }
-        record["outputs"] = flight_outputs(self.out_dir, record)
+            settings=dataclasses.asdict(s),
+            vehicle=dataclasses.asdict(self.params),
+            mission=mission,
+            sitl=sitl,
+            input_hash=input_hash,
+        )
+        record.outputs = flight_outputs(self.out_dir, record)
         return record
 
 
-def flight_outputs(out_dir: Path, record: dict) -> dict[str, str]:
-    """captures.json's "outputs" (see vpsim.core.artifacts): the digests of every image and mask
-    it lists and of the telemetry, route and route figure it names (those written)."""
-    names = [c[key] for c in record["captures"] for key in ("image", "mask") if c.get(key)]
-    names += [record[key] for key in ("telemetry", "route", "route_figure") if record.get(key)]
-    return artifacts.output_digests(out_dir, [out_dir / n for n in names
+def flight_outputs(out_dir: Path, record: CapturesRecord) -> dict[str, str]:
+    """captures.json's "outputs" (see vpsim.core.artifacts): the digests of the files it
+    lists (``record.output_files()``) that were written."""
+    return artifacts.output_digests(out_dir, [out_dir / n for n in record.output_files()
                                               if (out_dir / n).is_file()])
 
 

@@ -19,10 +19,11 @@ import numpy as np
 
 from vpsim.core import artifacts
 from vpsim.core.progress import progress
+from vpsim.core.records import CapturesRecord
 from vpsim.core.settings import FlySettings
 from vpsim.fly.control import QuadParams
 from vpsim.fly.route import route_figure
-from vpsim.fly.session import CAPTURES_SCHEMA, LANDING_HEIGHT_M, FlightOutcome, FlightSession
+from vpsim.fly.session import LANDING_HEIGHT_M, FlightOutcome, FlightSession
 from vpsim.fly.tour import Tour, load_plan
 
 log = logging.getLogger(__name__)
@@ -42,18 +43,16 @@ def run_flight(plan_path: Path, out_dir: Path, settings: FlySettings,
     params = params or QuadParams()
     plan = load_plan(plan_path, settings.image_scale)
     out_dir = Path(out_dir)
-    captures_path = out_dir / "captures.json"
+    captures_path = out_dir / CapturesRecord.FILE
     input_hash = artifacts.settings_hash(plan.path, dataclasses.asdict(settings),
                                          dataclasses.asdict(params), FLY_ALGORITHM_VERSION)
-    if artifacts.current_record(captures_path, CAPTURES_SCHEMA, input_hash) is not None:
-        log.info("flight is up to date: %s", captures_path)
+    if CapturesRecord.current(captures_path, input_hash, "flight") is not None:
         return captures_path
     wall_start = time.perf_counter()
     session = FlightSession(plan, out_dir, settings, params)
     outcome = fly_tour(session, session.plan_tour())
     record = session.captures_record(outcome, input_hash, time.perf_counter() - wall_start)
-    artifacts.write_json(captures_path, record)
-    return captures_path
+    return record.write(captures_path)
 
 
 def fly_tour(session: FlightSession, tour: Tour) -> FlightOutcome:

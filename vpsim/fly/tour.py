@@ -17,9 +17,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from vpsim.core import artifacts
 from vpsim.core.camera import Intrinsics
 from vpsim.core.errors import InputError
+from vpsim.core.records import PlanRecord
 from vpsim.core.settings import FlySettings
 from vpsim.fly.control import QuadParams
 from vpsim.fly.route import ObstacleMap, Route, plan_route, takeoff_point
@@ -39,11 +39,11 @@ class PlannedView:
 
 @dataclass(frozen=True)
 class LoadedPlan:
-    """plan.json as read for flying: its path, its JSON, its scene, the camera (scaled to the
-    flight's images) and its viewpoints."""
+    """plan.json as read for flying: its path, its ``record``, its scene, the camera (scaled
+    to the flight's images) and its viewpoints."""
 
     path: Path
-    data: dict
+    record: PlanRecord
     scene: Scene
     intrinsics: Intrinsics
     views: list[PlannedView]
@@ -61,14 +61,17 @@ def scaled_intrinsics(camera: dict, scale: float) -> Intrinsics:
 
 def load_plan(path: Path, image_scale: float = 1.0) -> LoadedPlan:
     """Read and check plan.json and the scene it names; bad files raise InputError."""
-    path = artifacts.plan_json_path(path)
-    data = artifacts.read_record(path, artifacts.PLAN_SCHEMA)
+    record = PlanRecord.read(path)
+    path = record.path
+    record.require("camera", "constraints")
+    if record.scene.scene_json is None:
+        raise InputError("plan.json lacks the field scene.scene_json", path)
     try:
-        camera = data["camera"]
-        views = [PlannedView(int(v["id"]), np.asarray(v["position"], float),
-                             np.asarray(v["direction"], float)) for v in data["viewpoints"]]
-        scene_json = path.parent / data["scene"]["scene_json"]
-        constraints = data["constraints"]
+        camera = record.camera
+        views = [PlannedView(v.id, np.asarray(v.position, float),
+                             np.asarray(v.direction, float)) for v in record.viewpoints]
+        scene_json = path.parent / record.scene.scene_json
+        constraints = record.constraints
         limits = {key: float(constraints[key]) for key in ("fod_min_m", "min_altitude_m")}
         intrinsics = scaled_intrinsics(camera, image_scale)
     except (KeyError, TypeError, ValueError) as exc:
@@ -83,7 +86,7 @@ def load_plan(path: Path, image_scale: float = 1.0) -> LoadedPlan:
             raise InputError(f"viewpoint {view.id} has a bad position or direction", path)
     views = [dataclasses.replace(v, direction=v.direction / np.linalg.norm(v.direction))
              for v in views]
-    return LoadedPlan(path, data, load_scene(scene_json), intrinsics, views)
+    return LoadedPlan(path, record, load_scene(scene_json), intrinsics, views)
 
 
 @dataclass(frozen=True)
@@ -98,7 +101,7 @@ class FlightLimits:
 def flight_limits(plan: LoadedPlan, settings: FlySettings, params: QuadParams) -> FlightLimits:
     """The safety margin (the settings', by default 0.8 x the plan's FOD min) and the lowest
     camera height (the plan's minimum altitude, or the lowest the vehicle holds its camera)."""
-    constraints = plan.data["constraints"]
+    constraints = plan.record.constraints
     margin = (settings.safety_margin_m if settings.safety_margin_m is not None
               else 0.8 * float(constraints["fod_min_m"]))
     return FlightLimits(margin, max(float(constraints["min_altitude_m"]),

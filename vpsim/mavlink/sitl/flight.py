@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from vpsim.core import artifacts
+from vpsim.core.records import Capture
 from vpsim.core.settings import FlySettings
 from vpsim.fly.control import QuadParams, QuadState
 from vpsim.fly.route import Route, polyline_length, route_figure
@@ -126,14 +127,14 @@ class SitlFlight:
             middle = np.array([anchor[-1], self.climb])
         return np.vstack([anchor[:1], middle, landing[None]])
 
-    def finish(self, captures: list[dict], missed: list[dict], skipped: list[dict],
+    def finish(self, captures: list[Capture], missed: list[dict], skipped: list[dict],
                views: list[PlannedView], flight_wall_s: float) -> FlightOutcome:
         """Write telemetry.csv, route.json (the legs flown) and route.png; the flight's
         outcome for the captures.json record (``views``: the mission's captures)."""
         session = self.session
         session.write_telemetry()
         legs = self.legs or [np.array([self.launch, self.launch])]
-        captured = {c["viewpoint_id"] for c in captures}
+        captured = {c.viewpoint_id for c in captures}
         sim_time = session.time_s
         route = Route(takeoff=self.launch,
                       order=np.array([k for k, v in enumerate(views) if v.id in captured],

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 from pymavlink.dialects.v20 import common as mavlink
 
 from vpsim.core import artifacts
+from vpsim.core.records import Capture, CapturesRecord
 from vpsim.fly.tour import PlannedView
 from vpsim.mavlink.constants import SITL_ALGORITHM_VERSION
 from vpsim.mavlink.files import write_qgc_plan
@@ -46,7 +47,7 @@ class FlownMission:
     notes: list[str]
     views: list[PlannedView]
     start_seq: int
-    captures: dict[int, dict] = field(default_factory=dict)
+    captures: dict[int, Capture] = field(default_factory=dict)
     order: list[int] = field(default_factory=list)
     missed: list[dict] = field(default_factory=list)
     warnings: list[dict] = field(default_factory=list)
@@ -86,17 +87,17 @@ class FlightRecorder:
             flown.missed.append({"viewpoint_id": step.seq, "reason": reason})
             vehicle.radio.statustext(mavlink.MAV_SEVERITY_WARNING, f"capture {step.seq} missed")
             return
-        record = vehicle.flight.session.capture(PlannedView(step.seq, step.position,
-                                                            step.direction))
-        flown.captures[step.seq] = record
+        capture = vehicle.flight.session.capture(PlannedView(step.seq, step.position,
+                                                             step.direction))
+        flown.captures[step.seq] = capture
         flown.order.append(step.seq)
         index = len(flown.order) - 1
-        vehicle.streams.send_image_captured(record, index)
+        vehicle.streams.send_image_captured(capture, index)
         vehicle.protocol.reached(step.seq)
         log.info("captured item %d (%d of %d): %s", step.seq, index + 1, len(flown.views),
-                 record["image"])
+                 capture.image)
 
-    def _lists(self) -> tuple[list[dict], list[dict], list[dict]]:
+    def _lists(self) -> tuple[list[Capture], list[dict], list[dict]]:
         """captures.json's captures (the last of an item flown twice), missed and skipped."""
         flown = self.flown
         captures = [flown.captures[seq] for seq in flown.order]
@@ -114,9 +115,9 @@ class FlightRecorder:
                 missed.append({"viewpoint_id": view.id,
                                "reason": f"not flown: the mission was cut short{why}"})
         # duplicates (a jump back) keep the last capture of an item
-        seen: dict[int, dict] = {}
-        for record in captures:
-            seen[record["viewpoint_id"]] = record
+        seen: dict[int, Capture] = {}
+        for capture in captures:
+            seen[capture.viewpoint_id] = capture
         return list(seen.values()), missed, skipped
 
     def _sitl_block(self) -> dict:
@@ -159,10 +160,9 @@ class FlightRecorder:
             dataclasses.asdict(vehicle.settings), dataclasses.asdict(vehicle.params),
             SITL_ALGORITHM_VERSION)
         wall = max(flight_wall_s, 1e-9)
-        record = session.captures_record(outcome, input_hash, wall,
-                                         {"mission": mission_file.name, "sitl": sitl})
-        path = artifacts.write_json(vehicle.out_dir / "captures.json", record)
-        s = record["summary"]
+        record = session.captures_record(outcome, input_hash, wall, mission_file.name, sitl)
+        path = record.write(vehicle.out_dir / CapturesRecord.FILE)
+        s = record.summary
         log.info("flight: %d of %d captures (%d missed, %d skipped); %.0f s simulated in "
                  "%.1f s", s["n_captured"], s["n_planned"], s["n_missed"], s["n_skipped"],
                  s["sim_time_s"], wall)

@@ -20,6 +20,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from vpsim import __version__
+from vpsim.core.records import Capture
 from vpsim.mavlink.constants import (
     CAMERA,
     CAPABILITIES,
@@ -192,18 +193,18 @@ class Streams:
             int(k.width), int(k.height), 0, mavlink.CAMERA_CAP_FLAGS_CAPTURE_IMAGE, 0, b"", 0,
             0), CAMERA)
 
-    def send_image_captured(self, record: dict, index: int) -> None:
+    def send_image_captured(self, capture: Capture, index: int) -> None:
         """CAMERA_IMAGE_CAPTURED for a capture (its captures.json entry, the ``index``-th
         image): where the telemetry puts the camera and how it is turned, and the image's
         path (relative to the flight folder when the absolute one does not fit)."""
-        tel = record["telemetry"]
+        tel = capture.telemetry
         rotation = np.asarray(tel["cam_from_world"]["R"], dtype=np.float64)
         lat, lon, alt, rel = self.geodetic(tel["position"])
         # camera attitude: x along the optical axis, y right, z down, in NED
         frd = ENU_TO_NED @ rotation.T[:, [2, 0, 1]]
-        url = str((self.vehicle.out_dir / record["image"]).resolve())
+        url = str((self.vehicle.out_dir / capture.image).resolve())
         if len(url) > 204:
-            url = record["image"]
+            url = capture.image
         vehicle = self.vehicle
         self.radio.send(self.radio.camera_mav.camera_image_captured_encode(
             self.time_boot_ms(), int((vehicle.boot_epoch + vehicle.clock_s) * 1e6), 0, lat, lon,
