@@ -18,17 +18,22 @@ from vpsim.fly.control import (
     camera_rotation,
     drag_force_body,
     gimbal_angles,
-    mix,
     rot_x,
     rot_y,
     rot_z,
-    rotor_wrench,
     yaw_for_direction,
     yaw_of,
 )
 
 PARAMS = QuadParams()
 PHYSICS_HZ, CONTROL_HZ = 240, 48
+HOVER_RAD_S = math.sqrt(PARAMS.mass_kg * GRAVITY_MPS2 / (4.0 * PARAMS.kf))  # rotors carry m g
+
+
+def rotor_wrench(params: QuadParams, rotor_speeds: np.ndarray) -> tuple[float, np.ndarray]:
+    """Collective thrust (N, along body z) and body torques (3,) N m of rotor speeds (4,)."""
+    u = allocation_matrix(params) @ (np.asarray(rotor_speeds, dtype=float) ** 2)
+    return float(u[0]), u[1:]
 
 
 def _exp_so3(w: np.ndarray, dt: float) -> np.ndarray:
@@ -46,7 +51,7 @@ def simulate(start, target, seconds, yaw=0.0, wind=(0.0, 0.0, 0.0), velocity_lim
     Euler at 240 Hz, the controller at 48 Hz with rotor speeds held in between. ``setpoint(t)``,
     if given, returns a moving (target, velocity feed-forward). Returns the positions (N, 3)
     after each step and the final state."""
-    state = QuadState.at_rest(start, start_yaw)
+    state = QuadState(np.array(start, dtype=float), np.zeros(3), rot_z(start_yaw), np.zeros(3))
     ctrl = CascadedController(PARAMS, 1.0 / CONTROL_HZ)
     dt, every = 1.0 / PHYSICS_HZ, PHYSICS_HZ // CONTROL_HZ
     inertia = np.array(PARAMS.inertia_kgm2)
@@ -162,10 +167,11 @@ def test_steady_wind_is_rejected():
 def test_mix_round_trips_through_the_allocation_matrix():
     rng = np.random.default_rng(0)
     a = allocation_matrix(PARAMS)
+    mix = CascadedController(PARAMS, 1.0 / CONTROL_HZ)._mix
     for _ in range(100):
         thrust = rng.uniform(5.0, 20.0)
         tau = rng.uniform(-1, 1, 3) * (0.2, 0.2, 0.02)
-        w = mix(PARAMS, thrust, tau)
+        w = mix(thrust, tau)
         u = a @ w**2
         np.testing.assert_allclose(u, [thrust, *tau], rtol=1e-12, atol=1e-12)
         got_thrust, got_tau = rotor_wrench(PARAMS, w)
@@ -174,18 +180,19 @@ def test_mix_round_trips_through_the_allocation_matrix():
 
 
 def test_rotor_layout_and_spin_directions():
-    hover = PARAMS.hover_rotor_rad_s
+    hover = HOVER_RAD_S
     assert 4 * PARAMS.kf * hover**2 == pytest.approx(PARAMS.mass_kg * GRAVITY_MPS2)
     thrust_to_weight = 4 * PARAMS.kf * PARAMS.max_rotor_rad_s**2 / (PARAMS.mass_kg * GRAVITY_MPS2)
     assert 1.8 < thrust_to_weight < 2.5
     # a positive roll torque (about +x: left side up) needs the left rotors (1: rear left,
     # 2: front left) faster; a positive pitch torque (about +y: nose down) the rear ones
-    w = mix(PARAMS, 12.0, [0.05, 0.0, 0.0])
+    mix = CascadedController(PARAMS, 1.0 / CONTROL_HZ)._mix
+    w = mix(12.0, [0.05, 0.0, 0.0])
     assert w[1] > w[0] and w[2] > w[3]
-    w = mix(PARAMS, 12.0, [0.0, 0.05, 0.0])
+    w = mix(12.0, [0.0, 0.05, 0.0])
     assert w[1] > w[0] and w[3] > w[2]
     # yaw +z (counter-clockwise): speed up the clockwise rotors 2, 3
-    w = mix(PARAMS, 12.0, [0.0, 0.0, 0.01])
+    w = mix(12.0, [0.0, 0.0, 0.01])
     assert w[2] > w[0] and w[3] > w[1]
     np.testing.assert_allclose(np.linalg.norm(PARAMS.rotor_positions_m, axis=1), PARAMS.arm_m)
 

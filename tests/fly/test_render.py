@@ -17,7 +17,7 @@ import trimesh
 from vpsim.core.camera import Intrinsics, fill_triangles, poses, project, silhouette
 from vpsim.core.settings import SceneSettings
 from vpsim.fly.sim import render as R
-from vpsim.fly.sim.render import Renderer, distort_points, projection_matrix, view_matrix
+from vpsim.fly.sim.render import Renderer, projection_matrix, view_matrix
 from vpsim.scene.stage import build_scene, load_scene
 
 STATUE = Path(__file__).resolve().parents[2] / "scenes" / "statue.ply"
@@ -29,6 +29,18 @@ INTRINSICS = [
     Intrinsics(333, 201, 300.0, 330.0, 180.25, 90.6),
 ]
 POSITIONS = [np.array([3.0, -4.0, 2.0]), np.array([-2.5, 1.5, 4.0]), np.array([0.3, 3.5, 0.9])]
+
+
+def distort_points(points_uv: np.ndarray, intrinsics: Intrinsics, k1: float, k2: float
+                   ) -> np.ndarray:
+    """Ideal pixel coordinates (N, 2) -> distorted ones (N, 2), OpenCV radial model (k1, k2)."""
+    uv = np.asarray(points_uv, dtype=np.float64).reshape(-1, 2)
+    x = (uv[:, 0] - intrinsics.cx) / intrinsics.fx
+    y = (uv[:, 1] - intrinsics.cy) / intrinsics.fy
+    r2 = x * x + y * y
+    s = 1.0 + k1 * r2 + k2 * r2 * r2
+    return np.stack([intrinsics.fx * x * s + intrinsics.cx,
+                     intrinsics.fy * y * s + intrinsics.cy], axis=1)
 
 
 def _pose(position: np.ndarray, target: np.ndarray = LOOK_AT) -> tuple[np.ndarray, np.ndarray]:

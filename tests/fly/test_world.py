@@ -9,6 +9,7 @@ import pytest
 from step_response import step_metrics
 
 from vpsim.fly.control import (
+    GRAVITY_MPS2,
     CascadedController,
     QuadParams,
     camera_position,
@@ -16,9 +17,11 @@ from vpsim.fly.control import (
     gimbal_angles,
     yaw_for_direction,
 )
-from vpsim.fly.sim import SimWorld, write_urdf
+from vpsim.fly.sim.vehicle import write_urdf
+from vpsim.fly.sim.world import SimWorld
 
 PARAMS = QuadParams()
+HOVER_RAD_S = math.sqrt(PARAMS.mass_kg * GRAVITY_MPS2 / (4.0 * PARAMS.kf))  # rotors carry m g
 PHYSICS_HZ, CONTROL_HZ = 240, 48
 
 
@@ -111,7 +114,7 @@ def test_gimbal_aims_the_camera_within_0_2_deg(world):
 
 def test_gimbal_settles_in_about_0_2_s(world):
     target = np.radians([5.0, -3.0, -10.0])
-    hover = np.full(4, PARAMS.hover_rotor_rad_s)
+    hover = np.full(4, HOVER_RAD_S)
     errors = []
     for _ in range(PHYSICS_HZ // 2):
         world.step(hover, target, np.zeros(3))

@@ -38,8 +38,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vpsim.core.camera import look_rotations
-
 GRAVITY_MPS2 = 9.80665
 AIR_DENSITY_KGM3 = 1.225  # ISA sea level
 FEEDFORWARD_LIMIT_MARGIN = 1.25
@@ -134,10 +132,6 @@ class QuadParams:
     min_camera_height_m: float = 0.3
 
     @property
-    def hover_rotor_rad_s(self) -> float:
-        return math.sqrt(self.mass_kg * GRAVITY_MPS2 / (4.0 * self.kf))
-
-    @property
     def rotor_positions_m(self) -> np.ndarray:
         """(4, 3) rotor positions in the body frame."""
         r = self.arm_m / math.sqrt(2.0)
@@ -156,10 +150,6 @@ class QuadState:
     velocity: np.ndarray
     rotation: np.ndarray
     angular_velocity: np.ndarray
-
-    @classmethod
-    def at_rest(cls, position=(0.0, 0.0, 0.0), yaw: float = 0.0) -> QuadState:
-        return cls(np.array(position, dtype=float), np.zeros(3), rot_z(yaw), np.zeros(3))
 
 
 # --------------------------------------------------------------------------- rotations
@@ -181,8 +171,9 @@ def rot_z(a: float) -> np.ndarray:
 
 
 def yaw_of(rotation: np.ndarray) -> float:
-    """Heading (rad, from +X counter-clockwise) of the body x axis of ``world_from_body``."""
-    return math.atan2(rotation[1, 0], rotation[0, 0])
+    """Heading (rad, from the outer frame's x axis towards its y axis) of the inner frame's x
+    axis, for a rotation (3, 3) ``outer_from_inner`` (the body's yaw of ``world_from_body``)."""
+    return float(np.arctan2(rotation[1, 0], rotation[0, 0]))
 
 
 # --------------------------------------------------------------------------- rotors, drag
@@ -199,24 +190,13 @@ def allocation_matrix(params: QuadParams) -> np.ndarray:
     ])
 
 
-def rotor_wrench(params: QuadParams, rotor_speeds: np.ndarray) -> tuple[float, np.ndarray]:
-    """Collective thrust (N, along body z) and body torques (3,) N m of rotor speeds (4,) rad/s."""
-    u = allocation_matrix(params) @ (np.asarray(rotor_speeds, dtype=float) ** 2)
-    return float(u[0]), u[1:]
-
-
-def mix(params: QuadParams, thrust_N: float, torques_body: np.ndarray) -> np.ndarray:
-    """Rotor speeds (4,) rad/s giving ``thrust_N`` and ``torques_body`` (the inverse allocation);
-    squared speeds are clipped to [0, max^2], so the round trip is exact only when feasible."""
-    u = np.array([thrust_N, *np.asarray(torques_body, dtype=float)])
-    w2 = np.linalg.solve(allocation_matrix(params), u)
-    return np.sqrt(np.clip(w2, 0.0, params.max_rotor_rad_s**2))
-
-
-def drag_force_body(params: QuadParams, air_velocity_body: np.ndarray) -> np.ndarray:
-    """Body drag (3,) N, body frame, from the body-frame air-relative velocity (m/s)."""
-    v = np.asarray(air_velocity_body, dtype=float)
-    return -(np.asarray(params.drag_linear) * v + np.asarray(params.drag_quadratic) * np.abs(v) * v)
+def drag_force_body(params: QuadParams, air_velocity_body) -> tuple[float, float, float]:
+    """Body drag (3,) N, body frame, of the body-frame air-relative velocity (3,) m/s:
+    ``-(c1 v + c2 |v| v)`` per axis (in scalars: the physics runs it every step)."""
+    vx, vy, vz = air_velocity_body
+    (c1x, c1y, c1z), (c2x, c2y, c2z) = params.drag_linear, params.drag_quadratic
+    return (-(c1x * vx + c2x * abs(vx) * vx), -(c1y * vy + c2y * abs(vy) * vy),
+            -(c1z * vz + c2z * abs(vz) * vz))
 
 
 # --------------------------------------------------------------------------- gimbal
@@ -257,11 +237,6 @@ def body_position_for_camera(params: QuadParams, camera_position_m: np.ndarray,
     :func:`camera_position`; the camera sits ~7 cm from the centre of mass)."""
     offset = camera_position(params, np.zeros(3), body_rotation, gimbal)
     return np.asarray(camera_position_m, dtype=float) - offset
-
-
-def look_rotation(direction: np.ndarray) -> np.ndarray:
-    """Zero-roll ``cam_from_world`` for one unit direction (as camera.look_rotations)."""
-    return look_rotations(np.asarray(direction, dtype=float).reshape(1, 3))[0]
 
 
 def yaw_for_direction(direction: np.ndarray) -> float:
@@ -349,7 +324,6 @@ class CascadedController:
             g.velocity_integral)
         self._katt_t, self._krate_t = tuple(g.attitude), tuple(g.rate)
         self._max_rate_t, self._inertia_t = tuple(g.max_rate_rad_s), tuple(p.inertia_kgm2)
-        self._c1, self._c2 = tuple(p.drag_linear), tuple(p.drag_quadratic)
         self._alloc_inv_t = self._alloc_inv.tolist()
         self.reset()
 
@@ -357,11 +331,6 @@ class CascadedController:
         """Forget the integral (wind) estimate."""
         self._integral = [0.0, 0.0, 0.0]
         self._v_cmd: tuple[float, float, float] | None = None
-
-    @property
-    def integral(self) -> np.ndarray:
-        """The velocity loop's integral term (3,) m/s^2: the learned steady disturbance."""
-        return np.array(self._integral)
 
     def update(self, state: QuadState, position_target: np.ndarray, yaw_target: float,
                velocity_limit: float | None = None,
@@ -454,13 +423,10 @@ class CascadedController:
             qx, qy, qz = (float(c) for c in acceleration_feedforward)
             ax, ay, az = ax + qx, ay + qy, az + qz
         if self.drag_feedforward:  # cancel the drag of the ground-relative velocity
-            bx = r00 * vx + r10 * vy + r20 * vz
-            by = r01 * vx + r11 * vy + r21 * vz
-            bz = r02 * vx + r12 * vy + r22 * vz
-            c1, c2 = self._c1, self._c2
-            dx = (c1[0] * bx + c2[0] * abs(bx) * bx) / p.mass_kg
-            dy = (c1[1] * by + c2[1] * abs(by) * by) / p.mass_kg
-            dz = (c1[2] * bz + c2[2] * abs(bz) * bz) / p.mass_kg
+            fx, fy, fz = drag_force_body(p, (r00 * vx + r10 * vy + r20 * vz,
+                                             r01 * vx + r11 * vy + r21 * vz,
+                                             r02 * vx + r12 * vy + r22 * vz))
+            dx, dy, dz = -fx / p.mass_kg, -fy / p.mass_kg, -fz / p.mass_kg
             ax += r00 * dx + r01 * dy + r02 * dz
             ay += r10 * dx + r11 * dy + r12 * dz
             az += r20 * dx + r21 * dy + r22 * dz

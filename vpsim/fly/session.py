@@ -33,6 +33,7 @@ from vpsim.fly.control import (
     body_position_for_camera,
     gimbal_angles,
     yaw_for_direction,
+    yaw_of,
 )
 from vpsim.fly.route import Route
 from vpsim.fly.tour import LoadedPlan, PlannedView, Tour, flight_limits, plan_tour
@@ -220,7 +221,7 @@ class FlightSession:
         r = state.rotation
         roll = np.degrees(np.arctan2(r[2, 1], r[2, 2]))
         pitch = np.degrees(-np.arcsin(np.clip(r[2, 0], -1.0, 1.0)))
-        yaw = np.degrees(np.arctan2(r[1, 0], r[0, 0]))
+        yaw = np.degrees(yaw_of(r))
         self.telemetry.append([self.world.time_s, *state.position, roll, pitch, yaw,
                                *state.velocity, *np.degrees(self.world.gimbal()), *self.rotors,
                                leg])

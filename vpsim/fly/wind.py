@@ -56,8 +56,3 @@ class Wind:
         else:
             self._t = t
         return self.mean + self._gust
-
-    @property
-    def gust(self) -> np.ndarray:
-        """The current gust (3,) m/s (zero when ``gust_mps`` is 0)."""
-        return self._gust.copy()

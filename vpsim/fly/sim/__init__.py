@@ -12,8 +12,3 @@ from vpsim.core.native import native_output_to
 
 with native_output_to(os.devnull, (2,)):  # its C code prints a build-time banner at import
     import pybullet  # noqa: F401
-
-from vpsim.fly.sim.vehicle import write_urdf  # noqa: E402
-from vpsim.fly.sim.world import SimWorld  # noqa: E402
-
-__all__ = ["SimWorld", "write_urdf"]

@@ -140,18 +140,6 @@ def depth_to_metric(depth_buffer: np.ndarray, near: float, far: float) -> np.nda
     return (far * near / (far - (far - near) * d)).astype(np.float32)
 
 
-def distort_points(points_uv: np.ndarray, intrinsics: Intrinsics, k1: float, k2: float
-                   ) -> np.ndarray:
-    """Ideal pixel coordinates (N, 2) -> distorted ones (N, 2), OpenCV radial model (k1, k2)."""
-    uv = np.asarray(points_uv, dtype=np.float64).reshape(-1, 2)
-    x = (uv[:, 0] - intrinsics.cx) / intrinsics.fx
-    y = (uv[:, 1] - intrinsics.cy) / intrinsics.fy
-    r2 = x * x + y * y
-    s = 1.0 + k1 * r2 + k2 * r2 * r2
-    return np.stack([intrinsics.fx * x * s + intrinsics.cx,
-                     intrinsics.fy * y * s + intrinsics.cy], axis=1)
-
-
 def undistort_radius(r_d: np.ndarray, k1: float, k2: float) -> tuple[np.ndarray, np.ndarray]:
     """Undistorted radius (normalised) of distorted radii ``r_d``, and whether one exists.
 

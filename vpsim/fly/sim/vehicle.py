@@ -28,8 +28,6 @@ from pathlib import Path
 
 from vpsim.fly.control import QuadParams
 
-LINK_NAMES = ("base", "gimbal_yaw_link", "gimbal_roll_link", "gimbal_pitch_link", "camera")
-JOINT_NAMES = ("gimbal_yaw", "gimbal_roll", "gimbal_pitch", "camera_joint")
 BODY_BOX_M = (0.25, 0.25, 0.19)  # collision box size (x, y, z)
 BODY_BOX_CENTRE_M = (0.0, 0.0, -0.025)  # its centre: bottom at z = -0.12 m (landing gear)
 CAMERA_MASS_KG = 1e-3  # the optical-frame link (PyBullet wants a mass on every link)

@@ -20,7 +20,6 @@ Nothing is drawn for the ground or the drone: the renderer (which loads its visu
 
 from __future__ import annotations
 
-import math
 import tempfile
 from pathlib import Path
 
@@ -32,6 +31,7 @@ from vpsim.fly.control import (
     QuadParams,
     QuadState,
     allocation_matrix,
+    drag_force_body,
 )
 from vpsim.fly.sim.vehicle import write_urdf
 
@@ -87,8 +87,6 @@ class SimWorld:
         # rotor model coefficients, as plain floats for the per-step hot path
         a = allocation_matrix(params)
         self._alloc = [list(map(float, row)) for row in a]
-        self._c1 = tuple(map(float, params.drag_linear))
-        self._c2 = tuple(map(float, params.drag_quadratic))
         self._gimbal_gain = GIMBAL_POSITION_GAIN_240HZ * 240.0 / self.physics_hz
         self._gimbal_target: tuple[float, float, float] | None = None
         self._lo = tuple(map(float, params.gimbal_lower_rad))
@@ -131,10 +129,8 @@ class SimWorld:
         bx = r[0] * ax + r[3] * ay + r[6] * az
         by = r[1] * ax + r[4] * ay + r[7] * az
         bz = r[2] * ax + r[5] * ay + r[8] * az
-        c1, c2 = self._c1, self._c2
-        fx = -(c1[0] * bx + c2[0] * abs(bx) * bx)
-        fy = -(c1[1] * by + c2[1] * abs(by) * by)
-        fz = thrust - (c1[2] * bz + c2[2] * abs(bz) * bz)
+        fx, fy, fz = drag_force_body(self.params, (bx, by, bz))
+        fz += thrust
         force = (r[0] * fx + r[1] * fy + r[2] * fz, r[3] * fx + r[4] * fy + r[5] * fz,
                  r[6] * fx + r[7] * fy + r[8] * fz)
         torque = (r[0] * tx + r[1] * ty + r[2] * tz, r[3] * tx + r[4] * ty + r[5] * tz,
@@ -194,7 +190,3 @@ class SimWorld:
         except Exception:
             pass
 
-
-def hover_speeds(params: QuadParams) -> np.ndarray:
-    """Rotor speeds (4,) rad/s that carry the vehicle's weight."""
-    return np.full(4, math.sqrt(params.mass_kg * GRAVITY_MPS2 / (4.0 * params.kf)))

@@ -232,6 +232,8 @@ class SignedMAVLink(mavlink.MAVLink):
     clock) and recorded."""
 
     def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        """Whether the signed packet ``msgbuf`` is authentic and new: pymavlink's own
+        ``MAVLink.check_signature``, which its parser calls, overridden."""
         signing = self.signing
         digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
         if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):

@@ -21,6 +21,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from vpsim import __version__
 from vpsim.core.records import Capture
+from vpsim.fly.control import yaw_of
 from vpsim.mavlink.constants import (
     CAMERA,
     CAPABILITIES,
@@ -153,7 +154,7 @@ class Streams:
         lat, lon, alt, rel = self.geodetic(state.position)
         v = state.velocity
         ned = ENU_TO_NED @ state.rotation @ FLU_TO_FRD
-        heading = math.degrees(math.atan2(ned[1, 0], ned[0, 0])) % 360.0
+        heading = math.degrees(yaw_of(ned)) % 360.0
         self.radio.send(self.radio.mav.global_position_int_encode(
             self.time_boot_ms(), lat, lon, alt, rel, int(round(v[1] * 100)),
             int(round(v[0] * 100)), int(round(-v[2] * 100)), int(round(heading * 100)) % 36000))
@@ -163,7 +164,7 @@ class Streams:
         m = ENU_TO_NED @ state.rotation @ FLU_TO_FRD
         roll = math.atan2(m[2, 1], m[2, 2])
         pitch = math.asin(max(-1.0, min(1.0, -m[2, 0])))
-        yaw = math.atan2(m[1, 0], m[0, 0])
+        yaw = yaw_of(m)
         w = state.angular_velocity
         self.radio.send(self.radio.mav.attitude_encode(self.time_boot_ms(), roll, pitch, yaw,
                                                        float(w[0]), float(-w[1]),
