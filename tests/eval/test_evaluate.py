@@ -11,6 +11,7 @@ import pytest
 import trimesh
 
 from vpsim.core.errors import InputError
+from vpsim.core.records import MetricsRecord
 from vpsim.core.settings import SceneSettings
 from vpsim.eval.metrics import (
     SurfaceIndex,
@@ -19,12 +20,11 @@ from vpsim.eval.metrics import (
     f_score,
     observing_image_counts,
     patch_shares,
-    point_to_mesh_distance,
     pose_errors,
     precision_recall_f,
     surface_samples,
 )
-from vpsim.eval.stage import METRICS_SCHEMA, PATCH_COLUMNS, run_evaluation
+from vpsim.eval.stage import PATCH_COLUMNS, run_evaluation
 from vpsim.scene.stage import build_scene, load_scene
 
 SAMPLES = 20_000
@@ -64,7 +64,7 @@ def test_points_on_the_surface_give_precision_and_completeness_one() -> None:
     samples, _ = surface_samples(square, np.zeros(len(square.faces), bool), 5000, seed=0)
     points, _ = surface_samples(square, np.zeros(len(square.faces), bool), 50_000, seed=1)
     tau = 0.02
-    acc = point_to_mesh_distance(points, square)
+    acc = SurfaceIndex(square).query(points)[0]
     comp = distances(samples, points)
     assert acc.max() < 1e-9
     p, r, f = precision_recall_f(acc, comp, tau)
@@ -78,7 +78,7 @@ def test_half_the_surface_missing_halves_completeness_and_unrealises_those_patch
     points = points[points[:, 0] < 0.5]
     tau = 0.01
     comp = distances(samples, points)
-    p, r, _ = precision_recall_f(point_to_mesh_distance(points, square), comp, tau)
+    p, r, _ = precision_recall_f(SurfaceIndex(square).query(points)[0], comp, tau)
     assert p == 1.0
     assert abs(r - 0.5) < 0.02
     _, patch = SurfaceIndex(square).query(samples)
@@ -94,7 +94,7 @@ def test_points_two_tau_off_the_surface_give_precision_zero() -> None:
     tau = 0.01
     points, _ = surface_samples(square, np.zeros(len(square.faces), bool), 20_000, seed=1)
     points = points + [0.0, 0.0, 2 * tau]
-    acc = point_to_mesh_distance(points, square)
+    acc = SurfaceIndex(square).query(points)[0]
     assert np.allclose(acc, 2 * tau)
     samples, _ = surface_samples(square, np.zeros(len(square.faces), bool), 2000, seed=0)
     p, r, f = precision_recall_f(acc, distances(samples, points), tau)
@@ -110,7 +110,7 @@ def test_f_score_formula() -> None:
     assert precision_recall_f(np.zeros(0), np.zeros(3), 0.1) == (0.0, 1.0, 0.0)
 
 
-def test_point_to_mesh_distance_agrees_with_trimesh_exact() -> None:
+def test_surface_distance_agrees_with_trimesh_exact() -> None:
     mesh = trimesh.creation.icosphere(subdivisions=2)
     box = trimesh.creation.box([1.0, 2.0, 0.5])
     box.apply_translation([2.0, 0.0, 0.0])
@@ -120,7 +120,7 @@ def test_point_to_mesh_distance_agrees_with_trimesh_exact() -> None:
     near, _ = trimesh.sample.sample_surface(mesh, 3000, seed=0)
     points = np.vstack([points, near + rng.normal(0, 0.02, near.shape)])
     _, exact, _ = trimesh.proximity.closest_point(mesh, points)
-    ours = point_to_mesh_distance(points, mesh)
+    ours = SurfaceIndex(mesh).query(points)[0]
     assert np.all(ours >= exact - 1e-9)  # an upper bound by construction
     assert np.percentile(ours - exact, 99) < 1e-6
     assert np.max(ours - exact) < 0.01
@@ -233,7 +233,7 @@ def test_run_evaluation_on_a_half_reconstructed_box(tmp_path: Path, box_scene: P
     metrics_path = run_evaluation(plan, recon, tmp_path / "eval", tau, samples=SAMPLES)
     assert metrics_path == tmp_path / "eval" / "metrics.json"
     m = json.loads(metrics_path.read_text())
-    assert m["schema"] == METRICS_SCHEMA
+    assert m["schema"] == MetricsRecord.SCHEMA
     assert m["tau_m"] == tau and m["tau_definition"] == "given"
     assert m["claimed_coverage"] == pytest.approx(np.mean(centroids[:, 1] < 0.0))
     assert m["gamma"] == 2 and m["n_patches"] == n

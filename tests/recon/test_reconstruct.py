@@ -20,6 +20,7 @@ from vpsim.cli import main
 from vpsim.core.errors import InputError
 from vpsim.core.settings import ReconSettings
 from vpsim.recon.align import ransac_sim3, refine_sim3_with_attitudes, umeyama
+from vpsim.recon.model import read_points_ply
 from vpsim.recon.sfm import (
     CHUNK_FILE,
     EXTRACTED_LINE,
@@ -27,12 +28,7 @@ from vpsim.recon.sfm import (
     _log_progress,
     spatial_pairs,
 )
-from vpsim.recon.stage import (
-    ReconstructionFailed,
-    load_reconstruction,
-    read_points_ply,
-    run_reconstruction,
-)
+from vpsim.recon.stage import ReconstructionFailed, run_reconstruction
 
 N_VIEWS = 10
 IMAGE_SCALE = "0.25"  # 3000 x 2000 -> 750 x 500
@@ -82,6 +78,13 @@ def target(flight, captures):
 def sfm(flight, tmp_path_factory):
     out = tmp_path_factory.mktemp("sfm") / "recon"
     return run_reconstruction(flight, out, ReconSettings(mode="sfm", dense="off"))
+
+
+def load_reconstruction(recon_dir):
+    """(summary.json, the sparse model in the world frame: None after a failure)."""
+    summary = json.loads((recon_dir / "summary.json").read_text())
+    sparse = recon_dir / "sparse"
+    return summary, pycolmap.Reconstruction(str(sparse)) if sparse.is_dir() else None
 
 
 def _actual(captures):

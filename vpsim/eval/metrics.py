@@ -121,13 +121,6 @@ class SurfaceIndex:
         return best, face
 
 
-def point_to_mesh_distance(points: np.ndarray, target: trimesh.Trimesh) -> np.ndarray:
-    """Distance (N,) from each point (N, 3) to the surface of ``target`` (accuracy)."""
-    if len(points) == 0:
-        return np.zeros(0)
-    return SurfaceIndex(target).query(points)[0]
-
-
 def precision_recall_f(acc_dist: np.ndarray, comp_dist: np.ndarray,
                        tau: float) -> tuple[float, float, float]:
     """Tanks and Temples at threshold ``tau``: precision = share of reconstructed points within

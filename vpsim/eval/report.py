@@ -10,7 +10,6 @@ from __future__ import annotations
 import base64
 import html
 import io
-import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,10 +24,8 @@ from matplotlib.patches import Rectangle
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
 from vpsim.core import artifacts
-from vpsim.core.errors import InputError
+from vpsim.core.records import CapturesRecord, MetricsRecord
 from vpsim.fly.route import RouteDrawing, draw_route
-
-log = logging.getLogger(__name__)
 
 VIEW_AZIMUTHS = (-60.0, 30.0, 120.0, 210.0)
 VIEW_ELEVATION = 20.0
@@ -43,7 +40,7 @@ CATEGORY_COLOURS = {"claimed and realised": "#9fc9a0", "claimed, not realised": 
 class ReportData:
     """What the report shows: the metrics record and the per-patch / per-point arrays."""
 
-    metrics: dict
+    metrics: MetricsRecord  # without its outputs
     patch_corners: np.ndarray  # (P, 3, 3) m
     claimed_views: np.ndarray  # (P,) int
     realised_share: np.ndarray  # (P,) float in [0, 1]
@@ -53,12 +50,12 @@ class ReportData:
     accuracy: np.ndarray  # (N,) m, kept points' distance to the target
     pose_position_m: np.ndarray  # (M,)
     pose_rotation_deg: np.ndarray  # (M,)
-    viewpoints: list[dict]
-    route: dict | None
+    viewpoints: list[dict]  # plan.json's: "position" (3,) m, "direction" (3,)
+    view_graph: dict | None  # plan.json's "view_graph"
+    route: dict | None  # route.json
     flight_dir: Path | None
-    captures: dict | None
-    rows: list[dict]
-    view_graph: dict | None = None  # plan.json's "view_graph"; None: read from the plan file
+    captures: CapturesRecord | None
+    rows: list[dict]  # patches.csv's
 
 
 # -- formatting -------------------------------------------------------------------------------
@@ -161,7 +158,7 @@ def _patch_views(corners: np.ndarray, rgba: np.ndarray, title: str, colourbar=No
 
 
 def heat_maps(data: ReportData) -> dict[str, str]:
-    gamma = data.metrics["gamma"]
+    gamma = data.metrics.gamma
     corners = data.patch_corners
     views = np.asarray(data.claimed_views)
     top = max(int(np.percentile(views, 99)) if len(views) else 1, gamma + 1, 1)
@@ -262,7 +259,7 @@ def view_graph_caption(graph: dict, n_views: int) -> str:
 
 
 def histograms(data: ReportData) -> str | None:
-    tau = data.metrics["tau_m"]
+    tau = data.metrics.tau_m
     acc = np.asarray(data.accuracy, float)
     pos = np.asarray(data.pose_position_m, float)
     rot = np.asarray(data.pose_rotation_deg, float)
@@ -296,7 +293,7 @@ def histograms(data: ReportData) -> str | None:
 
 
 def curve_figure(data: ReportData) -> str:
-    curve = data.metrics["curve"]
+    curve = data.metrics.curve
     taus = np.array([c["tau_m"] for c in curve]) * 1000
     fig = _figure(figsize=(7, 4))
     ax = fig.subplots()
@@ -304,7 +301,7 @@ def curve_figure(data: ReportData) -> str:
                         ("f_score", "#333333")):
         ax.plot(taus, [100 * c[key] for c in curve], marker="o", color=colour,
                 label=key.replace("_", "-"))
-    ax.axvline(data.metrics["tau_m"] * 1000, color="#d7301f", ls="--", lw=1,
+    ax.axvline(data.metrics.tau_m * 1000, color="#d7301f", ls="--", lw=1,
                label="\N{GREEK SMALL LETTER TAU} used")
     ax.set_xlabel("\N{GREEK SMALL LETTER TAU} (mm)")
     ax.set_ylabel("%")
@@ -356,18 +353,18 @@ text-align:center}.thumbs img{border:2px solid #c00;display:block}
 """
 
 
-def headline(metrics: dict) -> tuple[str, str]:
+def headline(metrics: MetricsRecord) -> tuple[str, str]:
     """The headline sentence(s) and its CSS class ("" when the claim held, "short" when not)."""
-    n = metrics["n_patches"]
-    gamma = metrics["gamma"]
-    table = metrics["patches"]
-    claimed_txt, realised_txt = pct_pair(metrics["claimed_coverage"],
-                                         metrics["realised_coverage"])
+    n = metrics.n_patches
+    gamma = metrics.gamma
+    table = metrics.patches
+    claimed_txt, realised_txt = pct_pair(metrics.claimed_coverage,
+                                         metrics.realised_coverage)
     text = (f"The plan claims {claimed_txt} of the {n} patches are seen by at least {gamma} "
             f"viewpoints; the reconstruction realised {realised_txt} of them "
-            f"(completeness {pct(metrics['completeness'])} of the surface within "
-            f"\N{GREEK SMALL LETTER TAU} = {length(metrics['tau_m'])}).")
-    gap = metrics["claimed_coverage"] - metrics["realised_coverage"]
+            f"(completeness {pct(metrics.completeness)} of the surface within "
+            f"\N{GREEK SMALL LETTER TAU} = {length(metrics.tau_m)}).")
+    gap = metrics.claimed_coverage - metrics.realised_coverage
     cnr = table["claimed_not_realised"]
     if cnr:
         text += (f" <b>{cnr} of {table['claimed']} claimed patches were not realised</b>")
@@ -380,18 +377,18 @@ def headline(metrics: dict) -> tuple[str, str]:
     return text, ("short" if cnr or gap > 0 else "")
 
 
-def _cards(metrics: dict) -> str:
-    acc = metrics["accuracy_m"]
-    pose = metrics["pose_error"]
+def _cards(metrics: MetricsRecord) -> str:
+    acc = metrics.accuracy_m
+    pose = metrics.pose_error
     items = [
-        (pct(metrics["claimed_coverage"]), f"claimed coverage (\N{GREATER-THAN OR EQUAL TO} "
-         f"{metrics['gamma']} views)"),
-        (pct(metrics["realised_coverage"]), "realised coverage (patches)"),
-        (pct(metrics["completeness"]), "completeness (surface)"),
-        (pct(metrics["precision"]), "precision"),
-        (pct(metrics["f_score"]), "F-score"),
+        (pct(metrics.claimed_coverage), f"claimed coverage (\N{GREATER-THAN OR EQUAL TO} "
+         f"{metrics.gamma} views)"),
+        (pct(metrics.realised_coverage), "realised coverage (patches)"),
+        (pct(metrics.completeness), "completeness (surface)"),
+        (pct(metrics.precision), "precision"),
+        (pct(metrics.f_score), "F-score"),
         (length(acc.get("median")), f"accuracy median (p90 {length(acc.get('p90'))})"),
-        (f"{metrics['registered_images']} / {metrics['n_images']}", "images registered"),
+        (f"{metrics.registered_images} / {metrics.n_images}", "images registered"),
         (length(pose["position_m"]["median"]), "camera position error (median)"),
     ]
     return '<div class="cards">' + "".join(
@@ -399,17 +396,17 @@ def _cards(metrics: dict) -> str:
         "</div>"
 
 
-def _confusion_table(metrics: dict) -> str:
-    t = metrics["patch_table"]
+def _confusion_table(metrics: MetricsRecord) -> str:
+    t = metrics.patch_table
     return (
         "<table><tr><th></th><th>realised</th><th>not realised</th><th>total</th></tr>"
         f"<tr><th class=l>claimed</th><td>{t['claimed_and_realised']}</td>"
         f"<td style='background:#fdecea;font-weight:600'>{t['claimed_not_realised']}</td>"
         f"<td>{t['claimed']}</td></tr>"
         f"<tr><th class=l>not claimed</th><td>{t['realised_not_claimed']}</td>"
-        f"<td>{t['neither']}</td><td>{metrics['n_patches'] - t['claimed']}</td></tr>"
+        f"<td>{t['neither']}</td><td>{metrics.n_patches - t['claimed']}</td></tr>"
         f"<tr><th class=l>total</th><td>{t['realised']}</td>"
-        f"<td>{metrics['n_patches'] - t['realised']}</td><td>{metrics['n_patches']}</td></tr>"
+        f"<td>{metrics.n_patches - t['realised']}</td><td>{metrics.n_patches}</td></tr>"
         "</table>")
 
 
@@ -435,8 +432,8 @@ def _patch_table(data: ReportData) -> str:
 def _failures(data: ReportData) -> str:
     m = data.metrics
     parts = []
-    missed = m["flight_summary"]["missed"]
-    skipped = m["flight_summary"]["skipped"]
+    missed = m.flight_summary["missed"]
+    skipped = m.flight_summary["skipped"]
     if data.captures is None:
         parts.append("<p>No flight record (captures.json) was found: capture failures and "
                      "camera pose errors are not reported.</p>")
@@ -450,8 +447,8 @@ def _failures(data: ReportData) -> str:
                              f"<td class=l>{_e(x.get('reason'))}</td></tr>"
                              for what, items in (("missed", missed), ("skipped", skipped))
                              for x in items) + "</table>")
-    unregistered = [im for im in m["images"] if not im["registered"]]
-    parts.append(f"<p>{len(unregistered)} of {m['n_images']} image(s) not registered.</p>")
+    unregistered = [im for im in m.images if not im["registered"]]
+    parts.append(f"<p>{len(unregistered)} of {m.n_images} image(s) not registered.</p>")
     thumbs = []
     for im in unregistered[:60]:
         b64 = None
@@ -500,22 +497,22 @@ def _surface_note(surface: dict, n_patches: int) -> str:
 
 def render_html(data: ReportData) -> str:
     m = data.metrics
-    title = f"vpsim evaluation: {m.get('scene') or 'target'}"
+    title = f"vpsim evaluation: {m.scene or 'target'}"
     body = [f"<h1>{_e(title)}</h1>",
-            f"<p class=sub>plan method {_e(m.get('method'))}, \N{GREEK SMALL LETTER GAMMA} = "
-            f"{m['gamma']}, {m['n_patches']} patches, \N{GREEK SMALL LETTER TAU} = "
-            f"{length(m['tau_m'])} ({_e(m['tau_definition'])})</p>"]
-    if m.get("surface"):
-        body.append(_surface_note(m["surface"], m["n_patches"]))
-    if m.get("failure"):
+            f"<p class=sub>plan method {_e(m.method)}, \N{GREEK SMALL LETTER GAMMA} = "
+            f"{m.gamma}, {m.n_patches} patches, \N{GREEK SMALL LETTER TAU} = "
+            f"{length(m.tau_m)} ({_e(m.tau_definition)})</p>"]
+    if m.surface:
+        body.append(_surface_note(m.surface, m.n_patches))
+    if m.failure:
         body.append(f'<div class="failure" id="failure">The reconstruction failed: '
-                    f"{_e(m['failure'])}. Nothing of the claimed coverage is realised "
+                    f"{_e(m.failure)}. Nothing of the claimed coverage is realised "
                     "(realised coverage 0 %).</div>")
     text, cls = headline(m)
     body.append(f'<div class="headline {cls}" id="headline">{text}</div>')
     body.append(_cards(m))
     body.append("<h2>Claimed vs realised</h2>" + _confusion_table(m))
-    ids = list(m.get("claimed_not_realised_ids") or [])
+    ids = list(m.claimed_not_realised_ids or [])
     if ids:
         shown = ", ".join(str(i) for i in ids[:80])
         more = f" and {len(ids) - 80} more" if len(ids) > 80 else ""
@@ -533,15 +530,15 @@ def render_html(data: ReportData) -> str:
     if hist:
         body.append(_img(hist, "accuracy and pose error histograms"))
     body.append(_img(curve_figure(data), "precision completeness F-score vs tau"))
-    pts = m["points"]
+    pts = m.points
     body.append(
         f"<p class=note>{pts['loaded']} points loaded"
         + (f" (subsampled to {pts['used']})" if pts.get("subsampled_to") else "")
         + f"; cropped {pts['cropped_outside_bbox']} outside the target's bounding box + "
         f"\N{GREEK SMALL LETTER TAU} and {pts['cropped_ground']} ground points (below z = "
         f"\N{GREEK SMALL LETTER TAU}, farther than \N{GREEK SMALL LETTER TAU} from the target); "
-        f"{pts['kept']} kept. Completeness from {m['surface_samples']['count']} surface samples "
-        f"({length(m['surface_samples']['mean_spacing_m'])} apart on average).</p>")
+        f"{pts['kept']} kept. Completeness from {m.surface_samples['count']} surface samples "
+        f"({length(m.surface_samples['mean_spacing_m'])} apart on average).</p>")
     body.append("<h2>Viewpoints and route</h2>")
     route = route_figure(data)
     body.append(_img(route, "viewpoints and route") if route else "<p>No viewpoints.</p>")
@@ -558,13 +555,5 @@ def render_html(data: ReportData) -> str:
 
 
 def write_report(path: Path, data: ReportData) -> Path:
-    """Write the report page atomically; return its path. A plan view graph not given in
-    ``data`` is read from the plan the metrics name (relative to the report's folder)."""
-    path = Path(path)
-    if data.view_graph is None and data.metrics.get("plan"):
-        try:
-            plan = artifacts.read_record(path.parent / data.metrics["plan"])
-            data.view_graph = plan.get("view_graph") if isinstance(plan, dict) else None
-        except InputError:  # the graph is an extra: a plan that cannot be read has none
-            log.debug("no view graph from %s", data.metrics["plan"], exc_info=True)
-    return artifacts.write_bytes(path, render_html(data).encode("utf-8"))
+    """Write the report page atomically; return its path."""
+    return artifacts.write_bytes(Path(path), render_html(data).encode("utf-8"))

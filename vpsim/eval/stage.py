@@ -44,6 +44,7 @@ import trimesh
 
 from vpsim.core import artifacts
 from vpsim.core.errors import InputError
+from vpsim.core.records import CapturesRecord, MetricsRecord, PlanRecord, ReconSummary, SceneRecord
 from vpsim.eval.metrics import (
     DENSE_SAMPLES,
     SurfaceIndex,
@@ -58,13 +59,11 @@ from vpsim.eval.metrics import (
     realised_shares,
     surface_samples,
 )
-from vpsim.recon.stage import load_sparse_model, read_points_ply
+from vpsim.recon.model import SparseModel, load_sparse_model, read_points_ply
 from vpsim.scene.exterior import ground_faces
 
 log = logging.getLogger(__name__)
 
-METRICS_SCHEMA = artifacts.METRICS_SCHEMA
-RECON_SCHEMA = artifacts.RECON_SCHEMA
 EVAL_ALGORITHM_VERSION = 1
 TAU_FRACTION = 0.005  # default tau: 0.5 % of the target's bounding-box diagonal
 CURVE_FRACTIONS = (0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02)
@@ -85,12 +84,12 @@ class EvalInputs:
     plan_path: Path
     recon_dir: Path
     out_dir: Path
-    plan: dict  # plan.json
+    plan: PlanRecord
     gamma: int
     counts: np.ndarray  # (P,) int, the selected viewpoints seeing each patch (the claim)
     mesh_path: Path  # the target mesh
     patches_path: Path  # patches.ply
-    summary: dict  # the reconstruction's summary.json
+    summary: ReconSummary  # the reconstruction's summary.json
     flight_dir: Path | None  # the flight summary.json names, None when it names none
     captures_path: Path | None
     points_path: Path  # points.ply, else sparse.ply
@@ -107,10 +106,10 @@ class _Data:
     diagonal: float  # m, of the bounding box
     tau: float  # m
     tau_given: bool  # False: TAU_FRACTION of the diagonal
-    captures: dict | None  # captures.json
+    captures: CapturesRecord | None
     route: dict | None  # route.json
     points: np.ndarray  # (N, 3) m, the reconstructed points as loaded
-    model: Any  # the sparse model (pycolmap.Reconstruction), None when there is none
+    model: SparseModel | None  # None when there is none
     failure: str | None  # why the reconstruction failed, as recorded or found on loading
 
 
@@ -197,8 +196,7 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
     start = time.perf_counter()
     inputs = read_inputs(plan_path, recon_dir, out_dir)
     input_hash = input_hash_of(inputs, {"tau_m": tau_m, "samples": samples, "seed": seed})
-    if artifacts.current_record(inputs.metrics_path, METRICS_SCHEMA, input_hash) is not None:
-        log.info("evaluation is up to date: %s", inputs.metrics_path)
+    if MetricsRecord.current(inputs.metrics_path, input_hash, "evaluation") is not None:
         return inputs.metrics_path
     timings: dict[str, float] = {}
     with _timed(timings, "load"):
@@ -223,11 +221,11 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
     with _timed(timings, "report"):
         _write_patches_and_report(results, metrics)
     timings["total"] = time.perf_counter() - start
-    metrics["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
+    metrics.timings_s = {k: round(v, 3) for k, v in timings.items()}
     write_metrics(inputs, metrics)
     log.info("evaluation: claimed %.1f %%, realised %.1f %%, completeness %.1f %%; %.1f s",
-             100 * metrics["claimed_coverage"], 100 * metrics["realised_coverage"],
-             100 * metrics["completeness"], timings["total"])
+             100 * metrics.claimed_coverage, 100 * metrics.realised_coverage,
+             100 * metrics.completeness, timings["total"])
     return inputs.metrics_path
 
 
@@ -245,55 +243,42 @@ def read_inputs(plan_path: Path, recon_dir: Path, out_dir: Path) -> EvalInputs:
     """Resolve and check the evaluation's inputs: the plan (a plan.json or a folder holding
     one), the scene record beside it, the reconstruction folder's summary.json, and the paths
     of the points, the flight record and metrics.json. Bad input raises InputError."""
-    plan_path = artifacts.plan_json_path(plan_path)
+    plan_path = PlanRecord.locate(plan_path)
     recon_dir, out_dir = Path(recon_dir), Path(out_dir)
     plan, gamma, counts, mesh_path, patches_path, scene_path = _read_plan(plan_path)
     if scene_path.is_file():  # the meshes read later are as the scene stage wrote them
-        _check_scene(scene_path)
+        SceneRecord.read(scene_path).check_outputs()
     summary = _read_summary(recon_dir)
-    flight_dir = (recon_dir / summary["flight"]) if summary.get("flight") else None
+    flight_dir = recon_dir / summary.flight if summary.flight else None
     points_path = recon_dir / "points.ply"
     if not points_path.is_file() and (recon_dir / "sparse.ply").is_file():
         points_path = recon_dir / "sparse.ply"
     return EvalInputs(plan_path, recon_dir, out_dir, plan, gamma, counts, mesh_path,
                       patches_path, summary, flight_dir,
-                      flight_dir / "captures.json" if flight_dir else None, points_path,
-                      out_dir / "metrics.json")
+                      flight_dir / CapturesRecord.FILE if flight_dir else None, points_path,
+                      out_dir / MetricsRecord.FILE)
 
 
-def _read_plan(plan_path: Path) -> tuple[dict, int, np.ndarray, Path, Path, Path]:
+def _read_plan(plan_path: Path) -> tuple[PlanRecord, int, np.ndarray, Path, Path, Path]:
     """plan.json, its gamma, patch counts (P,) and the paths of the target mesh, patches.ply
     and the scene record it names."""
-    plan = artifacts.read_record(plan_path, artifacts.PLAN_SCHEMA,
-                                 missing="no plan.json (run the plan stage first)")
-    try:
-        gamma = int(plan["gamma"])
-        counts = np.asarray(plan["patch_counts"], dtype=np.int64)
-        mesh_path = plan_path.parent / plan["scene"]["mesh"]
-        patches_path = plan_path.parent / plan["scene"]["patches"]
-        scene_path = plan_path.parent / str(plan["scene"].get("scene_json", "scene.json"))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"plan.json lacks gamma, patch_counts or scene paths ({exc})",
-                         plan_path) from exc
-    return plan, gamma, counts, mesh_path, patches_path, scene_path
+    plan = PlanRecord.read(plan_path, missing="no plan.json (run the plan stage first)")
+    scene = plan.scene
+    if None in (plan.gamma, plan.patch_counts, scene.mesh, scene.patches):
+        raise InputError("plan.json lacks gamma, patch_counts or scene paths", plan_path)
+    return (plan, plan.gamma, np.asarray(plan.patch_counts, dtype=np.int64),
+            plan_path.parent / scene.mesh, plan_path.parent / scene.patches,
+            plan_path.parent / (SceneRecord.FILE if scene.scene_json is None
+                                else scene.scene_json))
 
 
-def _check_scene(scene_path: Path) -> None:
-    """Raise InputError when the scene stage's outputs (the meshes) changed since scene.json."""
-    artifacts.check_outputs(scene_path, artifacts.read_record(scene_path, artifacts.SCENE_SCHEMA))
-
-
-def _read_summary(recon_dir: Path) -> dict:
-    """The reconstruction's summary.json, its schema and outputs checked."""
+def _read_summary(recon_dir: Path) -> ReconSummary:
+    """The reconstruction's summary.json, its outputs checked."""
     if not recon_dir.is_dir():
         raise InputError("no reconstruction folder", recon_dir)
-    summary_path = recon_dir / "summary.json"
-    summary = artifacts.read_record(summary_path,
-                                    missing="no summary.json (run the reconstruct stage first)")
-    if summary.get("schema") != RECON_SCHEMA:
-        raise InputError(f"schema is {summary.get('schema')!r}, expected {RECON_SCHEMA!r}",
-                         summary_path)
-    artifacts.check_outputs(summary_path, summary)
+    summary = ReconSummary.read(recon_dir / ReconSummary.FILE,
+                                missing="no summary.json (run the reconstruct stage first)")
+    summary.check_outputs()
     return summary
 
 
@@ -303,8 +288,8 @@ def input_hash_of(inputs: EvalInputs, settings: dict) -> str:
     sparse = inputs.recon_dir / "sparse"
     sparse_files = sorted(sparse.rglob("*.bin")) if sparse.is_dir() else []
     return artifacts.settings_hash(
-        inputs.plan_path, inputs.mesh_path, inputs.patches_path,
-        inputs.recon_dir / "summary.json", inputs.points_path, inputs.captures_path,
+        inputs.plan_path, inputs.mesh_path, inputs.patches_path, inputs.summary.path,
+        inputs.points_path, inputs.captures_path,
         *sparse_files, settings, EVAL_ALGORITHM_VERSION)
 
 
@@ -322,7 +307,7 @@ def _load(inputs: EvalInputs, tau_m: float | None) -> _Data:
         raise InputError(f"tau must be a positive number of metres, not {tau_m}")
     captures = _read_captures(inputs.captures_path)
     route = _read_route(inputs.flight_dir, captures) if captures is not None else None
-    points, failure = _read_points(inputs.points_path, inputs.summary.get("failure") or None)
+    points, failure = _read_points(inputs.points_path, inputs.summary.failure or None)
     model = (load_sparse_model(inputs.recon_dir)
              if not failure or (inputs.recon_dir / "sparse").is_dir() else None)
     return _Data(target, patches, bounds, diagonal, tau, tau_m is not None, captures, route,
@@ -341,11 +326,11 @@ def _load_mesh(path: Path, what: str) -> trimesh.Trimesh:
     return mesh
 
 
-def _read_captures(captures_path: Path | None) -> dict | None:
+def _read_captures(captures_path: Path | None) -> CapturesRecord | None:
     """The flight record, its outputs checked; None (with a warning) when there is none."""
     if captures_path is not None and captures_path.is_file():
-        captures = artifacts.read_record(captures_path, missing="no captures.json")
-        artifacts.check_outputs(captures_path, captures, missing_ok=True)
+        captures = CapturesRecord.read(captures_path)
+        captures.check_outputs(missing_ok=True)
         return captures
     if captures_path is not None:
         log.warning("no flight record at %s: pose errors and capture failures are not reported",
@@ -353,9 +338,9 @@ def _read_captures(captures_path: Path | None) -> dict | None:
     return None
 
 
-def _read_route(flight_dir: Path, captures: dict) -> dict | None:
+def _read_route(flight_dir: Path, captures: CapturesRecord) -> dict | None:
     """The flight's route.json (for the report), None when it is missing or unreadable."""
-    route_path = flight_dir / str(captures.get("route", "route.json"))
+    route_path = flight_dir / (captures.route or "route.json")
     if not route_path.is_file():
         return None
     try:
@@ -435,22 +420,22 @@ def _camera_metrics(inputs: EvalInputs, data: _Data, surface: _Surface,
     poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     n_sparse = 0
     if model is not None:
-        poses = _registered_poses(model)
-        xyz, track_point, track_image = _sparse_tracks(model)
-        n_sparse = len(xyz)
+        poses = {_image_key(name): pose for name, pose in model.poses.items()}
+        n_sparse = len(model.points)
         if not failure and n_sparse:
-            sparse_dist = distances_in_box(surface.target_index, xyz, data.bounds, data.tau)
-            _, point_patch = surface.patch_index.query(xyz)
+            sparse_dist = distances_in_box(surface.target_index, model.points, data.bounds,
+                                           data.tau)
+            _, point_patch = surface.patch_index.query(model.points)
             observing = observing_image_counts(point_patch, sparse_dist <= data.tau,
-                                               track_point, track_image, n_patches)
+                                               model.track_point, model.track_image, n_patches)
         else:
             observing = np.zeros(n_patches, dtype=np.int64)
     images, pose_pos, pose_rot = _image_records(summary, data.captures, poses)
-    n_images = int(summary.get("n_images") or len(images))
+    n_images = int(summary.n_images or len(images))
     registered = int(sum(1 for im in images if im["registered"])) if images else \
-        int(summary.get("registered") or 0)
+        summary.registered
     if failure and model is None:
-        registered = int(summary.get("registered") or 0)
+        registered = summary.registered
     return _Cameras(observing, n_sparse, images, pose_pos, pose_rot, n_images, registered)
 
 
@@ -459,46 +444,24 @@ def _image_key(name: str) -> str:
     return Path(str(name)).name
 
 
-def _registered_poses(model: Any) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{image file name: cam_from_world (R (3, 3), t (3,))} of the model's posed images."""
-    poses = {}
-    for image in model.images.values():
-        if image.has_pose:
-            matrix = np.asarray(image.cam_from_world().matrix())
-            poses[_image_key(image.name)] = (matrix[:, :3], matrix[:, 3])
-    return poses
-
-
-def _sparse_tracks(model: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The model's points (K, 3) m and their track elements (E,): the index of the point and
-    the image id of each."""
-    xyz, track_point, track_image = [], [], []
-    for k, point in enumerate(model.points3D.values()):
-        xyz.append(point.xyz)
-        for element in point.track.elements:
-            track_point.append(k)
-            track_image.append(element.image_id)
-    return (np.asarray(xyz, dtype=np.float64).reshape(-1, 3), np.asarray(track_point),
-            np.asarray(track_image))
-
-
-def _image_records(summary: dict, captures: dict | None,
+def _image_records(summary: ReconSummary, captures: CapturesRecord | None,
                    model: dict[str, tuple[np.ndarray, np.ndarray]]
                    ) -> tuple[list[dict], np.ndarray, np.ndarray]:
     """One record per image: name, viewpoint, registered, pose errors against the true pose;
-    and the position (M,) m and rotation (M,) deg errors of the images that have both."""
-    registered_names = {_image_key(n) for n in summary.get("registered_names") or []}
+    and the position (M,) m and rotation (M,) deg errors of the images that have both.
+    ``model``: {image file name: cam_from_world (R (3, 3), t (3,))} of the posed images."""
+    registered_names = {_image_key(n) for n in summary.registered_names}
     registered = set(model) if model else registered_names
     records: list[dict] = []
     seen = set()
     pos, rot = [], []
-    for capture in (captures or {}).get("captures", []):
-        key = _image_key(capture.get("image", ""))
+    for capture in captures.captures if captures is not None else []:
+        key = _image_key(capture.image)
         seen.add(key)
-        record = {"image": capture.get("image"), "viewpoint_id": capture.get("viewpoint_id"),
+        record = {"image": capture.image, "viewpoint_id": capture.viewpoint_id,
                   "registered": key in registered, "position_error_m": None,
                   "rotation_error_deg": None}
-        actual = (capture.get("actual") or {}).get("cam_from_world")
+        actual = (capture.actual or {}).get("cam_from_world")
         if key in model and actual:
             r_est, t_est = model[key]
             p, a = pose_errors(r_est[None], t_est[None], np.asarray(actual["R"], float)[None],
@@ -507,8 +470,7 @@ def _image_records(summary: dict, captures: dict | None,
             pos.append(p[0])
             rot.append(a[0])
         records.append(record)
-    others = [*(summary.get("registered_names") or []), *(summary.get("unregistered_names") or []),
-              *(summary.get("missing_images") or [])]
+    others = [*summary.registered_names, *summary.unregistered_names, *summary.missing_images]
     for name in others:
         key = _image_key(name)
         if key not in seen:
@@ -520,66 +482,63 @@ def _image_records(summary: dict, captures: dict | None,
 
 # -- the record and the files -----------------------------------------------------------------
 
-def _metrics_record(r: _Results, input_hash: str, timings: dict[str, float]) -> dict[str, Any]:
-    """metrics.json's content (without its "outputs")."""
+def _metrics_record(r: _Results, input_hash: str, timings: dict[str, float]) -> MetricsRecord:
+    """metrics.json (without its "outputs")."""
     inputs, data, points, patches, cameras = r.inputs, r.data, r.points, r.patches, r.cameras
     plan, summary, captures = inputs.plan, inputs.summary, data.captures
     acc, tau, n_patches = points.accuracy, data.tau, len(patches.claimed)
     precision, completeness, f = precision_recall_f(acc, points.completeness, tau)
     curve_taus = sorted({round(fr * data.diagonal, 12) for fr in CURVE_FRACTIONS} | {tau})
     table = patches.table
-    return {
-        "schema": METRICS_SCHEMA,
-        "input_hash": input_hash,
-        "plan": artifacts.relative_path(inputs.plan_path, inputs.out_dir),
-        "recon": artifacts.relative_path(inputs.recon_dir, inputs.out_dir),
-        "flight": artifacts.relative_path(inputs.flight_dir, inputs.out_dir)
+    return MetricsRecord(
+        input_hash=input_hash,
+        plan=artifacts.relative_path(inputs.plan_path, inputs.out_dir),
+        recon=artifacts.relative_path(inputs.recon_dir, inputs.out_dir),
+        flight=artifacts.relative_path(inputs.flight_dir, inputs.out_dir)
         if inputs.flight_dir is not None and captures is not None else None,
-        "scene": plan.get("scene", {}).get("name"),
-        "surface": plan.get("scene", {}).get("surface"),
-        "method": plan.get("method"),
-        "gamma": inputs.gamma,
-        "n_patches": n_patches,
-        "failure": r.failure,
-        "claimed_coverage": float(patches.claimed.mean()) if n_patches else 0.0,
-        "plan_coverage": plan.get("coverage"),
-        "realised_coverage": float(patches.realised.mean()) if n_patches else 0.0,
-        "realised_share_threshold": REALISED_SHARE,
-        "n_images": cameras.n_images,
-        "registered_images": cameras.registered,
-        "tau_m": tau,
-        "tau_definition": "given" if data.tau_given else
+        scene=plan.scene.name,
+        surface=plan.scene.surface,
+        method=plan.method,
+        gamma=inputs.gamma,
+        n_patches=n_patches,
+        failure=r.failure,
+        claimed_coverage=float(patches.claimed.mean()) if n_patches else 0.0,
+        plan_coverage=plan.coverage,
+        realised_coverage=float(patches.realised.mean()) if n_patches else 0.0,
+        realised_share_threshold=REALISED_SHARE,
+        n_images=cameras.n_images,
+        registered_images=cameras.registered,
+        tau_m=tau,
+        tau_definition="given" if data.tau_given else
         f"{TAU_FRACTION * 100:g} % of the target's bounding-box diagonal",
-        "diagonal_m": data.diagonal,
-        "accuracy_m": {**artifacts.summary_stats(acc),
-                       "mean": float(acc.mean()) if len(acc) else None},
-        "precision": precision,
-        "completeness": completeness,
-        "f_score": f,
-        "patches": {k: table[k] for k in ("claimed", "realised", "claimed_not_realised",
-                                          "realised_not_claimed")},
-        "patch_table": table,
-        "claimed_not_realised_ids": np.flatnonzero(patches.claimed & ~patches.realised).tolist(),
-        "curve": precision_curve(acc, points.completeness, curve_taus),
-        "pose_error": {"n": len(cameras.position_error),
-                       "position_m": artifacts.summary_stats(cameras.position_error),
-                       "rotation_deg": artifacts.summary_stats(cameras.rotation_error)},
-        "images": cameras.images,
-        "points": _points_record(r),
-        "surface_samples": _samples_record(r),
-        "distance_method": "exact point-triangle distance over candidate triangles (the 4 "
-                           "nearest dense-sample triangles and the 1-ring of the nearest)",
-        "observing_images_definition": "distinct registered images with a track element of an "
-                                       "SfM point within tau of the target whose nearest patch "
-                                       "is this one" if cameras.observing is not None else None,
-        "reconstruction": {k: summary.get(k) for k in ("n_points", "mean_reprojection_error_px",
-                                                       "alignment", "dense", "timings_s")},
-        "flight_summary": {
-            "missed": (captures or {}).get("missed", []),
-            "skipped": (captures or {}).get("skipped", []),
-        },
-        "timings_s": timings,
-    }
+        diagonal_m=data.diagonal,
+        accuracy_m={**artifacts.summary_stats(acc),
+                    "mean": float(acc.mean()) if len(acc) else None},
+        precision=precision,
+        completeness=completeness,
+        f_score=f,
+        patches={k: table[k] for k in ("claimed", "realised", "claimed_not_realised",
+                                       "realised_not_claimed")},
+        patch_table=table,
+        claimed_not_realised_ids=np.flatnonzero(patches.claimed & ~patches.realised).tolist(),
+        curve=precision_curve(acc, points.completeness, curve_taus),
+        pose_error={"n": len(cameras.position_error),
+                    "position_m": artifacts.summary_stats(cameras.position_error),
+                    "rotation_deg": artifacts.summary_stats(cameras.rotation_error)},
+        images=cameras.images,
+        points=_points_record(r),
+        surface_samples=_samples_record(r),
+        distance_method="exact point-triangle distance over candidate triangles (the 4 "
+                        "nearest dense-sample triangles and the 1-ring of the nearest)",
+        observing_images_definition="distinct registered images with a track element of an "
+                                    "SfM point within tau of the target whose nearest patch "
+                                    "is this one" if cameras.observing is not None else None,
+        reconstruction={k: getattr(summary, k) for k in (
+            "n_points", "mean_reprojection_error_px", "alignment", "dense", "timings_s")},
+        flight_summary={"missed": captures.missed if captures is not None else [],
+                        "skipped": captures.skipped if captures is not None else []},
+        timings_s=timings,
+    )
 
 
 def _points_record(r: _Results) -> dict[str, Any]:
@@ -613,7 +572,7 @@ def _samples_record(r: _Results) -> dict[str, Any]:
     }
 
 
-def _write_patches_and_report(r: _Results, metrics: dict[str, Any]) -> None:
+def _write_patches_and_report(r: _Results, metrics: MetricsRecord) -> None:
     """Write patches.csv and report.html beside metrics.json."""
     from vpsim.eval.report import ReportData, write_report
 
@@ -625,17 +584,18 @@ def _write_patches_and_report(r: _Results, metrics: dict[str, Any]) -> None:
         claimed_views=inputs.counts, realised_share=patches.share, claimed=patches.claimed,
         realised=patches.realised, observing=cameras.observing, accuracy=r.points.accuracy,
         pose_position_m=cameras.position_error, pose_rotation_deg=cameras.rotation_error,
-        viewpoints=inputs.plan.get("viewpoints", []), route=data.route,
-        flight_dir=inputs.flight_dir, captures=data.captures, rows=rows)
+        viewpoints=[vp.to_json() for vp in inputs.plan.viewpoints],
+        view_graph=inputs.plan.view_graph, route=data.route, flight_dir=inputs.flight_dir,
+        captures=data.captures, rows=rows)
     write_report(inputs.out_dir / "report.html", report)
 
 
-def write_metrics(inputs: EvalInputs, metrics: dict[str, Any]) -> Path:
+def write_metrics(inputs: EvalInputs, metrics: MetricsRecord) -> Path:
     """Write metrics.json (last: it names the digests of patches.csv and report.html)."""
     out_dir = inputs.out_dir
-    metrics["outputs"] = artifacts.output_digests(out_dir, [out_dir / "patches.csv",
-                                                            out_dir / "report.html"])
-    return artifacts.write_json(inputs.metrics_path, metrics)
+    metrics.outputs = artifacts.output_digests(out_dir, [out_dir / "patches.csv",
+                                                         out_dir / "report.html"])
+    return metrics.write(inputs.metrics_path)
 
 
 def _patch_rows(mesh: trimesh.Trimesh, counts: np.ndarray, patches: _Patches,

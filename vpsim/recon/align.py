@@ -45,7 +45,7 @@ def align(run: Run, rec: Any) -> bool:
     fit, method = _robust_fit(run, rec, centres, max_error)
     if fit is None:
         run.timings["alignment"] = time.perf_counter() - t
-        run.summary["alignment"] = {"method": method, "target": "telemetry",
+        run.summary.alignment = {"method": method, "target": "telemetry",
                                     "max_error_m": max_error, "failed": True}
         return False
     inliers = _residuals(fit, centres) <= max_error
@@ -57,7 +57,7 @@ def align(run: Run, rec: Any) -> bool:
     scale, rotation, translation = fit
     rec.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(rotation), translation[:, None]))
     run.timings["alignment"] = time.perf_counter() - t
-    run.summary["alignment"] = _alignment_record(run, fit, method, centres, max_error)
+    run.summary.alignment = _alignment_record(run, fit, method, centres, max_error)
     return True
 
 

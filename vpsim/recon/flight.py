@@ -10,13 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from vpsim.core import artifacts
 from vpsim.core.camera import camera_centre
 from vpsim.core.errors import InputError
+from vpsim.core.records import Capture, CapturesRecord
 
 log = logging.getLogger(__name__)
-
-CAPTURES_SCHEMA = artifacts.CAPTURES_SCHEMA
 
 
 @dataclass(frozen=True)
@@ -37,7 +35,6 @@ class Flight:
     """A flight folder as the reconstruction sees it."""
 
     path: Path  # captures.json
-    data: dict
     image_dir: Path
     images: list[FlightImage]  # the ones present on disk
     missing: list[str]  # names listed in captures.json but not on disk
@@ -65,42 +62,43 @@ def load_flight(flight_dir: Path) -> Flight:
     path = flight_dir if flight_dir.name == "captures.json" else flight_dir / "captures.json"
     if not path.is_file():
         raise InputError("not a flight folder (no captures.json)", flight_dir)
-    data = artifacts.read_record(path, CAPTURES_SCHEMA)
-    artifacts.check_outputs(path, data, missing_ok=True)  # missing images are named below
+    record = CapturesRecord.read(path)
+    record.check_outputs(missing_ok=True)  # missing images are named below
+    record.require("camera")
     try:
-        camera, distortion = _camera(data)
-        listed = [_listed(capture, path.parent) for capture in list(data["captures"])]
-        gnss, attitude = _noise(data.get("settings") or {})
+        camera, distortion = _camera(record)
+        listed = [_listed(capture, path.parent) for capture in record.captures]
+        gnss, attitude = _noise(record.settings or {})
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"captures.json lacks or mangles a field ({exc!r})", path) from exc
     if not listed:
         raise InputError("the flight has no captures (no images at all)", path)
     image_dir = Path(os.path.commonpath([str(e.image.parent) for e in listed]))
     images, missing = _present(listed, image_dir, path)
-    return Flight(path, data, image_dir, images, missing, len(listed), camera, distortion,
-                  gnss, attitude)
+    return Flight(path, image_dir, images, missing, len(listed), camera, distortion, gnss,
+                  attitude)
 
 
-def _camera(data: dict) -> tuple[dict, dict | None]:
+def _camera(record: CapturesRecord) -> tuple[dict, dict | None]:
     """The recorded intrinsics (fx, fy, cx, cy, width, height) and lens distortion (k1, k2)."""
-    camera = {k: float(data["camera"][k]) for k in ("fx", "fy", "cx", "cy")}
-    camera["width"], camera["height"] = (int(data["camera"]["width"]),
-                                         int(data["camera"]["height"]))
-    distortion = data.get("distortion") or None
+    camera = {k: float(record.camera[k]) for k in ("fx", "fy", "cx", "cy")}
+    camera["width"], camera["height"] = (int(record.camera["width"]),
+                                         int(record.camera["height"]))
+    distortion = record.distortion or None
     if distortion is not None:
         distortion = {"k1": float(distortion.get("k1", 0.0)),
                       "k2": float(distortion.get("k2", 0.0))}
     return camera, distortion
 
 
-def _listed(capture: dict, root: Path) -> _Listed:
+def _listed(capture: Capture, root: Path) -> _Listed:
     """A capture's files (relative to ``root``) and telemetry pose."""
-    tel = capture["telemetry"]
+    tel = capture.telemetry
     rotation = np.asarray(tel["cam_from_world"]["R"], float).reshape(3, 3)
     translation = np.asarray(tel["cam_from_world"]["t"], float).reshape(3)
     position = np.asarray(tel.get("position", camera_centre(rotation, translation)), float)
-    mask = capture.get("mask")
-    return _Listed(root / capture["image"], root / mask if mask else None, position.reshape(3),
+    mask = capture.mask
+    return _Listed(root / capture.image, root / mask if mask else None, position.reshape(3),
                    rotation, translation)
 
 

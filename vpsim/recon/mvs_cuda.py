@@ -13,6 +13,7 @@ import numpy as np
 import pycolmap
 
 from vpsim.core.settings import ReconSettings
+from vpsim.recon.model import model_points
 from vpsim.recon.mvs import camera_intrinsics
 
 log = logging.getLogger(__name__)
@@ -53,11 +54,9 @@ def dense_cuda(reconstruction: pycolmap.Reconstruction, image_dir: Path,
         fused = pycolmap.stereo_fusion(dense_dir / "fused.ply", dense_dir, options=fusion)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    points = fused.points3D
-    if not len(points):
+    xyz, rgb = model_points(fused)
+    if not len(xyz):
         return None
-    xyz = np.array([p.xyz for p in points.values()], dtype=np.float64)
-    rgb = np.array([p.color for p in points.values()], dtype=np.uint8)
     if mask_paths and settings.use_masks:
         keep = points_in_masks(rec, xyz, mask_paths)
         xyz, rgb = xyz[keep], rgb[keep]

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from vpsim.core.native import native_output_to
+from vpsim.core.records import ReconSummary
 from vpsim.core.settings import ReconSettings
 from vpsim.recon.flight import Flight, FlightImage
 
@@ -27,14 +28,13 @@ TIMED_STEPS = ("extraction", "matching", "mapping", "alignment", "dense", "total
 @dataclass
 class Run:
     """One reconstruction of a flight into an output folder: what every step reads (flight,
-    folder, settings, dense step) and what they fill (summary.json's content, the timings it
-    holds)."""
+    folder, settings, dense step) and what they fill (summary.json, the timings it holds)."""
 
     flight: Flight
     out: Path
     settings: ReconSettings
     dense: DenseFn | None
-    summary: dict = field(default_factory=dict)
+    summary: ReconSummary = field(default_factory=ReconSummary)
     timings: dict[str, float] = field(
         default_factory=lambda: {step: 0.0 for step in TIMED_STEPS})
     start: float = field(default_factory=time.perf_counter)

@@ -65,7 +65,7 @@ def extract(run: Run) -> None:
         log.warning("COLMAP read %d of %d images (see %s)", n_db, len(flight.images),
                     run.log_path)
     run.timings["extraction"] = time.perf_counter() - t
-    run.summary["n_keypoints"] = n_keypoints
+    run.summary.n_keypoints = n_keypoints
     log.info("extraction: %d keypoints in %.1f s", n_keypoints, run.timings["extraction"])
 
 
@@ -84,7 +84,7 @@ def _camera_options(run: Run) -> Any:
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = model
     reader.camera_params = ",".join(repr(float(v)) for v in params)
-    run.summary["camera"] = {"model": model, "width": k["width"], "height": k["height"],
+    run.summary.camera = {"model": model, "width": k["width"], "height": k["height"],
                              "params": params, "refined": False}
     return reader
 
@@ -107,7 +107,7 @@ def match(run: Run) -> None:
         # counts the pairs COLMAP recorded as degenerate, with no inliers)
         verified = int(np.count_nonzero(db.read_two_view_geometry_num_inliers()[1]))
     run.timings["matching"] = time.perf_counter() - t
-    run.summary["matching"] = {"method": method, "n_pairs": len(pairs),
+    run.summary.matching = {"method": method, "n_pairs": len(pairs),
                                "n_verified_pairs": verified}
     log.info("matching: %d of %d pairs verified in %.1f s", verified, len(pairs),
              run.timings["matching"])
@@ -192,7 +192,7 @@ def map_images(run: Run) -> Any:
         shutil.rmtree(work, ignore_errors=True)
     run.timings["mapping"] = time.perf_counter() - t
     sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
-    run.summary["models"] = sizes
+    run.summary.models = sizes
     if not models:
         log.warning("mapping: no model in %.1f s", run.timings["mapping"])
         return None
@@ -240,8 +240,8 @@ def triangulate(run: Run) -> Any:
     finally:
         shutil.rmtree(work, ignore_errors=True)
     run.timings["mapping"] = time.perf_counter() - t
-    run.summary["models"] = [rec.num_reg_images()]
-    run.summary["alignment"] = {"method": "none: the model is built at the telemetry "
+    run.summary.models = [rec.num_reg_images()]
+    run.summary.alignment = {"method": "none: the model is built at the telemetry "
                                           "poses (world frame)", "target": "telemetry"}
     log.info("mapping: %d points triangulated in %.1f s", rec.num_points3D(),
              run.timings["mapping"])
@@ -277,19 +277,17 @@ def record_model(run: Run, rec: Any) -> None:
         return
     registered = sorted(rec.image(i).name for i in rec.reg_image_ids())
     got = set(registered)
-    run.summary.update({
-        "registered": len(registered),
-        "registered_names": registered,
-        "unregistered_names": [im.name for im in run.flight.images if im.name not in got],
-        "n_points": int(rec.num_points3D()),
-        "mean_reprojection_error_px": (float(rec.compute_mean_reprojection_error())
-                                       if rec.num_points3D() else None),
-        "mean_track_length": (float(rec.compute_mean_track_length())
-                              if rec.num_points3D() else None),
-    })
-    if run.summary["unregistered_names"] and run.settings.mode == "sfm":
-        log.warning("%d image(s) not registered: %s", len(run.summary["unregistered_names"]),
-                    ", ".join(run.summary["unregistered_names"]))
+    summary, n_points = run.summary, int(rec.num_points3D())
+    summary.registered = len(registered)
+    summary.registered_names = registered
+    summary.unregistered_names = [im.name for im in run.flight.images if im.name not in got]
+    summary.n_points = n_points
+    summary.mean_reprojection_error_px = (float(rec.compute_mean_reprojection_error())
+                                          if n_points else None)
+    summary.mean_track_length = float(rec.compute_mean_track_length()) if n_points else None
+    if summary.unregistered_names and run.settings.mode == "sfm":
+        log.warning("%d image(s) not registered: %s", len(summary.unregistered_names),
+                    ", ".join(summary.unregistered_names))
 
 
 # -- the log's progress -----------------------------------------------------------------------

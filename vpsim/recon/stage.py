@@ -29,15 +29,16 @@ import numpy as np
 
 from vpsim.core import artifacts
 from vpsim.core.errors import InputError
+from vpsim.core.records import ReconSummary
 from vpsim.core.settings import ReconSettings
 from vpsim.recon import sfm
 from vpsim.recon.align import align
 from vpsim.recon.flight import load_flight
+from vpsim.recon.model import model_points, write_points_ply
 from vpsim.recon.run import DenseFn, Run
 
 log = logging.getLogger(__name__)
 
-RECON_SCHEMA = artifacts.RECON_SCHEMA
 RECON_ALGORITHM_VERSION = 2
 OUTPUTS = ("database.db", "pairs.txt", "sparse", "sparse.ply", "points.ply")  # in "outputs"
 #: removed before a run: what a run writes, bar the model and points
@@ -63,17 +64,16 @@ def run_reconstruction(flight_dir: Path, out_dir: Path, settings: ReconSettings,
     settings.validate()
     flight = load_flight(flight_dir)
     out_dir = Path(out_dir)
-    summary_path = out_dir / "summary.json"
+    summary_path = out_dir / ReconSummary.FILE
     dense_on = dense is not None and settings.dense != "off"
     input_hash = artifacts.settings_hash(
         flight.path, dataclasses.asdict(settings), RECON_ALGORITHM_VERSION,
         [im.name for im in flight.images],
         getattr(dense, "__qualname__", type(dense).__name__) if dense_on else None)
-    record = artifacts.current_record(summary_path, RECON_SCHEMA, input_hash)
+    record = ReconSummary.current(summary_path, input_hash, "reconstruction")
     if record is not None and is_complete(record, out_dir):
-        log.info("reconstruction is up to date: %s", summary_path)
-        if record.get("failure"):
-            raise ReconstructionFailed(record["failure"])
+        if record.failure:
+            raise ReconstructionFailed(record.failure)
         return summary_path
     out_dir.mkdir(parents=True, exist_ok=True)
     run = Run(flight, out_dir, settings, dense if dense_on else None)
@@ -81,46 +81,18 @@ def run_reconstruction(flight_dir: Path, out_dir: Path, settings: ReconSettings,
     return _reconstruct(run)
 
 
-def is_complete(record: dict, out_dir: Path) -> bool:
+def is_complete(record: ReconSummary, out_dir: Path) -> bool:
     """Whether a current summary.json ``record`` in ``out_dir`` needs no rerun: a recorded
     failure (too few images registered: the same inputs fail the same way), or a finished
     reconstruction with sparse/ and points.ply, whose dense step, when it ran, did not fail
     (a failed step may be transient: it is tried again)."""
-    if record.get("failure"):
+    if record.failure:
         return True
-    if (record.get("dense") or {}).get("error"):
+    if (record.dense or {}).get("error"):
+        log.info("the dense step failed last time (%s): reconstructing again",
+                 record.dense["error"])
         return False
     return (out_dir / "sparse").is_dir() and (out_dir / "points.ply").is_file()
-
-
-def load_reconstruction(recon_dir: Path):
-    """(summary dict, the sparse model in the WORLD frame — or None after a failure)."""
-    recon_dir = Path(recon_dir)
-    path = recon_dir / "summary.json"
-    summary = artifacts.read_record(path, RECON_SCHEMA,
-                                    missing="not a reconstruction folder (no summary.json)")
-    artifacts.check_outputs(path, summary)
-    if summary.get("failure"):
-        return summary, None
-    return summary, load_sparse_model(recon_dir)
-
-
-def load_sparse_model(recon_dir: Path):
-    """The sparse model (pycolmap.Reconstruction) in ``recon_dir``/sparse (or its 0/
-    subfolder), None when there is none; an unreadable one raises InputError naming it."""
-    sparse = Path(recon_dir) / "sparse"
-    if not sparse.is_dir():
-        return None
-    if not (sparse / "images.bin").is_file() and (sparse / "0" / "images.bin").is_file():
-        sparse = sparse / "0"
-    if not any((sparse / f"images.{ext}").is_file() for ext in ("bin", "txt")):
-        return None
-    import pycolmap
-
-    try:
-        return pycolmap.Reconstruction(str(sparse))
-    except Exception as exc:
-        raise InputError(f"cannot read the sparse model ({exc})", sparse) from exc
 
 
 def dense_backend(settings: ReconSettings) -> tuple[ReconSettings, DenseFn | None]:
@@ -145,33 +117,18 @@ def dense_backend(settings: ReconSettings) -> tuple[ReconSettings, DenseFn | Non
 
 
 # -- the run ------------------------------------------------------------------------------
-def _new_summary(run: Run, input_hash: str) -> dict:
-    """summary.json's content before the steps fill it: nothing registered yet."""
+def _new_summary(run: Run, input_hash: str) -> ReconSummary:
+    """summary.json before the steps fill it: nothing registered yet (its "timings_s" is the
+    run's timings, filled as the steps go)."""
     s, flight = run.settings, run.flight
-    return {
-        "schema": RECON_SCHEMA,
-        "flight": artifacts.relative_path(flight.path.parent, run.out),
-        "mode": s.mode,
-        "n_images": flight.n_listed,
-        "n_usable": len(flight.images),
-        "registered": 0,
-        "registered_names": [],
-        "unregistered_names": [im.name for im in flight.images],
-        "missing_images": list(flight.missing),
-        "n_points": 0,
-        "mean_reprojection_error_px": None,
-        "mean_track_length": None,
-        "camera": None,
-        "matching": None,
-        "models": [],
-        "alignment": None,
-        "dense": {"method": "off" if s.dense == "off" else "none", "n_points": 0},
-        "timings_s": run.timings,
-        "failure": None,
-        "settings": dataclasses.asdict(s),
-        "input_hash": input_hash,
-        "colmap_log": "colmap.log",
-    }
+    return ReconSummary(
+        flight=artifacts.relative_path(flight.path.parent, run.out), mode=s.mode,
+        n_images=flight.n_listed, n_usable=len(flight.images), registered=0,
+        registered_names=[], unregistered_names=[im.name for im in flight.images],
+        missing_images=list(flight.missing), n_points=0, models=[],
+        dense={"method": "off" if s.dense == "off" else "none", "n_points": 0},
+        timings_s=run.timings, settings=dataclasses.asdict(s), input_hash=input_hash,
+        colmap_log=run.log_path.name)
 
 
 def _reconstruct(run: Run) -> Path:
@@ -191,12 +148,12 @@ def _reconstruct(run: Run) -> Path:
     rec = _sfm_model(run) if s.mode == "sfm" else _known_poses_model(run)
     _write_outputs(run, rec)
     run.timings["total"] = time.perf_counter() - run.start
-    run.summary["outputs"] = artifacts.output_digests(
+    run.summary.outputs = artifacts.output_digests(
         run.out, [run.out / name for name in OUTPUTS if (run.out / name).exists()])
-    path = write_summary(run)
+    path = run.summary.write(run.out / ReconSummary.FILE)
     log.info("reconstruction: %d of %d images registered, %d points, %.2f px; %.1f s",
-             run.summary["registered"], len(flight.images), run.summary["n_points"],
-             run.summary["mean_reprojection_error_px"] or 0.0, run.timings["total"])
+             run.summary.registered, len(flight.images), run.summary.n_points,
+             run.summary.mean_reprojection_error_px or 0.0, run.timings["total"])
     return path
 
 
@@ -226,7 +183,7 @@ def _known_poses_model(run: Run) -> Any:
 def _fail(run: Run, reason: str) -> NoReturn:
     """Record ``reason`` in summary.json (the model and points removed) and raise
     ReconstructionFailed."""
-    run.summary["failure"] = reason
+    run.summary.failure = reason
     run.timings["total"] = time.perf_counter() - run.start
     for stale in ("sparse", "sparse.ply", "points.ply"):
         target = run.out / stale
@@ -234,16 +191,9 @@ def _fail(run: Run, reason: str) -> NoReturn:
             shutil.rmtree(target)
         else:
             target.unlink(missing_ok=True)
-    write_summary(run)
+    run.summary.write(run.out / ReconSummary.FILE)
     log.error("reconstruction failed: %s", reason)
     raise ReconstructionFailed(reason)
-
-
-def write_summary(run: Run) -> Path:
-    """Write summary.json, the run's record."""
-    path = run.out / "summary.json"
-    artifacts.write_json(path, run.summary)
-    return path
 
 
 # -- outputs ------------------------------------------------------------------------------
@@ -256,10 +206,10 @@ def _write_outputs(run: Run, rec: Any) -> None:
     dense = _densify(run, rec) if run.dense is not None else None
     if dense is not None:
         write_points_ply(run.out / "points.ply", *dense)
-        run.summary["points"] = "points.ply (dense)"
+        run.summary.points = "points.ply (dense)"
     else:
         write_points_ply(run.out / "points.ply", points, colours)
-        run.summary["points"] = "points.ply (a copy of sparse.ply)"
+        run.summary.points = "points.ply (a copy of sparse.ply)"
 
 
 def _write_sparse(out: Path, rec: Any) -> None:
@@ -278,7 +228,7 @@ def _densify(run: Run, rec: Any) -> tuple[np.ndarray, np.ndarray] | None:
     """The dense step: points (N, 3) float64 and colours (N, 3) uint8, None when it gave none
     or failed (the error is recorded in the summary's "dense"; the sparse model stays
     usable)."""
-    record = run.summary["dense"]
+    record = run.summary.dense
     record["method"] = _dense_method(run.dense, run.settings)
     log.info("dense: %s multi-view stereo", record["method"])
     t = time.perf_counter()
@@ -309,49 +259,3 @@ def _dense_method(dense: DenseFn, settings: ReconSettings) -> str:
         return settings.dense
     name = getattr(dense, "__name__", "")
     return "cuda" if "cuda" in name else "cpu"
-
-
-# -- models and point clouds --------------------------------------------------------------
-def model_points(rec) -> tuple[np.ndarray, np.ndarray]:
-    """The model's 3D points (N, 3) float64 and colours (N, 3) uint8."""
-    points = rec.points3D
-    if not len(points):
-        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-    xyz = np.array([p.xyz for p in points.values()], np.float64)
-    rgb = np.array([p.color for p in points.values()], np.uint8)
-    return xyz, rgb
-
-
-def write_points_ply(path: Path, points: np.ndarray, colours: np.ndarray) -> Path:
-    """A binary little-endian PLY point cloud (double x, y, z; uchar red, green, blue)."""
-    points = np.asarray(points, np.float64).reshape(-1, 3)
-    colours = np.asarray(colours, np.uint8).reshape(-1, 3)
-    vertex = np.empty(len(points), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8"),
-                                          ("red", "u1"), ("green", "u1"), ("blue", "u1")])
-    vertex["x"], vertex["y"], vertex["z"] = points.T
-    vertex["red"], vertex["green"], vertex["blue"] = colours.T
-    header = ("ply\nformat binary_little_endian 1.0\n"
-              f"element vertex {len(points)}\n"
-              "property double x\nproperty double y\nproperty double z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
-    return artifacts.write_bytes(path, header.encode("ascii") + vertex.tobytes())
-
-
-def read_points_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """The finite points (N, 3) of a point-cloud PLY (written by write_points_ply, or any PLY
-    trimesh reads) and their colours (N, 3) uint8, None when it has none; an unreadable file
-    raises InputError naming it."""
-    import trimesh
-
-    try:
-        cloud = trimesh.load(str(path), process=False)
-    except Exception as exc:
-        raise InputError(f"cannot read the reconstructed points ({exc})", path) from exc
-    points = np.asarray(getattr(cloud, "vertices", np.zeros((0, 3))), np.float64).reshape(-1, 3)
-    colours = getattr(cloud, "colors", None)
-    if colours is not None and len(colours) == len(points):
-        colours = np.asarray(colours, np.uint8)[:, :3]
-    else:
-        colours = None
-    finite = np.all(np.isfinite(points), axis=1)
-    return points[finite], None if colours is None else colours[finite]
