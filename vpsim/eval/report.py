@@ -25,7 +25,7 @@ from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
 from vpsim.core import artifacts
 from vpsim.core.records import CapturesRecord, MetricsRecord
-from vpsim.fly.route import RouteDrawing, draw_route
+from vpsim.fly.route_figure import RouteDrawing, draw_route
 
 VIEW_AZIMUTHS = (-60.0, 30.0, 120.0, 210.0)
 VIEW_ELEVATION = 20.0

@@ -22,7 +22,7 @@ from vpsim.core.progress import progress
 from vpsim.core.records import CapturesRecord
 from vpsim.core.settings import FlySettings
 from vpsim.fly.control import QuadParams
-from vpsim.fly.route import route_figure
+from vpsim.fly.route_figure import route_figure
 from vpsim.fly.session import LANDING_HEIGHT_M, FlightOutcome, FlightSession
 from vpsim.fly.tour import Tour, load_plan
 

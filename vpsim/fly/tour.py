@@ -22,7 +22,8 @@ from vpsim.core.errors import InputError
 from vpsim.core.records import PlanRecord
 from vpsim.core.settings import FlySettings
 from vpsim.fly.control import QuadParams
-from vpsim.fly.route import ObstacleMap, Route, plan_route, takeoff_point
+from vpsim.fly.obstacles import ObstacleMap
+from vpsim.fly.route import Route, plan_route, takeoff_point
 from vpsim.scene.stage import Scene, load_scene
 
 log = logging.getLogger(__name__)

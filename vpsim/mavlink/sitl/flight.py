@@ -20,7 +20,8 @@ from vpsim.core import artifacts
 from vpsim.core.records import Capture
 from vpsim.core.settings import FlySettings
 from vpsim.fly.control import QuadParams, QuadState
-from vpsim.fly.route import Route, polyline_length, route_figure
+from vpsim.fly.route import Route, polyline_length
+from vpsim.fly.route_figure import route_figure
 from vpsim.fly.session import LANDING_HEIGHT_M, FlightOutcome, FlightSession
 from vpsim.fly.tour import LoadedPlan, PlannedView, airspace, obstacle_map
 
