@@ -11,7 +11,6 @@ Targets (issue 5): first run <= 6 min and <= 4 GB on 2 cores; the second in seco
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import resource
 import sys
@@ -19,6 +18,8 @@ import tempfile
 from pathlib import Path
 
 from bench_common import vpsim
+
+from vpsim.core.records import MetricsRecord
 
 
 def main() -> int:
@@ -34,12 +35,12 @@ def main() -> int:
     second = vpsim("run", "-o", str(out))
     log_text_after = (out / "vpsim.log").read_text()[len(log_text):]
     skipped = re.findall(r"stage (\w+): up to date, skipped", log_text_after)
-    m = json.loads((out / "eval" / "metrics.json").read_text())
+    m = MetricsRecord.read(out / "eval")
     print(f"vpsim run (statue, defaults): {first:.1f} s wall, peak RSS {peak_mb:.0f} MB")
     print("  stages: " + ", ".join(f"{name} {float(s):.1f} s" for name, s in stages))
-    print(f"  claimed coverage {100 * m['claimed_coverage']:.1f} %, realised "
-          f"{100 * m['realised_coverage']:.1f} %, completeness {100 * m['completeness']:.1f} %, "
-          f"registered {m['registered_images']} / {m['n_images']}")
+    print(f"  claimed coverage {100 * m.claimed_coverage:.1f} %, realised "
+          f"{100 * m.realised_coverage:.1f} %, completeness {100 * m.completeness:.1f} %, "
+          f"registered {m.registered_images} / {m.n_images}")
     print(f"second vpsim run on the same folder: {second:.1f} s wall; skipped "
           f"{len(skipped)} of 5 stages ({', '.join(skipped)}); ran "
           f"{'nothing' if 'done in' not in log_text_after else 'something'}")
