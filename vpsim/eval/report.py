@@ -187,7 +187,7 @@ def heat_maps(data: ReportData) -> dict[str, str]:
 
 def route_figure(data: ReportData) -> str | None:
     """The plan's viewpoints over the target's patches and the flight's route (route.json),
-    drawn by :func:`vpsim.fly.route.draw_route`. None without viewpoints."""
+    drawn by :func:`vpsim.fly.route_figure.draw_route`. None without viewpoints."""
     vps = data.viewpoints or []
     if not vps:
         return None
