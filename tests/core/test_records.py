@@ -125,3 +125,9 @@ def test_a_scene_record_needs_its_meshes(tmp_path: Path) -> None:
                                 "bounds": [[0, 0, 0], [1, 2, 3]]}))
     scene = SceneRecord.read(tmp_path)
     assert scene.patches["mesh"] == "patches.ply" and scene.bounds[1] == [1, 2, 3]
+
+
+def test_a_plan_without_viewpoints_is_refused(tmp_path: Path) -> None:
+    (tmp_path / "plan.json").write_text('{"schema": "vpsim.plan/1", "camera": {}}')
+    with pytest.raises(InputError, match="lacks the field plan.viewpoints"):
+        PlanRecord.read(tmp_path)

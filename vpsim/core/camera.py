@@ -48,8 +48,11 @@ class Intrinsics:
 
 
 def camera_centre(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
-    """The camera centre (3,) in the world of a pose ``cam_from_world`` = (R (3, 3), t (3,))."""
-    return -np.asarray(rotation).T @ np.asarray(translation).reshape(3)
+    """The camera centres (..., 3) in the world of poses ``cam_from_world`` = (R (..., 3, 3),
+    t (..., 3)): -R^T t (one pose or a stack of them, the same numbers either way)."""
+    rotation = np.asarray(rotation)
+    translation = np.asarray(translation).reshape(*rotation.shape[:-2], 3, 1)
+    return -(np.swapaxes(rotation, -1, -2) @ translation)[..., 0]
 
 
 def look_rotations(directions: np.ndarray) -> np.ndarray:

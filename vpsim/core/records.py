@@ -228,7 +228,7 @@ class PlanRecord(Record):
     visibility_pairs_per_s: float | None = None
     warnings: list[str] = field(default_factory=list)
     settings: dict[str, Any] | None = None
-    viewpoints: list[Viewpoint] = field(default_factory=list)
+    viewpoints: list[Viewpoint]
     outputs: dict[str, str] = field(default_factory=dict)
 
     @classmethod
@@ -324,7 +324,8 @@ class ReconSummary(Record):
     colmap_log: str | None = None
     n_keypoints: int | None = field(default=None, metadata=OPTIONAL)
     points: str | None = field(default=None, metadata=OPTIONAL)
-    outputs: dict[str, str] = field(default_factory=dict)
+    #: none after a failure (the model and the points are removed)
+    outputs: dict[str, str] | None = field(default=None, metadata=OPTIONAL)
 
 
 # -- metrics.json -------------------------------------------------------------------------

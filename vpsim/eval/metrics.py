@@ -24,6 +24,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from vpsim.core.arrays import concat_ranges
+from vpsim.core.camera import camera_centre
 from vpsim.scene.exterior import random_points
 
 DENSE_SAMPLES = 400_000  # the candidate index of nearest-surface queries
@@ -179,8 +180,7 @@ def pose_errors(r_est: np.ndarray, t_est: np.ndarray, r_true: np.ndarray,
                 t_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Camera-centre distance (M,) m and rotation angle (M,) deg between estimated and true
     ``cam_from_world`` poses (R (M, 3, 3), t (M, 3))."""
-    c_est = -np.einsum("mji,mj->mi", r_est, t_est)
-    c_true = -np.einsum("mji,mj->mi", r_true, t_true)
+    c_est, c_true = camera_centre(r_est, t_est), camera_centre(r_true, t_true)
     relative = np.einsum("mij,mkj->mik", r_est, r_true)
     cos = (np.trace(relative, axis1=1, axis2=2) - 1.0) / 2.0
     return np.linalg.norm(c_est - c_true, axis=1), np.degrees(np.arccos(np.clip(cos, -1, 1)))
