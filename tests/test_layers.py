@@ -3,6 +3,7 @@ which (every import, lazy ones inside functions too), and which packages alone m
 PyBullet and pycolmap."""
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -23,7 +24,9 @@ MAY_IMPORT = {
     "cli": {"core", "scene", "plan", "fly", "recon", "eval", "mavlink", "pipeline"},
 }
 #: third-party packages only some vpsim packages may import
-ONLY_IN = {"pybullet": {"fly.sim"}, "pycolmap": {"recon"}, "pymavlink": {"mavlink"}}
+ONLY_IN = {"pybullet": {"fly.sim"}, "pycolmap": {"recon"}, "pymavlink": {"mavlink"},
+           "embreex": {"core"}, "highspy": {"plan"}}
+ARCHITECTURE = PACKAGE.parent / "docs" / "architecture.md"
 
 
 def package_of(module: str) -> str:
@@ -76,3 +79,34 @@ def test_the_rule_knows_every_package():
                for path in PACKAGE.rglob("*.py") if path != PACKAGE / "__init__.py"}
     unknown = {package_of(m) for m in modules} - set(MAY_IMPORT)
     assert not unknown, unknown
+
+
+def documented_rule() -> tuple[dict[str, set[str]], dict[str, set[str]]]:
+    """The layer table of docs/architecture.md: (package -> the packages it may import,
+    library -> the packages that alone may import it)."""
+    text = ARCHITECTURE.read_text(encoding="utf-8")
+    table = text[text.index("## The layer rule"):].split("\n## ")[0]
+    may, only = {}, {}
+    for line in table.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) != 3 or not re.fullmatch(r"`[\w.]+`", cells[0]):
+            continue
+        package = cells[0].strip("`")
+        may[package] = set(re.findall(r"`([\w.]+)`", cells[1]))
+        for library in re.findall(r"`([\w.]+)`", cells[2]):
+            only.setdefault(library, set()).add(package)
+    return may, only
+
+
+def test_the_architecture_document_states_the_rule_this_test_checks():
+    may, only = documented_rule()
+    assert may == MAY_IMPORT
+    assert only == ONLY_IN
+
+
+def test_the_architecture_document_names_every_module():
+    text = ARCHITECTURE.read_text(encoding="utf-8")
+    missing = [str(path.relative_to(PACKAGE.parent)) for path in sorted(PACKAGE.rglob("*.py"))
+               if path.stem != "__init__" and path.parent != PACKAGE
+               and f"`{path.stem}`" not in text]
+    assert not missing, f"docs/architecture.md does not name {missing}"
