@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
+from pinhole import project
 
-from vpsim.core.camera import Intrinsics, look_rotations, poses, project
+from vpsim.core.camera import Intrinsics, look_rotations, poses
 from vpsim.core.settings import CameraSettings
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pinhole
 import pytest
 import trimesh
 
@@ -56,7 +57,7 @@ def test_calm_flight_captures_every_viewpoint_with_exact_poses(tmp_path, capsys,
         np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-9)
         np.testing.assert_allclose(-r.T @ t, capture["actual"]["position"], atol=1e-9)
         # the recorded pose is the rendered one: the mask is the target projected through it
-        silhouette = camera.silhouette(target.vertices, target.faces,
+        silhouette = pinhole.silhouette(target.vertices, target.faces,
                                        camera.Intrinsics(**k), r, t)
         iou = (mask & silhouette).sum() / (mask | silhouette).sum()
         assert iou >= 0.98, iou

@@ -13,8 +13,9 @@ import numpy as np
 import pybullet
 import pytest
 import trimesh
+from pinhole import fill_triangles, project, silhouette
 
-from vpsim.core.camera import Intrinsics, fill_triangles, poses, project, silhouette
+from vpsim.core.camera import Intrinsics, poses
 from vpsim.core.settings import SceneSettings
 from vpsim.fly.sim import render as R
 from vpsim.fly.sim.render import Renderer, projection_matrix, view_matrix

@@ -2,6 +2,7 @@
 import back into a plan (vpsim.mavlink: geodesy, export, files, replay, importer), on
 real files."""
 
+import dataclasses
 import json
 import math
 import shutil
@@ -13,11 +14,12 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from pyproj import Geod
 
 from vpsim.core.errors import InputError
+from vpsim.core.records import PlanRecord
 from vpsim.core.settings import CameraSettings, FlySettings, PlanSettings, SceneFile, SceneSettings
 from vpsim.fly.tour import flight_limits, load_plan, plan_tour
 from vpsim.mavlink import constants as mc
-from vpsim.mavlink.export import ExportOptions, export_mission, plan_to_items, plan_to_mission
-from vpsim.mavlink.files import read_mission, read_mission_file, write_qgc_plan, write_wpl
+from vpsim.mavlink.export import ExportOptions, export_mission, plan_to_mission
+from vpsim.mavlink.files import read_mission_file, write_qgc_plan, write_wpl
 from vpsim.mavlink.geodesy import (
     Home,
     direction_to_pitch_yaw,
@@ -26,7 +28,7 @@ from vpsim.mavlink.geodesy import (
     parse_home,
     pitch_yaw_to_direction,
 )
-from vpsim.mavlink.importer import import_mission, import_mission_for_target, settings_from_plan
+from vpsim.mavlink.importer import import_mission, import_mission_for_target
 from vpsim.mavlink.items import MissionItem, item_from_message, item_to_wire
 from vpsim.mavlink.replay import items_to_captures
 
@@ -176,9 +178,9 @@ def test_export_mount_rtl_speed_and_condition_yaw(box_plan, exported):
         for shot, vid in zip(shots, mission.viewpoint_ids, strict=True):
             assert angle_deg(shot.direction, views[vid]["direction"]) < 1e-5
     with pytest.raises(InputError, match="gimbal"):
-        plan_to_items(box_plan, HOME, ExportOptions(gimbal="servo"))
+        plan_to_mission(box_plan, HOME, ExportOptions(gimbal="servo"))
     with pytest.raises(InputError, match="hold"):
-        plan_to_items(box_plan, HOME, ExportOptions(hold_s=-1.0))
+        plan_to_mission(box_plan, HOME, ExportOptions(hold_s=-1.0))
 
 
 def test_detoured_leg_becomes_intermediate_waypoints(box_plan, tmp_path):
@@ -232,7 +234,8 @@ def test_qgc_plan_round_trip(exported, tmp_path):
     assert gimbal["command"] == 1000 and gimbal["params"][2] is None  # NaN rate -> null
     assert data["geoFence"] == {"circles": [], "polygons": [], "version": 2}
     assert data["rallyPoints"] == {"points": [], "version": 2}
-    items, home = read_mission(path)
+    read = read_mission_file(path)
+    items, home = read.items, read.home
     assert items == mission.items and home == HOME
     assert not list(tmp_path.glob("*.part"))
 
@@ -253,7 +256,8 @@ def test_wpl_round_trip_through_mavwp(exported, tmp_path):
             item.seq + 1, item.frame, item.command, 0, 1)
         got = np.array([w.param1, w.param2, w.param3, w.param4, w.x, w.y, w.z])
         np.testing.assert_array_equal(got, np.array(item.params))  # NaN == NaN here
-    items, home = read_mission(path)
+    read = read_mission_file(path)
+    items, home = read.items, read.home
     assert items == mission.items and home == HOME
 
 
@@ -277,12 +281,23 @@ def test_wire_fields():
 
 # -- import -------------------------------------------------------------------------------------
 
+def settings_from_plan(plan_dir: Path) -> tuple[CameraSettings, PlanSettings]:
+    """The camera (its exact K) and plan settings a plan was made with."""
+    plan = PlanRecord.read(plan_dir)
+    cam = plan.camera
+    camera = CameraSettings(int(cam["width"]), int(cam["height"]), None, float(cam["fx"]),
+                            float(cam["fy"]), float(cam["cx"]), float(cam["cy"]))
+    names = {f.name for f in dataclasses.fields(PlanSettings)}
+    return camera, PlanSettings(**{k: v for k, v in plan.settings.items() if k in names})
+
+
 @pytest.mark.parametrize("fmt", ["plan", "wpl"])
 def test_export_import_round_trip(exported, box_plan, tmp_path, fmt):
     mission, views, plan = exported
     path = export_mission(box_plan / "plan.json", tmp_path, HOME, fmt=fmt)
     assert path == tmp_path / ("mission.plan" if fmt == "plan" else "mission.waypoints")
-    items, _ = read_mission(path)
+    read = read_mission_file(path)
+    items, _ = read.items, read.home
     n_yaw = sum(it.command == mc.CMD_CONDITION_YAW for it in items)
     assert n_yaw == (len(views) if fmt == "wpl" else 0)  # WPL: for ArduPilot
     camera, settings = settings_from_plan(box_plan)
@@ -337,7 +352,8 @@ def test_qgc_style_plan_with_complex_item_and_jump(box_plan, tmp_path):
 
 
 def test_mission_planner_wpl_relative_frame(box_plan, tmp_path):
-    items, home = read_mission(DATA / "mission_planner.waypoints")
+    read = read_mission_file(DATA / "mission_planner.waypoints")
+    items, home = read.items, read.home
     assert home == Home(-35.363261, 149.16523, 584.09)
     assert items[0].command == mc.CMD_NAV_TAKEOFF and items[0].seq == 0
     assert {it.frame for it in items} == {3}
@@ -379,7 +395,7 @@ def test_import_for_target_builds_the_scene(box_plan, tmp_path):
 
 def _raises(path: Path, match: str) -> None:
     with pytest.raises(InputError, match=match) as info:
-        read_mission(path)
+        read_mission_file(path)
     assert info.value.path == path and path.name in str(info.value)
     assert "\n" not in str(info.value)
 
@@ -425,7 +441,8 @@ def test_bad_mission_files(tmp_path):
 
 
 def test_import_without_captures_or_home(box_plan, tmp_path):
-    items, home = read_mission(DATA / "mission_planner.waypoints")
+    read = read_mission_file(DATA / "mission_planner.waypoints")
+    items, home = read.items, read.home
     no_shots = [it for it in items if it.command not in (mc.CMD_DO_DIGICAM_CONTROL,
                                                          mc.CMD_DO_SET_CAM_TRIGG_DIST)]
     path = write_wpl(tmp_path / "noshots.waypoints", no_shots, home)
@@ -436,7 +453,7 @@ def test_import_without_captures_or_home(box_plan, tmp_path):
     text[1] = "0\t1\t0\t16\t0\t0\t0\t0\t0\t0\t0\t1"  # Mission Planner's "no home yet"
     nohome = tmp_path / "nohome.waypoints"
     nohome.write_text("\n".join(text) + "\n")
-    assert read_mission(nohome)[1] is None
+    assert read_mission_file(nohome).home is None
     with pytest.raises(InputError, match="no home position") as info:
         import_mission(nohome, box_plan / "scene", tmp_path / "out")
     assert info.value.path == nohome

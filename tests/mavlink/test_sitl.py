@@ -21,7 +21,7 @@ from vpsim.core.errors import InputError
 from vpsim.core.settings import FlySettings
 from vpsim.mavlink import constants as sc
 from vpsim.mavlink import sitl
-from vpsim.mavlink.export import plan_to_items
+from vpsim.mavlink.export import plan_to_mission
 from vpsim.mavlink.geodesy import Home, enu_to_geodetic
 from vpsim.mavlink.items import MissionItem, item_from_message, item_to_wire
 from vpsim.mavlink.replay import items_to_captures
@@ -220,7 +220,7 @@ def same_wire(msg, item) -> bool:
 def test_mission_upload_fly_capture_download(tmp_path, box_plan):
     from vpsim.recon.flight import load_flight
 
-    items = plan_to_items(box_plan, HOME)
+    items = plan_to_mission(box_plan, HOME).items
     shots, _ = items_to_captures(items, HOME)
     port = free_port()
     start = time.perf_counter()
@@ -359,7 +359,7 @@ def test_bad_traffic_does_not_hurt_and_legacy_protocol(tmp_path, box_plan):
         assert gcs.command(mavutil.mavlink.MAV_CMD_MISSION_START).result == \
             mavutil.mavlink.MAV_RESULT_DENIED
         # legacy MISSION_ITEM upload and download, exact floats; set current; clear
-        items = plan_to_items(box_plan, HOME)[:4]
+        items = plan_to_mission(box_plan, HOME).items[:4]
         assert upload(gcs, items, legacy=True) == mavutil.mavlink.MAV_MISSION_ACCEPTED
         back = download(gcs, legacy=True)
         for msg, item in zip(back, items, strict=True):
@@ -372,7 +372,7 @@ def test_bad_traffic_does_not_hurt_and_legacy_protocol(tmp_path, box_plan):
         lat, lon, _ = enu_to_geodetic(vehicle.flight.launch, HOME)
         home_item = MissionItem(0, 0, 16, 0.0, 0.0, 0.0, 0.0, lat, lon, HOME.alt_m)
         with_home = [home_item] + [dataclasses.replace(i, seq=i.seq + 1)
-                                   for i in plan_to_items(box_plan, HOME)]
+                                   for i in plan_to_mission(box_plan, HOME).items]
         assert upload(gcs, with_home) == mavutil.mavlink.MAV_MISSION_ACCEPTED
         _, steps, notes = vehicle.protocol.snapshot()
         assert "home" in notes[0] and steps[0].kind == "takeoff" and steps[0].seq == 1
@@ -414,7 +414,7 @@ def test_an_unflyable_upload_is_refused_and_the_stored_mission_kept(tmp_path, bo
     running = Running(vehicle, timeout_s=60.0)
     gcs = Gcs(port)
     nan = float("nan")
-    good = plan_to_items(box_plan, HOME)
+    good = plan_to_mission(box_plan, HOME).items
     takeoff = good[0]
     far = enu_to_geodetic(np.array([5000.0, 0.0, 5.0]), HOME)
     bad = {
@@ -476,7 +476,7 @@ def test_interrupted_uploads(tmp_path, box_plan):
                           item_retries=retries)
     running = Running(vehicle, timeout_s=60.0)
     gcs, other = Gcs(port), Gcs(port, component=191)
-    items = plan_to_items(box_plan, HOME)
+    items = plan_to_mission(box_plan, HOME).items
     first, second, third = items, items[:6], items[:4]
     try:
         connect(gcs)
@@ -637,7 +637,7 @@ def test_signing_key_files(tmp_path):
 
 def test_start_later_and_return_to_launch_midway(tmp_path, box_plan):
 
-    items = plan_to_items(box_plan, HOME)
+    items = plan_to_mission(box_plan, HOME).items
     shots, _ = items_to_captures(items, HOME)
     first = shots[4].seq - 1  # the waypoint of the fifth capture
     port = free_port()
@@ -713,7 +713,7 @@ def _fly_until_silent(gcs: Gcs, box_plan) -> list:
     """Upload the box mission with an hour's hold at its second waypoint (so that the loss
     comes there however fast the machine flies), arm, start; after the first image, stop
     the heartbeats. The mission's items."""
-    items = plan_to_items(box_plan, HOME)
+    items = plan_to_mission(box_plan, HOME).items
     assert items[LONG_HOLD_SEQ].command == 16 and items[LONG_HOLD_SEQ - 2].command == 2000
     items[LONG_HOLD_SEQ] = dataclasses.replace(items[LONG_HOLD_SEQ], param1=3600.0)
     connect(gcs)
@@ -845,7 +845,7 @@ def test_the_vpsim_sitl_command_flies_an_uploaded_mission(tmp_path, box_plan):
         assert busy.returncode == 2
         assert len(busy.stderr.strip().splitlines()) == 1 and "in use" in busy.stderr
         home = Home(47.0, 8.0, 500.0)
-        items = plan_to_items(box_plan, home)
+        items = plan_to_mission(box_plan, home).items
         assert upload(gcs, items) == mavutil.mavlink.MAV_MISSION_ACCEPTED
         assert gcs.command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == \
             mavutil.mavlink.MAV_RESULT_ACCEPTED

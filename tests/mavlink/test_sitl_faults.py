@@ -27,7 +27,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from test_sitl import FAST, HOME, Gcs, Running, connect, free_port, upload
 
 from vpsim.mavlink import constants as sc
-from vpsim.mavlink.export import plan_to_items
+from vpsim.mavlink.export import plan_to_mission
 from vpsim.mavlink.replay import items_to_captures
 from vpsim.mavlink.sitl import link as sitl_link
 from vpsim.mavlink.sitl import vehicle as sitl_vehicle
@@ -264,7 +264,7 @@ def run_fuzz(plan_dir: Path, out_dir: Path, packets: int, rate_hz: float, seed: 
     sent: Counter = Counter()
     violations: list[str] = []
     try:
-        items = plan_to_items(plan_dir, HOME)
+        items = plan_to_mission(plan_dir, HOME).items
         # the last waypoint holds for an hour: the vehicle is still flying when the last
         # packet goes, however fast it flies; then the ground station skips the rest of it
         hold = max(a.seq for a, b in zip(items[:-1], items[1:], strict=True)

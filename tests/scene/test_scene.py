@@ -15,9 +15,14 @@ from PIL import Image
 from vpsim.core.errors import InputError
 from vpsim.core.settings import SceneSettings
 from vpsim.scene.loading import load_mesh, normalise
-from vpsim.scene.stage import SCENE_SCHEMA, build_scene, load_scene
+from vpsim.scene.stage import SCENE_SCHEMA, build_scene, load_scene, triangle_frames
 
 FAST = dict(patches=200, texture_size=256)
+
+
+def patch_normals(scene) -> np.ndarray:
+    """The unit outward normals (N, 3) of a scene's patches."""
+    return triangle_frames(scene.patch_corners)[1]
 
 
 def y_up_box() -> trimesh.Trimesh:
@@ -164,7 +169,7 @@ def test_inside_out_mesh_is_inverted(tmp_path: Path) -> None:
     assert any("fixed normals" in r for r in info["repairs"])
     scene = load_scene(tmp_path / "out")
     outward = np.einsum(
-        "ij,ij->i", scene.patch_normals, scene.patch_centroids - scene.patch_centroids.mean(axis=0)
+        "ij,ij->i", patch_normals(scene), scene.patch_centroids - scene.patch_centroids.mean(axis=0)
     )
     assert np.all(outward > 0)
 
@@ -188,9 +193,9 @@ def test_ground_contact_faces_are_removed(tmp_path: Path) -> None:
     assert info["patches"]["ground_faces_removed"] == 2
     scene = load_scene(tmp_path / "out")
     assert len(scene.target.faces) == 12  # the target keeps them
-    down = scene.patch_normals[:, 2] < -0.9
+    down = patch_normals(scene)[:, 2] < -0.9
     assert not down.any()
-    top = (scene.patch_normals[:, 2] > 0.9) & np.isclose(scene.patch_centroids[:, 2], 1.0)
+    top = (patch_normals(scene)[:, 2] > 0.9) & np.isclose(scene.patch_centroids[:, 2], 1.0)
     assert scene.patches.area_faces[top].sum() == pytest.approx(4.0)
     assert scene.patches.area_faces.sum() == pytest.approx(12.0)  # 4 sides + top
     assert not scene.patches.is_watertight
@@ -224,7 +229,7 @@ def test_scene_folder_contents_and_round_trip(tmp_path: Path) -> None:
     again = load_scene(json_path)
     assert np.array_equal(scene.patch_corners, again.patch_corners)
     assert scene.patch_corners.shape == (scene.n_patches, 3, 3)
-    assert np.allclose(np.linalg.norm(scene.patch_normals, axis=1), 1.0)
+    assert np.allclose(np.linalg.norm(patch_normals(scene), axis=1), 1.0)
     assert scene.patches.area_faces.sum() == pytest.approx(info["patches"]["area_m2"])
     assert scene.patch_corners.dtype == np.float64
     # the order in the file is the stage's order: compare with a raw read of the binary PLY
@@ -303,7 +308,7 @@ def test_open_mesh_is_fine(tmp_path: Path) -> None:
     assert info["target"]["watertight"] is False
     assert abs(info["patches"]["n_patches"] - 500) <= 50
     scene = load_scene(tmp_path / "out")
-    assert np.mean(scene.patch_normals[:, 2]) > 0.3  # outward (up and out) on average
+    assert np.mean(patch_normals(scene)[:, 2]) > 0.3  # outward (up and out) on average
 
 
 def test_own_texture_is_kept(tmp_path: Path) -> None:

@@ -1,13 +1,13 @@
 """Export: plan.json as the mission a real autopilot flies.
 
-``plan_to_items`` and ``export_mission`` turn plan.json into the *flown* route of ``vpsim fly``
+``plan_to_mission`` and ``export_mission`` turn plan.json into the *flown* route of ``vpsim fly``
 (the same take-off point, visiting order and collision-free legs: ``vpsim.fly.tour.plan_tour``
 with the default FlySettings, so ``route.ObstacleMap``, ``route.takeoff_point`` and
 ``route.plan_route`` with the default safety margin of 0.8 x FOD min) as a list of MAVLink
 mission items, and write it as a QGroundControl ``.plan`` (JSON) or a ``QGC WPL 110`` waypoint
 file (``vpsim.mavlink.files``).
 
-The mission as written (``plan_to_items``; ``seq`` counts from 0 without a home item)
+The mission as written (``plan_to_mission``; ``seq`` counts from 0 without a home item)
     0. NAV_TAKEOFF at the take-off spot to the climb height of ``vpsim fly``'s first leg.
     (DO_CHANGE_SPEED to ``cruise_speed_mps`` when one is given: None leaves the vehicle's own
     speed.) Then for every viewpoint, in visiting order:
@@ -118,16 +118,11 @@ class ExportedMission:
     cruise_speed_mps: float = 0.0
 
 
-def plan_to_items(plan_path: Path, home: Home, options: ExportOptions | None = None
-                  ) -> list[MissionItem]:
-    """The mission items of the route ``vpsim fly`` flies for plan.json (see the module
-    docstring for the item sequence); ``home`` anchors the world origin."""
-    return plan_to_mission(plan_path, home, options).items
-
-
 def plan_to_mission(plan_path: Path, home: Home, options: ExportOptions | None = None
                     ) -> ExportedMission:
-    """:func:`plan_to_items` with the viewpoint ids of the captures and what was left out."""
+    """The mission of the route ``vpsim fly`` flies for plan.json (see the module docstring
+    for the item sequence; ``home`` anchors the world origin): its items, the viewpoint ids of
+    the captures and what was left out."""
     from vpsim.fly.control import QuadParams
     from vpsim.fly.tour import load_plan, plan_tour
 

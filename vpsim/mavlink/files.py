@@ -136,16 +136,10 @@ def write_wpl(path: Path, items: list[MissionItem], home: Home) -> Path:
 
 # -- reading ------------------------------------------------------------------------------------
 
-def read_mission(path: Path) -> tuple[list[MissionItem], Home | None]:
-    """Items (seq from 0, home excluded) and home of a QGC .plan or a WPL 110 file (the format
-    is told by the content, not the name); bad files raise InputError naming the file."""
-    mission = read_mission_file(path)
-    return mission.items, mission.home
-
-
 def read_mission_file(path: Path) -> MissionFile:
-    """:func:`read_mission` with the format, the reader's notes (ComplexItems skipped) and the
-    .plan's firmware type."""
+    """The items (seq from 0, home excluded), home, format, the reader's notes (ComplexItems
+    skipped) and the .plan's firmware type of a QGC .plan or a WPL 110 file (the format is
+    told by the content, not the name); bad files raise InputError naming the file."""
     path = Path(path)
     raw = artifacts.read_input(path, "the mission file")
     try:

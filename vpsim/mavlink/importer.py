@@ -31,23 +31,6 @@ log = logging.getLogger(__name__)
 IMPORT_ALGORITHM_VERSION = 1
 
 
-def settings_from_plan(plan_path: Path) -> tuple[CameraSettings, PlanSettings]:
-    """The camera (its exact K) and plan settings a plan.json was made with, e.g. to score an
-    imported mission like that plan."""
-    plan = PlanRecord.read(plan_path)
-    try:
-        cam = plan.camera or {}
-        camera = CameraSettings(int(cam["width"]), int(cam["height"]), None, float(cam["fx"]),
-                                float(cam["fy"]), float(cam["cx"]), float(cam["cy"]))
-        names = {f.name for f in dataclasses.fields(PlanSettings)}
-        settings = PlanSettings(**{k: v for k, v in (plan.settings or {}).items()
-                                   if k in names})
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"plan.json lacks or mangles its camera or settings ({exc!r})",
-                         plan.path) from exc
-    return camera, settings
-
-
 @dataclass
 class _Replayed:
     """A mission file replayed: the file, the home used ("given" or "file"), the yaw reading,

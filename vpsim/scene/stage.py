@@ -65,11 +65,6 @@ class Scene:
         """(N, 3) float64 centroids (m)."""
         return triangle_frames(self.patch_corners)[0]
 
-    @cached_property
-    def patch_normals(self) -> np.ndarray:
-        """(N, 3) float64 unit outward normals (right-hand rule on the corners)."""
-        return triangle_frames(self.patch_corners)[1]
-
     @property
     def n_patches(self) -> int:
         return int(len(self.patches.faces))

@@ -117,14 +117,10 @@ def _corner_order(triangles: np.ndarray) -> np.ndarray:
 # procedural noise
 
 
-def lattice_noise(points: np.ndarray, lattice: np.ndarray) -> np.ndarray:
-    """Value noise (N,) float32 at points (N, 3) in lattice units: trilinear interpolation of a
-    periodic lattice (n, n, n) of random values (scipy's map_coordinates, wrapping)."""
-    return _lattice_noise_t(np.ascontiguousarray(np.asarray(points, dtype=np.float64).T), lattice)
-
-
-def _lattice_noise_t(coords: np.ndarray, lattice: np.ndarray) -> np.ndarray:
-    """lattice_noise with coordinates given as (3, N)."""
+def lattice_noise(coords: np.ndarray, lattice: np.ndarray) -> np.ndarray:
+    """Value noise (N,) float32 at points given as coordinates (3, N) in lattice units:
+    trilinear interpolation of a periodic lattice (n, n, n) of random values (scipy's
+    map_coordinates, wrapping)."""
     return ndimage.map_coordinates(
         lattice, coords, order=1, mode="grid-wrap", prefilter=False, output=np.float32
     )
@@ -174,9 +170,9 @@ def solid_texture(points: np.ndarray, diagonal: float, seed: int) -> np.ndarray:
             row += shift[d]
         channels = 3 if k >= len(wavelengths) - n_chroma else 1
         lattices = rng.random((channels, LATTICE, LATTICE, LATTICE), dtype=np.float32) - 0.5
-        luminance += _lattice_noise_t(q, lattices[0])
+        luminance += lattice_noise(q, lattices[0])
         for ch in range(1, channels):
-            chroma[ch - 1] += _lattice_noise_t(q, lattices[ch])
+            chroma[ch - 1] += lattice_noise(q, lattices[ch])
     # a lattice of uniform values in [-0.5, 0.5] interpolated trilinearly has std ~ 0.19
     y = np.tanh(luminance / np.float32(0.19 * math.sqrt(len(wavelengths))) * 1.4)
     ab = np.tanh(chroma.T / np.float32(0.19 * math.sqrt(n_chroma)) * 1.2)
