@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from vpsim.fly.obstacles import ObstacleMap
-from vpsim.fly.route import Route, plan_route, takeoff_point
+from vpsim.fly.route import Route, plan_route
 from vpsim.fly.route_figure import route_figure
+from vpsim.scene.airspace import ObstacleMap, takeoff_point
 
 MARGIN = 0.5
 MIN_ALT = 0.5

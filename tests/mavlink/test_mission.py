@@ -206,7 +206,7 @@ def test_detoured_leg_becomes_intermediate_waypoints(box_plan, tmp_path):
 
 
 def _obstacle(limits, loaded):
-    from vpsim.fly.obstacles import ObstacleMap
+    from vpsim.scene.airspace import ObstacleMap
 
     target = loaded.scene.target
     box = np.array([target.bounds[0] - 3.0, target.bounds[1] + 3.0])

@@ -1,12 +1,11 @@
 """The route of a flight: a collision-aware visiting order and collision-free legs through a
 plan's viewpoints (pure numpy/scipy over the obstacle map, no PyBullet).
 
-``takeoff_point``
-    A ground spot beside the target, towards the viewpoints.
 ``plan_route``
     Visiting order by LKH-3 (elkai) on collision-aware leg lengths; each leg straight where the
     segment is free, otherwise a free path of the obstacle map
-    (:meth:`vpsim.fly.obstacles.ObstacleMap.free_path`).
+    (:meth:`vpsim.scene.airspace.ObstacleMap.free_path`), from the take-off spot of
+    :func:`vpsim.scene.airspace.takeoff_point`.
 ``Route``
     The tour planned (route.json); :mod:`vpsim.fly.route_figure` draws it.
 """
@@ -18,50 +17,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
-import trimesh
 from scipy.sparse import csgraph
 
 from vpsim.core import artifacts
-from vpsim.fly.obstacles import ObstacleMap
+from vpsim.scene.airspace import ObstacleMap, climb_point
 
 log = logging.getLogger(__name__)
-
-
-def takeoff_point(target: trimesh.Trimesh, obstacle: ObstacleMap,
-                  viewpoints: np.ndarray) -> np.ndarray:
-    """A take-off spot (3,) on the ground (z = 0) beside the target, towards the viewpoints.
-
-    From the centre of the target's bounding box (in plan view) along the direction to the
-    viewpoints' centroid (when the centroid sits over the centre: towards the first viewpoint,
-    else +x), the first spot whose vertical column from the ground up to the climb height
-    (max(min altitude, safety margin) plus a voxel) has a clearance of at least the safety
-    margin plus two voxels: the closest such ground spot outside the target's footprint on
-    the side facing the viewpoints.
-    """
-    viewpoints = np.asarray(viewpoints, dtype=np.float64).reshape(-1, 3)
-    tb = np.asarray(target.bounds, dtype=np.float64)
-    centre = 0.5 * (tb[0, :2] + tb[1, :2])
-    size = float(np.linalg.norm(tb[1] - tb[0]))
-    direction = np.array([1.0, 0.0])
-    candidates = []
-    if len(viewpoints):
-        candidates = [viewpoints[:, :2].mean(axis=0) - centre, viewpoints[0, :2] - centre]
-    for d in candidates:
-        if np.linalg.norm(d) > 1e-6 * max(size, 1e-9):
-            direction = d / np.linalg.norm(d)
-            break
-    h = obstacle.pitch
-    top = max(obstacle.min_altitude_m, obstacle.safety_margin_m) + h
-    column = np.linspace(0.0, top, max(2, int(np.ceil(top / (0.5 * h))) + 1))
-    need = obstacle.safety_margin_m + 2.0 * h
-    reach = size + 2.0 * need + 10.0 * h
-    for r in np.arange(0.0, reach + h, 0.5 * h):
-        xy = centre + r * direction
-        pts = np.column_stack([np.full(len(column), xy[0]), np.full(len(column), xy[1]),
-                               column])
-        if np.all(obstacle.clearance(pts) >= need):
-            return np.array([xy[0], xy[1], 0.0])
-    raise ValueError("no free take-off spot found beside the target")
 
 
 @dataclass
@@ -113,24 +74,6 @@ def polyline_length(points: np.ndarray) -> float:
         else 0.0
 
 
-def _climb_point(obstacle: ObstacleMap, takeoff: np.ndarray) -> np.ndarray:
-    """Where the take-off climb ends: the take-off point itself when it is free and a safety
-    margin above the ground, else straight above it at max(min altitude, ground + margin)."""
-    ground = 0.0
-    if obstacle.is_free(takeoff)[0] and takeoff[2] >= ground + obstacle.safety_margin_m:
-        return takeoff.copy()
-    z = max(obstacle.min_altitude_m, ground + obstacle.safety_margin_m, takeoff[2])
-    top = np.array([takeoff[0], takeoff[1], z])
-    column = np.linspace(takeoff[2], z, max(2, int(np.ceil((z - takeoff[2])
-                                                           / (0.5 * obstacle.pitch))) + 1))
-    pts = np.column_stack([np.full(len(column), takeoff[0]), np.full(len(column), takeoff[1]),
-                           column])
-    if not (obstacle.is_free(top)[0] and np.all(obstacle.clearance(pts)
-                                                 >= obstacle.safety_margin_m)):
-        raise ValueError("the take-off point's climb column is not clear of the target")
-    return top
-
-
 def _solve_tsp(matrix: np.ndarray, seed: int) -> list[int]:
     """A closed tour (node indices, starting at node 0) by LKH-3 through elkai's public API, on
     the symmetric matrix (N, N) rounded to millimetres. elkai runs LKH with its fixed default
@@ -177,7 +120,7 @@ def plan_route(viewpoints: np.ndarray, obstacle: ObstacleMap, takeoff: np.ndarra
         raise ValueError(f"{len(not_free)} viewpoints are not free (inside the target, within "
                          f"the safety margin or below the minimum altitude): indices "
                          f"{not_free[:20].tolist()}")
-    climb = _climb_point(obstacle, takeoff)
+    climb = climb_point(obstacle, takeoff)
     stops = _Stops(obstacle, np.vstack([climb[None], viewpoints]))
     graph, reachable = stops.joined_graph()
     keep = np.flatnonzero(reachable)

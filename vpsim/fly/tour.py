@@ -3,7 +3,8 @@ over the target and the viewpoints, and the route (flyable views in visiting ord
 
 ``load_plan`` reads plan.json and its scene; ``plan_tour`` splits the viewpoints into flyable
 and skipped ones and plans the route over the flyable ones (``route.plan_route`` from the
-take-off spot of ``route.takeoff_point``). ``vpsim mission export`` writes the same tour.
+take-off spot the plan recorded, or else of ``vpsim.scene.airspace.takeoff_point``).
+``vpsim mission export`` writes the same tour.
 """
 
 from __future__ import annotations
@@ -22,8 +23,8 @@ from vpsim.core.errors import InputError
 from vpsim.core.records import PlanRecord
 from vpsim.core.settings import FlySettings
 from vpsim.fly.control import QuadParams
-from vpsim.fly.obstacles import ObstacleMap
-from vpsim.fly.route import Route, plan_route, takeoff_point
+from vpsim.fly.route import Route, plan_route
+from vpsim.scene.airspace import ObstacleMap, airspace_box, takeoff_point
 from vpsim.scene.stage import Scene, load_scene
 
 log = logging.getLogger(__name__)
@@ -100,52 +101,80 @@ class FlightLimits:
 
 
 def flight_limits(plan: LoadedPlan, settings: FlySettings, params: QuadParams) -> FlightLimits:
-    """The safety margin (the settings', by default 0.8 x the plan's FOD min) and the lowest
-    camera height (the plan's minimum altitude, or the lowest the vehicle holds its camera)."""
+    """The safety margin (the settings', by default the plan's, or 0.8 x its FOD min for a
+    plan.json that records none) and the lowest camera height (the plan's minimum altitude,
+    or the lowest the vehicle holds its camera)."""
     constraints = plan.record.constraints
-    margin = (settings.safety_margin_m if settings.safety_margin_m is not None
-              else 0.8 * float(constraints["fod_min_m"]))
+    margin = settings.safety_margin_m
+    if margin is None:
+        margin = float(constraints.get("safety_margin_m") or 0.8 * float(
+            constraints["fod_min_m"]))
     return FlightLimits(margin, max(float(constraints["min_altitude_m"]),
                                     params.min_camera_height_m))
 
 
+def recorded_airspace(plan: LoadedPlan, limits: FlightLimits
+                      ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The box (2, 3) m and take-off spot (3,) m the planner checked its viewpoints in
+    (plan.json's details.flyability), when the flight keeps the plan's limits; else None (an
+    older plan.json, another margin or a vehicle that cannot fly as low). A mangled record
+    raises InputError naming plan.json."""
+    record = (plan.record.details or {}).get("flyability")
+    if not record:
+        return None
+    try:
+        kept = (float(record["safety_margin_m"]), float(record["min_altitude_m"])) == (
+            limits.margin_m, limits.min_altitude_m)
+        box = np.asarray(record["box"], dtype=np.float64).reshape(2, 3)
+        takeoff = np.asarray(record["takeoff"], dtype=np.float64).reshape(3)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"details.flyability lacks or mangles a field ({exc!r})",
+                         plan.path) from exc
+    return (box, takeoff) if kept else None
+
+
 def obstacle_map(plan: LoadedPlan, limits: FlightLimits, positions: np.ndarray
                  ) -> tuple[ObstacleMap, np.ndarray]:
-    """The clearance map over the target's and ``positions``' (K, 3) bounding box, padded;
-    and that box (2, 3) m."""
-    target = plan.scene.target
-    bounds = np.vstack([target.bounds, positions]) if len(positions) else target.bounds
-    box = np.array([bounds.min(axis=0), bounds.max(axis=0)])
-    pad = 2.0 * limits.margin_m + 0.05 * float(np.linalg.norm(np.ptp(target.bounds, axis=0)))
-    box[0] -= pad
-    box[1] += pad
-    box[0, 2] = 0.0
-    return ObstacleMap(target, box, limits.margin_m, limits.min_altitude_m), box
+    """The clearance map over the target's and ``positions``' (K, 3) bounding box, padded
+    (``airspace_box``); and that box (2, 3) m."""
+    box = airspace_box(plan.scene.target.bounds, positions, limits.margin_m)
+    return ObstacleMap(plan.scene.target, box, limits.margin_m, limits.min_altitude_m), box
 
 
 @dataclass(frozen=True)
 class Airspace:
     """The obstacle map over a plan's target and viewpoints: ``obstacle``, its box (2, 3) m,
-    the viewpoints' ``positions`` (V, 3) m and which are ``free`` (V,) bool."""
+    the viewpoints' ``positions`` (V, 3) m, which are ``free`` (V,) bool, and the take-off
+    spot the plan recorded (``recorded_takeoff`` (3,) m, None: none)."""
 
     obstacle: ObstacleMap
     box: np.ndarray
     positions: np.ndarray
     free: np.ndarray
+    recorded_takeoff: np.ndarray | None = None
 
     def takeoff(self, plan: LoadedPlan) -> np.ndarray:
-        """The take-off spot (3,) m beside the target, towards the free viewpoints (towards
-        the box when none is free); ValueError when there is none."""
+        """The take-off spot (3,) m: the plan's, or else beside the target towards the free
+        viewpoints (towards the box when none is free); ValueError when there is none."""
+        if self.recorded_takeoff is not None:
+            return self.recorded_takeoff
         return takeoff_point(plan.scene.target, self.obstacle,
                              self.positions[self.free] if self.free.any() else self.box)
 
 
 def airspace(plan: LoadedPlan, limits: FlightLimits) -> Airspace:
-    """The :class:`Airspace` of the plan's viewpoints (ValueError on bad limits)."""
+    """The :class:`Airspace` of the plan's viewpoints (ValueError on bad limits): the box and
+    take-off the plan recorded (``recorded_airspace``), or else over the viewpoints."""
     positions = np.array([v.position for v in plan.views]).reshape(-1, 3)
-    obstacle, box = obstacle_map(plan, limits, positions)
+    recorded = recorded_airspace(plan, limits)
+    takeoff = None
+    if recorded is None:
+        obstacle, box = obstacle_map(plan, limits, positions)
+    else:
+        box, takeoff = recorded
+        obstacle = ObstacleMap(plan.scene.target, box, limits.margin_m, limits.min_altitude_m)
     free = obstacle.is_free(positions) if len(positions) else np.zeros(0, bool)
-    return Airspace(obstacle, box, positions, free)
+    return Airspace(obstacle, box, positions, free, takeoff)
 
 
 class Tour(NamedTuple):

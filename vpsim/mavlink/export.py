@@ -2,8 +2,8 @@
 
 ``plan_to_mission`` and ``export_mission`` turn plan.json into the *flown* route of ``vpsim fly``
 (the same take-off point, visiting order and collision-free legs: ``vpsim.fly.tour.plan_tour``
-with the default FlySettings, so ``route.ObstacleMap``, ``route.takeoff_point`` and
-``route.plan_route`` with the default safety margin of 0.8 x FOD min) as a list of MAVLink
+with the default FlySettings, so ``airspace.ObstacleMap``, the plan's take-off point and
+``route.plan_route`` with the plan's safety margin, by default 0.8 x FOD min) as a list of MAVLink
 mission items, and write it as a QGroundControl ``.plan`` (JSON) or a ``QGC WPL 110`` waypoint
 file (``vpsim.mavlink.files``).
 

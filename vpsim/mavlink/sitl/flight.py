@@ -42,7 +42,7 @@ class SitlFlight:
         space = airspace(plan, self.session.limits)
         self.obstacle = space.obstacle
         self.launch = space.takeoff(plan)
-        # where the climb from the launch point ends (route._climb_point for z = 0)
+        # where the climb from the launch point ends (airspace.climb_point for z = 0)
         self.climb = np.array([self.launch[0], self.launch[1],
                                max(self.session.limits.min_altitude_m, self.margin)])
         self.look = np.array([1.0, 0.0, 0.0])

@@ -1,5 +1,6 @@
-"""The obstacle map of a flight: clearance from the target on a voxel grid, for collision checks
-and free paths (pure numpy/scipy over a trimesh target, no PyBullet).
+"""The airspace around a target: clearance from it on a voxel grid, for the planner's
+flyability test and the flight's collision checks and free paths (pure numpy/scipy over a
+trimesh target, no PyBullet).
 
 ``ObstacleMap`` is a clearance field on a voxel grid: the planner's solid voxelisation
 (``solid_voxels``, with enclosed cavities whose generalised winding number is ~0 opened up
@@ -8,7 +9,9 @@ vertex of the finely subdivided surface) at the voxel centres of a narrow band a
 target. ``clearance`` is a *lower bound* on the true distance to the target (see
 ``ObstacleMap.clearance``), so every "free" answer is safe; ``segments_free`` checks straight
 segments, ``free_path`` finds a free polyline (A* on the voxel grid plus greedy line-of-sight
-shortcutting).
+shortcutting). ``airspace_box`` is the box a map covers for a set of positions,
+``takeoff_point`` and ``climb_point`` where a flight starts, ``reachable`` which positions the
+route can reach from there (the free-space component of the take-off climb).
 """
 
 from __future__ import annotations
@@ -380,3 +383,98 @@ class ObstacleMap:
                 centres = self._centres(self._unflat(path))
                 return self.shortcut(np.vstack([a, centres, b]))
         return None
+
+
+# -- where a flight starts and what it reaches ----------------------------------------------
+
+def airspace_box(target_bounds: np.ndarray, positions: np.ndarray, margin_m: float
+                 ) -> np.ndarray:
+    """The box (2, 3) m an obstacle map covers for a flight among ``positions`` (K, 3) m around
+    a target with ``target_bounds`` (2, 3): both bounding boxes, padded by twice the margin
+    plus 5 % of the target's diagonal, from the ground (z = 0) up."""
+    target_bounds = np.asarray(target_bounds, dtype=np.float64)
+    positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    bounds = np.vstack([target_bounds, positions]) if len(positions) else target_bounds
+    box = np.array([bounds.min(axis=0), bounds.max(axis=0)])
+    pad = 2.0 * margin_m + 0.05 * float(np.linalg.norm(np.ptp(target_bounds, axis=0)))
+    box[0] -= pad
+    box[1] += pad
+    box[0, 2] = 0.0
+    return box
+
+
+def takeoff_point(target: trimesh.Trimesh, obstacle: ObstacleMap,
+                  viewpoints: np.ndarray) -> np.ndarray:
+    """A take-off spot (3,) on the ground (z = 0) beside the target, towards the viewpoints.
+
+    From the centre of the target's bounding box (in plan view) along the direction to the
+    viewpoints' centroid (when the centroid sits over the centre: towards the first viewpoint,
+    else +x), the first spot whose vertical column from the ground up to the climb height
+    (max(min altitude, safety margin) plus a voxel) has a clearance of at least the safety
+    margin plus two voxels: the closest such ground spot outside the target's footprint on
+    the side facing the viewpoints.
+    """
+    viewpoints = np.asarray(viewpoints, dtype=np.float64).reshape(-1, 3)
+    tb = np.asarray(target.bounds, dtype=np.float64)
+    centre = 0.5 * (tb[0, :2] + tb[1, :2])
+    size = float(np.linalg.norm(tb[1] - tb[0]))
+    direction = np.array([1.0, 0.0])
+    candidates = []
+    if len(viewpoints):
+        candidates = [viewpoints[:, :2].mean(axis=0) - centre, viewpoints[0, :2] - centre]
+    for d in candidates:
+        if np.linalg.norm(d) > 1e-6 * max(size, 1e-9):
+            direction = d / np.linalg.norm(d)
+            break
+    h = obstacle.pitch
+    top = max(obstacle.min_altitude_m, obstacle.safety_margin_m) + h
+    column = np.linspace(0.0, top, max(2, int(np.ceil(top / (0.5 * h))) + 1))
+    need = obstacle.safety_margin_m + 2.0 * h
+    reach = size + 2.0 * need + 10.0 * h
+    for r in np.arange(0.0, reach + h, 0.5 * h):
+        xy = centre + r * direction
+        pts = np.column_stack([np.full(len(column), xy[0]), np.full(len(column), xy[1]),
+                               column])
+        if np.all(obstacle.clearance(pts) >= need):
+            return np.array([xy[0], xy[1], 0.0])
+    raise ValueError("no free take-off spot found beside the target")
+
+
+def climb_point(obstacle: ObstacleMap, takeoff: np.ndarray) -> np.ndarray:
+    """Where the take-off climb ends: the take-off point itself when it is free and a safety
+    margin above the ground, else straight above it at max(min altitude, ground + margin)."""
+    ground = 0.0
+    if obstacle.is_free(takeoff)[0] and takeoff[2] >= ground + obstacle.safety_margin_m:
+        return takeoff.copy()
+    z = max(obstacle.min_altitude_m, ground + obstacle.safety_margin_m, takeoff[2])
+    top = np.array([takeoff[0], takeoff[1], z])
+    column = np.linspace(takeoff[2], z, max(2, int(np.ceil((z - takeoff[2])
+                                                           / (0.5 * obstacle.pitch))) + 1))
+    pts = np.column_stack([np.full(len(column), takeoff[0]), np.full(len(column), takeoff[1]),
+                           column])
+    if not (obstacle.is_free(top)[0] and np.all(obstacle.clearance(pts)
+                                                 >= obstacle.safety_margin_m)):
+        raise ValueError("the take-off point's climb column is not clear of the target")
+    return top
+
+
+def reachable(obstacle: ObstacleMap, start: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Which ``points`` (K, 3) m a flight from ``start`` (3,) (the take-off climb point,
+    ``climb_point``) reaches: (K,) bool, free (``is_free``) and joined by a free straight
+    segment to an A* node of a free-node component one of ``start``'s snaps lies in, so that
+    ``free_path`` (and the route) finds a path. A point whose own voxel is such a node is
+    joined to its centre (the node's clearance exceeds the margin by 3 voxels); the others
+    are snapped (``snap_candidates``). Conservative: a point the route could only reach by a
+    straight chain through other points of a pocket without nodes counts as unreachable."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    labels = np.array(sorted({lab for _, lab, _ in obstacle.snap_candidates(start)}), int)
+    result = obstacle.is_free(points) if len(labels) else np.zeros(len(points), dtype=bool)
+    index = np.floor((points - obstacle.origin) / obstacle.pitch).astype(np.int64)
+    inside = np.all((index >= 0) & (index < obstacle.shape), axis=1)
+    own = np.zeros(len(points), dtype=np.int64)
+    own[inside] = obstacle.labels[tuple(index[inside].T)]
+    direct = result & np.isin(own, labels)
+    for i in np.flatnonzero(result & ~direct):
+        near = {lab for _, lab, _ in obstacle.snap_candidates(points[i])}
+        result[i] = bool(near.intersection(labels.tolist()))
+    return result
