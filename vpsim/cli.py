@@ -87,6 +87,9 @@ def _add_plan_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--method", choices=METHODS)
     group.add_argument("--gamma", type=int, help="coverage frequency (views per patch)")
     group.add_argument("--fod", type=_float_pair, metavar="MIN,MAX", help="field of depth (m)")
+    group.add_argument("--gsd", type=float, metavar="MM_PER_PX",
+                       help="desired ground sampling distance (mm/px): caps the stand-off "
+                            "(FOD max) at GSD x focal length in pixels")
     group.add_argument("--max-incidence", type=float, metavar="DEG",
                        help="viewing-angle limit beta (degrees, in (0, 90])")
     group.add_argument("--min-altitude", type=float, metavar="M", help="minimum flying height")
@@ -392,7 +395,7 @@ def settings_from_args(args: argparse.Namespace, scene_file: SceneFile
     if args.pixels is not None:
         camera = _override(camera, {"width": args.pixels[0], "height": args.pixels[1]})
     plan = _override(plan, {"method": args.method, "gamma": args.gamma,
-                            "max_incidence_deg": args.max_incidence,
+                            "max_incidence_deg": args.max_incidence, "gsd_mm": args.gsd,
                             "min_altitude_m": args.min_altitude, "iterations": args.iterations,
                             "candidates_per_iteration": args.candidates})
     if args.fod is not None:

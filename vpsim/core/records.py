@@ -220,6 +220,7 @@ class PlanRecord(Record):
     requirement: dict[str, Any] | None = None
     patch_counts: list[int] | None = None
     patch_views: list[int] | None = None
+    gsd: dict[str, Any] | None = None  # the achieved GSD per patch (vpsim.plan.gsd)
     iterations: list[dict[str, Any]] | None = None
     details: dict[str, Any] | None = None
     view_graph: dict[str, Any] | None = None
@@ -244,11 +245,13 @@ class PlanRecord(Record):
 class Capture(Block):
     """One image taken: its files (relative to captures.json), the planned view, the true
     camera ("actual") and what the telemetry said ("telemetry"), each with ``position`` (3,)
-    m and ``cam_from_world``; the simulated ``time_s`` and the pose ``error``."""
+    m and ``cam_from_world``; the simulated ``time_s`` and the pose ``error``. ``patches``:
+    the patches the image shows and their pixels (vpsim.fly.patch_pixels), when recorded."""
 
     viewpoint_id: int
     image: str
     mask: str | None = None
+    patches: str | None = field(default=None, metadata=OPTIONAL)
     planned: dict[str, Any] | None = None
     actual: dict[str, Any] | None = None
     telemetry: dict[str, Any] | None = None
@@ -285,8 +288,8 @@ class CapturesRecord(Record):
 
     def output_files(self) -> list[str]:
         """The files the flight wrote that the record names (relative to captures.json):
-        every image and mask, the telemetry, route and route figure."""
-        names = [name for c in self.captures for name in (c.image, c.mask) if name]
+        every image, mask and patch-pixel file, the telemetry, route and route figure."""
+        names = [name for c in self.captures for name in (c.image, c.mask, c.patches) if name]
         return names + [name for name in (self.telemetry, self.route, self.route_figure)
                         if name]
 
@@ -350,6 +353,10 @@ class MetricsRecord(Record):
     failure: str | None = None
     claimed_coverage: float | None = None
     plan_coverage: float | None = None
+    #: the claim over the captured viewpoints at their true poses, and what the images showed
+    flown_claimed_coverage: float | None = field(default=None, metadata=OPTIONAL)
+    inspected_coverage: float | None = field(default=None, metadata=OPTIONAL)
+    inspection: dict[str, Any] | None = field(default=None, metadata=OPTIONAL)
     realised_coverage: float | None = None
     realised_share_threshold: float | None = None
     n_images: int | None = None

@@ -18,6 +18,7 @@ A scene file looks like::
     fod = [0.5, 5.0]
     max_incidence_deg = 80.0
     min_altitude_m = 0.0
+    gsd_mm = 2.0               # desired GSD (mm/px): caps FOD max at GSD x focal px
 
     [fly]                      # any FlySettings field
     wind_mps = 2.0
@@ -126,6 +127,8 @@ class PlanSettings:
     fod_min_m: float = 0.5
     fod_max_m: float = 5.0
     max_incidence_deg: float = 80.0
+    gsd_mm: float | None = None  # desired GSD (mm/px): FOD max becomes
+    #                                min(FOD max, GSD x focal px) (vpsim.plan.gsd)
     min_altitude_m: float = 0.3  # the lowest a camera drone holds its camera (Phantom-class)
     iterations: int = 3
     candidates_per_iteration: int = 1500
@@ -187,6 +190,9 @@ class PlanSettings:
         if self.fod_min_m >= self.fod_max_m:
             raise InputError(f"FOD min ({self.fod_min_m} m) must be less than FOD max "
                              f"({self.fod_max_m} m)", source)
+        if self.gsd_mm is not None and not (_finite(self.gsd_mm) and self.gsd_mm > 0):
+            raise InputError(f"GSD must be a positive number of mm per pixel, not "
+                             f"{self.gsd_mm}", source)
         if not (0 < self.max_incidence_deg <= 90):
             raise InputError(f"viewing angle must be in (0, 90] degrees, not "
                              f"{self.max_incidence_deg}", source)

@@ -42,6 +42,7 @@ from vpsim.plan.cover import (
 from vpsim.plan.cover_record import cover_record
 from vpsim.plan.directions import potential_directions
 from vpsim.plan.greedy import greedy_cover
+from vpsim.plan.gsd import achieved_gsd, focal_px, gsd_record, stand_off_settings
 from vpsim.plan.ilp import ilp_multicover
 from vpsim.plan.local_search import improve_cover
 from vpsim.plan.pairs import PairRule
@@ -57,7 +58,7 @@ from vpsim.scene.remesh import decimate
 
 log = logging.getLogger(__name__)
 
-PLAN_ALGORITHM_VERSION = 3  # bump when the planner's output for the same inputs changes
+PLAN_ALGORITHM_VERSION = 4  # bump when the planner's output for the same inputs changes
 SOLID_PROXY_FACES = 8_000
 
 
@@ -109,7 +110,9 @@ class Planner:
     def __init__(self, target: trimesh.Trimesh, patches: PatchArrays, intrinsics: Intrinsics,
                  settings: PlanSettings) -> None:
         """``target`` is the true surface (m, Z up): it bounds the solid and occludes;
-        ``patches`` approximate it and are the units to cover."""
+        ``patches`` approximate it and are the units to cover. A desired GSD in ``settings``
+        lowers their FOD max to its stand-off (:func:`vpsim.plan.gsd.stand_off_settings`)."""
+        settings = stand_off_settings(settings, intrinsics)
         self.target = target
         # the solid's inside and distance queries run on a copy with coincident vertices
         # merged (a closed surface split at texture seams, or a triangle soup, is closed), and
@@ -408,6 +411,8 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
     cands = result.candidates
     cover, graph = _reported_cover(scene, settings, result)
     selected = cover.selected
+    asked = settings
+    settings = stand_off_settings(settings, intrinsics)
     artifacts.write_npz(out_dir / "candidates.npz", positions=cands.positions,
                         directions=cands.directions, iteration=cands.iteration,
                         selected=np.isin(np.arange(len(cands)), selected))
@@ -441,7 +446,7 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
         "camera": intrinsics.to_json(),
         "constraints": {"fod_min_m": settings.fod_min_m, "fod_max_m": settings.fod_max_m,
                         "max_incidence_deg": settings.max_incidence_deg,
-                        "min_altitude_m": settings.min_altitude_m},
+                        "min_altitude_m": settings.min_altitude_m, "gsd_mm": settings.gsd_mm},
         "visibility_model": {
             "fov": "all three patch corners project inside the image",
             "fod": "Euclidean camera-to-centroid distance within [fod_min, fod_max]",
@@ -465,6 +470,7 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
         },
         "patch_counts": cover.counts,
         "patch_views": cover.view_counts,
+        "gsd": _gsd(scene, intrinsics, settings, cands, csr, selected),
         "iterations": result.history,
         "details": result.details,
         "view_graph": graph,
@@ -473,12 +479,22 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
         "visibility_pairs_per_s": pairs / result.timings_s["visibility"]
         if result.timings_s["visibility"] > 0 else None,
         "warnings": result.warnings,
-        "settings": dataclasses.asdict(settings),
+        "settings": dataclasses.asdict(asked),
         "viewpoints": viewpoints,
         "outputs": artifacts.output_digests(out_dir, [out_dir / "candidates.npz",
                                                       out_dir / "visibility.npz"]),
     }
     return PlanRecord(**plan).write(out_dir / PlanRecord.FILE)
+
+
+def _gsd(scene, intrinsics: Intrinsics, settings: PlanSettings, cands: Candidates,
+         csr: sp.csr_matrix, selected: np.ndarray) -> dict:
+    """plan.json's "gsd": the achieved GSD per patch of the selected viewpoints."""
+    patches = PatchArrays.from_corners(scene.patch_corners)
+    focal = focal_px(intrinsics)
+    fronto, along = achieved_gsd(csr, selected, cands.positions, patches.centroids,
+                                 patches.normals, focal)
+    return gsd_record(fronto, along, focal, settings.gsd_mm, settings.fod_max_m)
 
 
 def _reported_cover(scene, settings: PlanSettings, result: PlanResult
