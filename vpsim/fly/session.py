@@ -4,9 +4,10 @@
 renderer, the cascaded controller and the wind. ``fly_leg`` flies the camera along a polyline
 with a smooth speed profile and, with ``hold``, waits until it has settled on the leg's end
 (``settled``); ``capture`` renders the view with exactly the plan's intrinsics and writes the
-image and mask; every control step is a telemetry row (``write_telemetry``); and
-``captures_record`` assembles captures.json. ``vpsim fly`` (``vpsim.fly.stage``) flies a whole
-tour with it, the SITL vehicle (``vpsim.mavlink``) flies the legs a ground station commands.
+image, the mask and the patches it shows; every control step is a telemetry row
+(``write_telemetry``); and ``captures_record`` assembles captures.json. ``vpsim fly``
+(``vpsim.fly.stage``) flies a whole tour with it, the SITL vehicle (``vpsim.mavlink``) flies
+the legs a ground station commands.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from vpsim.fly.control import (
     yaw_for_direction,
     yaw_of,
 )
+from vpsim.fly.patch_pixels import PatchPixels, write_patch_pixels
 from vpsim.fly.route import Route
 from vpsim.fly.tour import LoadedPlan, PlannedView, Tour, flight_limits, plan_tour
 from vpsim.fly.wind import Wind
@@ -82,6 +84,7 @@ class FlightSession:
         self.params = params
         self.on_step = on_step
         self.limits = flight_limits(plan, settings, params)
+        self.centroids = plan.scene.patch_centroids  # (N, 3) m: the settle tolerance's target
         self.cruise_speed_mps = settings.cruise_speed_mps
         self.rng = np.random.default_rng(settings.seed)
         self.telemetry: list[list[float]] = []
@@ -97,7 +100,7 @@ class FlightSession:
     def start(self, takeoff: np.ndarray) -> None:
         """Start the PyBullet world with the drone at rest over ``takeoff`` (3,) m, the
         renderer, the controller and the wind (what it started, it releases on failure)."""
-        from vpsim.fly.sim.render import Renderer
+        from vpsim.fly.sim.render import Renderer, pixel_rays
         from vpsim.fly.sim.world import SimWorld
 
         s = self.settings
@@ -108,8 +111,11 @@ class FlightSession:
             world.close()
             raise
         self.world, self.renderer = world, renderer
+        self.patch_pixels = PatchPixels(self.plan.scene.patch_corners)
+        self.pixel_rays = pixel_rays(self.plan.intrinsics, self._distortion())
         self.controller = CascadedController(self.params, 1.0 / s.control_hz)
-        self.wind = Wind(s.wind_mps, s.wind_direction_deg, s.gust_mps, s.gust_time_s, s.seed)
+        self.wind = Wind(s.wind_mps, s.wind_direction_deg, s.gust_mps, s.gust_time_s, s.seed,
+                         s.wind_reference_height_m, s.wind_shear_exponent)
         self.steps_per_control = s.physics_hz // s.control_hz
 
     def close(self) -> None:
@@ -164,7 +170,8 @@ class FlightSession:
             if self.on_step is not None and self.on_step(self.world.time_s, state):
                 return False
             for _ in range(self.steps_per_control):
-                self.world.step(self.rotors, gimbal_target, self.wind.velocity(self.world.time_s))
+                self.world.step(self.rotors, gimbal_target,
+                                self.wind.velocity(self.world.time_s, state.position[2]))
             if t >= profile.duration_s:
                 if not hold:
                     return True
@@ -175,30 +182,39 @@ class FlightSession:
 
     def settled(self, camera_position: np.ndarray, direction: np.ndarray) -> bool:
         """Whether the camera is within the position threshold of ``camera_position`` (3,) m,
-        slow, and its optical axis within the angle threshold of ``direction`` (3,)."""
+        slow (both thresholds: :func:`settle_tolerance` at the target's distance from there),
+        and its optical axis within the angle threshold of ``direction`` (3,)."""
         s = self.settings
+        camera = self.plan.record.camera
+        tolerance_m, speed_mps = settle_tolerance(
+            target_distance(camera_position, direction, self.centroids),
+            min(float(camera["fx"]), float(camera["fy"])), s)
         state = self.world.state()
         rotation, translation = self.world.camera_pose()
         position = camera_centre(rotation, translation)
         axis_error = np.degrees(np.arccos(np.clip(rotation[2] @ direction, -1.0, 1.0)))
-        return (np.linalg.norm(position - camera_position) <= s.settle_position_m
-                and np.linalg.norm(state.velocity) <= s.settle_velocity_mps
+        return (np.linalg.norm(position - camera_position) <= tolerance_m
+                and np.linalg.norm(state.velocity) <= speed_mps
                 and axis_error <= s.settle_gimbal_deg)
 
     def capture(self, view: PlannedView) -> Capture:
-        """Render the camera's view now as ``view``'s image and mask (images/, masks/) and
-        return its captures.json entry: planned, actual and noisy telemetry poses."""
+        """Render the camera's view now as ``view``'s image and mask (images/, masks/), count
+        the patches it shows (patches/, vpsim.fly.patch_pixels) and return its captures.json
+        entry: planned, actual and noisy telemetry poses."""
         s = self.settings
         rotation, translation = self.world.camera_pose()
-        distortion = ((s.distortion_k1, s.distortion_k2)
-                      if (s.distortion_k1 or s.distortion_k2) else None)
         start = time.perf_counter()
-        frame = self.renderer.render(self.plan.intrinsics, rotation, translation, distortion)
+        frame = self.renderer.render(self.plan.intrinsics, rotation, translation,
+                                     self._distortion())
+        seen = self.patch_pixels.count(frame.depth_m, frame.mask, self.pixel_rays, rotation,
+                                       translation)
         self.render_wall_s += time.perf_counter() - start
         name = f"vp_{view.id:04d}.png"
+        patches = f"patches/vp_{view.id:04d}.npy"
         artifacts.write_bytes(self.out_dir / "images" / name, _png(frame.rgb[:, :, ::-1]))
         artifacts.write_bytes(self.out_dir / "masks" / name,
                               _png(frame.mask.astype(np.uint8) * 255))
+        write_patch_pixels(self.out_dir / patches, seen)
         position = camera_centre(rotation, translation)
         tel_position = position + self.rng.normal(
             0.0, [s.gnss_noise_m, s.gnss_noise_m, s.gnss_vertical_noise_m])
@@ -208,6 +224,7 @@ class FlightSession:
             viewpoint_id=view.id,
             image=f"images/{name}",
             mask=f"masks/{name}",
+            patches=patches,
             planned={"position": view.position, "direction": view.direction},
             actual={"position": position, "cam_from_world": {"R": rotation, "t": translation}},
             telemetry={"position": tel_position,
@@ -216,6 +233,12 @@ class FlightSession:
             error={"position_m": float(np.linalg.norm(position - view.position)),
                    "direction_deg": float(axis_error)},
         )
+
+    def _distortion(self) -> tuple[float, float] | None:
+        """The lens's (k1, k2), None without distortion."""
+        s = self.settings
+        return ((s.distortion_k1, s.distortion_k2)
+                if (s.distortion_k1 or s.distortion_k2) else None)
 
     def _log_row(self, state: QuadState, leg: int) -> None:
         r = state.rotation
@@ -291,6 +314,35 @@ def flight_outputs(out_dir: Path, record: CapturesRecord) -> dict[str, str]:
     lists (``record.output_files()``) that were written."""
     return artifacts.output_digests(out_dir, [out_dir / n for n in record.output_files()
                                               if (out_dir / n).is_file()])
+
+
+def target_distance(position: np.ndarray, direction: np.ndarray, centroids: np.ndarray
+                    ) -> float:
+    """The distance (m) from a camera at ``position`` (3,) looking along ``direction`` (3,)
+    to the nearest patch centroid (N, 3) in front of it: the nearest surface it images, where
+    a camera displacement shifts the image most. Infinite when none is in front."""
+    ray = np.asarray(centroids, float) - position
+    ahead = ray[ray @ direction > 0]
+    return float(np.sqrt((ahead * ahead).sum(axis=1).min())) if len(ahead) else float("inf")
+
+
+def settle_tolerance(distance_m: float, focal_px: float, settings: FlySettings
+                     ) -> tuple[float, float]:
+    """The position (m) and speed (m/s) thresholds of settling at ``distance_m`` from the
+    target with a camera of focal length ``focal_px`` (the plan's camera).
+
+    A sideways camera error e shifts the image of a point at distance d by f e / d pixels, so
+    the error allowed is ``settle_pixels`` d / f, at least ``settle_position_m`` (the floor,
+    for small targets; 15 px keeps 3 cm up to 5 m with f = 2500 px). Motion blur during an
+    exposure t is v t f / d pixels, the same 1/d law: the speed threshold is
+    ``settle_velocity_mps`` scaled by the same factor as the position's over its floor. (The
+    gimbal's threshold stays an angle: a rotation shifts the image alike at every distance.)
+    """
+    floor = settings.settle_position_m
+    tolerance = max(floor, settings.settle_pixels * distance_m / focal_px)
+    if not np.isfinite(tolerance):
+        tolerance = floor
+    return tolerance, settings.settle_velocity_mps * tolerance / max(floor, 1e-12)
 
 
 class PathProfile:

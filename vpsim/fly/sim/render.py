@@ -191,6 +191,25 @@ def _distortion_maps(intrinsics: Intrinsics, k1: float, k2: float):
     return ideal, map_x, map_y, valid
 
 
+@functools.lru_cache(maxsize=8)
+def pixel_rays(intrinsics: Intrinsics, distortion: tuple[float, float] | None) -> np.ndarray:
+    """The camera-frame ray (H, W, 3) float32 each output pixel was rendered along, scaled to
+    z = 1: metric depth Z times it is the point the pixel shows. Without distortion pixel
+    (u, v) is sampled at (u, v) itself; with (k1, k2), at the ideal pixel nearest its
+    undistorted location (mask and depth are sampled there: nearest neighbour)."""
+    if distortion is None or (distortion[0] == 0 and distortion[1] == 0):
+        ideal = intrinsics
+        v, u = np.mgrid[0:intrinsics.height, 0:intrinsics.width].astype(np.float64)
+    else:
+        ideal, map_x, map_y, _ = _distortion_maps(intrinsics, float(distortion[0]),
+                                                  float(distortion[1]))
+        u, v = np.rint(map_x).astype(np.float64), np.rint(map_y).astype(np.float64)
+    rays = np.stack([(u - ideal.cx) / ideal.fx, (v - ideal.cy) / ideal.fy, np.ones_like(u)],
+                    axis=-1).astype(np.float32)
+    rays.setflags(write=False)
+    return rays
+
+
 # --------------------------------------------------------------------------------------------
 # ground
 
