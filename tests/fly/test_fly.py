@@ -132,7 +132,8 @@ def test_a_viewpoint_that_never_settles_is_missed_not_hung(tmp_path, capsys, pla
     from vpsim.fly.stage import run_flight
 
     settings = FlySettings(image_scale=0.12, wind_mps=0, gust_mps=0, gnss_noise_m=0,
-                           attitude_noise_deg=0, settle_position_m=1e-9, capture_timeout_s=1.0)
+                           attitude_noise_deg=0, settle_position_m=1e-9, settle_pixels=0.0,
+                           capture_timeout_s=1.0)
     start = time.perf_counter()
     record = json.loads(run_flight(plan_dir / "plan.json", tmp_path / "m", settings).read_text())
     assert record["captures"] == []

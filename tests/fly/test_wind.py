@@ -59,3 +59,19 @@ def test_gusts_are_smooth_and_time_must_not_go_back():
         w.velocity(50.0)
     with pytest.raises(ValueError):
         Wind(-1.0)
+
+
+def test_the_height_profile_is_monotone_exact_at_the_reference_and_finite_at_the_ground():
+    from vpsim.fly.wind import MIN_HEIGHT_M, profile_factor
+
+    heights = np.array([0.0, 0.05, MIN_HEIGHT_M, 2.0, 10.0, 50.0, 200.0])
+    factors = np.array([profile_factor(h) for h in heights])
+    assert np.all(np.diff(factors) >= 0) and np.all(np.diff(factors[2:]) > 0)
+    assert profile_factor(10.0) == pytest.approx(1.0)
+    assert factors[0] == factors[1] == profile_factor(MIN_HEIGHT_M) > 0  # held, not zero
+    assert profile_factor(200.0) == pytest.approx(20.0 ** 0.14)  # ~1.52 at a tower's top
+    w = Wind(mean_mps=2.0, direction_deg=0.0, gust_mps=0.0, seed=1)
+    np.testing.assert_allclose(w.velocity(0.0, 10.0), [2.0, 0.0, 0.0])
+    np.testing.assert_allclose(w.velocity(1.0, 160.0), [2.0 * 16.0 ** 0.14, 0.0, 0.0])
+    uniform = Wind(mean_mps=2.0, gust_mps=0.0, shear_exponent=0.0)
+    np.testing.assert_allclose(uniform.velocity(0.0, 200.0), [2.0, 0.0, 0.0])

@@ -243,7 +243,10 @@ class FlySettings:
 
     seed: int = 0
     image_scale: float = 1.0 / 3.0  # rendered size = plan pixels x scale (K scaled alike)
-    wind_mps: float = 2.0  # mean wind speed (m/s), horizontal
+    wind_mps: float = 2.0  # mean wind speed (m/s), horizontal, at the reference height
+    wind_reference_height_m: float = 10.0  # the height wind_mps is at (standard anemometer)
+    wind_shear_exponent: float = 0.14  # power-law profile u ~ z^alpha (open terrain; 0:
+    #                                     the same wind at every height); see vpsim.fly.wind
     wind_direction_deg: float = 45.0  # direction the wind blows towards, from +X, counter-cw
     gust_mps: float = 0.5  # std dev of the gusts (m/s), first-order filtered noise
     gust_time_s: float = 2.0  # correlation time of the gusts
@@ -256,8 +259,13 @@ class FlySettings:
     distortion_k2: float = 0.0
     safety_margin_m: float | None = None  # clearance from the target; None: 0.8 x FOD min
     cruise_speed_mps: float = 3.0
-    settle_position_m: float = 0.03  # capture when within this of the viewpoint ...
-    settle_velocity_mps: float = 0.05  # ... this slow ...
+    # capture when the camera is within max(settle_position_m, the error that shifts the
+    # image of the target by settle_pixels of the plan's camera at the target's distance) of
+    # the viewpoint, and slower than settle_velocity_mps times the same factor (see
+    # vpsim.fly.session.settle_tolerance) ...
+    settle_position_m: float = 0.03
+    settle_pixels: float = 15.0  # 15 px x 5 m / 2500 px = 3 cm: the statue keeps 3 cm
+    settle_velocity_mps: float = 0.05
     settle_gimbal_deg: float = 0.2  # ... and the gimbal within this of its target
     capture_timeout_s: float = 30.0  # per viewpoint: give up and record a missed capture
     physics_hz: int = 240
@@ -267,10 +275,13 @@ class FlySettings:
         if not 0 < self.image_scale <= 4:
             raise InputError(f"image scale must be in (0, 4], not {self.image_scale}", source)
         for name in ("wind_mps", "gust_mps", "gnss_noise_m", "gnss_vertical_noise_m",
-                     "attitude_noise_deg"):
+                     "attitude_noise_deg", "wind_shear_exponent", "settle_pixels"):
             value = getattr(self, name)
             if not (_finite(value) and value >= 0):
                 raise InputError(f"{name} must be a non-negative number, not {value}", source)
+        if not (_finite(self.wind_reference_height_m) and self.wind_reference_height_m > 0):
+            raise InputError(f"wind_reference_height_m must be a positive number of metres, "
+                             f"not {self.wind_reference_height_m}", source)
         if self.gust_time_s <= 0 or self.cruise_speed_mps <= 0 or self.capture_timeout_s <= 0:
             raise InputError("gust time, cruise speed and capture timeout must be positive",
                              source)

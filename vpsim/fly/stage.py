@@ -28,7 +28,7 @@ from vpsim.fly.tour import Tour, load_plan
 
 log = logging.getLogger(__name__)
 
-FLY_ALGORITHM_VERSION = 2
+FLY_ALGORITHM_VERSION = 3
 
 
 def run_flight(plan_path: Path, out_dir: Path, settings: FlySettings,
