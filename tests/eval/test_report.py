@@ -171,3 +171,16 @@ def test_surface_note_says_how_the_patches_were_made_and_what_was_dropped() -> N
     assert "4263 of 9000 faces" in note and "3.135 m" in note and "4263 enclosed" in note
     clean = _surface_note({"path": "direct", "hidden_faces": 0}, 2421)
     assert "2421 patches." in clean and "proxy" not in clean and "never" not in clean
+
+
+def test_gsd_note_states_the_achieved_gsd_and_the_share_meeting_the_asked() -> None:
+    from vpsim.eval.report import _gsd_note
+
+    gsd = {"achieved_mm": {"median": 0.912, "p90": 1.43},
+           "along_slope_mm": {"median": 1.1, "p90": 2.6}, "asked_mm": 1.5,
+           "stand_off_m": 3.75, "share_meeting_asked": 0.953}
+    note = _gsd_note(gsd)
+    assert "median 0.912 mm/px, p90 1.43 mm/px" in note and "p90 2.6 mm/px" in note
+    assert "Asked for 1.5 mm/px" in note and "95.3 %" in note
+    assert "Asked" not in _gsd_note({**gsd, "asked_mm": None})
+    assert _gsd_note(None) == "" and _gsd_note({"achieved_mm": {"median": None}}) == ""

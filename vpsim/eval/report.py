@@ -56,6 +56,7 @@ class ReportData:
     flight_dir: Path | None
     captures: CapturesRecord | None
     rows: list[dict]  # patches.csv's
+    plan_gsd: dict | None = None  # plan.json's "gsd" (vpsim.plan.gsd.gsd_record)
 
 
 # -- formatting -------------------------------------------------------------------------------
@@ -472,6 +473,24 @@ def _failures(data: ReportData) -> str:
     return "".join(parts)
 
 
+def _gsd_note(gsd: dict | None) -> str:
+    """One paragraph on the GSD the plan achieves per patch (plan.json's "gsd")."""
+    achieved = (gsd or {}).get("achieved_mm") or {}
+    if achieved.get("median") is None:
+        return ""
+    along = gsd.get("along_slope_mm") or {}
+    text = (f"Achieved GSD per patch (the finest selected viewpoint seeing it, distance / "
+            f"focal length): median {achieved['median']:.3g} mm/px, p90 "
+            f"{achieved['p90']:.3g} mm/px; along the slope of slanted patches median "
+            f"{along.get('median', float('nan')):.3g}, p90 {along.get('p90', float('nan')):.3g}"
+            " mm/px.")
+    if gsd.get("asked_mm") is not None:
+        text += (f" Asked for {gsd['asked_mm']:g} mm/px (stand-off at most "
+                 f"{length(gsd['stand_off_m'])}): {pct(gsd['share_meeting_asked'])} of the "
+                 "patches reach it.")
+    return f'<p class=note id="gsd">{_e(text)}</p>'
+
+
 def _surface_note(surface: dict, n_patches: int) -> str:
     """One paragraph on the surface to cover: how the patches were made and what of the mesh
     can never be seen from outside (vpsim.scene.stage.Scene.surface_summary, through plan.json)."""
@@ -539,7 +558,7 @@ def render_html(data: ReportData) -> str:
         f"\N{GREEK SMALL LETTER TAU}, farther than \N{GREEK SMALL LETTER TAU} from the target); "
         f"{pts['kept']} kept. Completeness from {m.surface_samples['count']} surface samples "
         f"({length(m.surface_samples['mean_spacing_m'])} apart on average).</p>")
-    body.append("<h2>Viewpoints and route</h2>")
+    body.append("<h2>Viewpoints and route</h2>" + _gsd_note(data.plan_gsd))
     route = route_figure(data)
     body.append(_img(route, "viewpoints and route") if route else "<p>No viewpoints.</p>")
     graph_fig = view_graph_figure(data)

@@ -586,7 +586,7 @@ def _write_patches_and_report(r: _Results, metrics: MetricsRecord) -> None:
         pose_position_m=cameras.position_error, pose_rotation_deg=cameras.rotation_error,
         viewpoints=[vp.to_json() for vp in inputs.plan.viewpoints],
         view_graph=inputs.plan.view_graph, route=data.route, flight_dir=inputs.flight_dir,
-        captures=data.captures, rows=rows)
+        captures=data.captures, rows=rows, plan_gsd=inputs.plan.gsd)
     write_report(inputs.out_dir / "report.html", report)
 
 
