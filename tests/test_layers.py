@@ -18,7 +18,7 @@ MAY_IMPORT = {
     "fly": {"core", "scene", "fly.sim"},
     "fly.sim": {"core", "scene", "fly"},
     "recon": {"core"},
-    "eval": {"core", "scene", "recon", "fly"},
+    "eval": {"core", "scene", "plan", "recon", "fly"},
     "mavlink": {"core", "scene", "plan", "fly"},
     "pipeline": {"core", "scene", "plan", "fly", "recon", "eval"},
     "cli": {"core", "scene", "plan", "fly", "recon", "eval", "mavlink", "pipeline"},

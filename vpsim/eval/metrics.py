@@ -7,6 +7,9 @@
 - per patch: the share of the patch's surface samples within tau of a point;
 - observing images: distinct images whose SfM track points lie on a patch;
 - camera poses: centre distance and rotation angle between estimated and true poses.
+- inspection: per capture, each patch's projected area, distance and incidence at the true
+  pose; which images show and inspect each patch; the claimed -> flown -> inspected ->
+  realised chain.
 
 Nearest-surface distances (accuracy, and assigning points to patches) are exact point-triangle
 distances over candidate triangles (:class:`SurfaceIndex`): the triangles of the 4 nearest of a
@@ -24,7 +27,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from vpsim.core.arrays import concat_ranges
-from vpsim.core.camera import camera_centre
+from vpsim.core.camera import Intrinsics, camera_centre
 from vpsim.scene.exterior import random_points
 
 DENSE_SAMPLES = 400_000  # the candidate index of nearest-surface queries
@@ -229,3 +232,70 @@ def realised_shares(sample_patch: np.ndarray, comp_dist: np.ndarray, tau: float,
     if len(empty):
         share[empty] = (distances(centroids[empty], points) <= tau).astype(float)
     return share, n
+
+
+def capture_geometry(corners: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
+                     intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each patch (corners (P, 3, 3) m) as one camera (``cam_from_world`` R (3, 3), t (3,),
+    pinhole ``intrinsics``) sees it: its projected area (P,) px² (inf when a corner lies
+    behind the camera; distortion not modelled), the distance (P,) m from the camera centre to
+    its centroid and the cosine (P,) of the angle between its normal and the ray to the
+    camera."""
+    corners = np.asarray(corners, dtype=np.float64)
+    rotation = np.asarray(rotation, dtype=np.float64)
+    cam = corners @ rotation.T + np.asarray(translation, dtype=np.float64)  # (P, 3, 3)
+    z = cam[..., 2]
+    front = np.all(z > 0, axis=1)
+    safe = np.where(z > 0, z, 1.0)
+    u = intrinsics.fx * cam[..., 0] / safe
+    v = intrinsics.fy * cam[..., 1] / safe
+    area = 0.5 * np.abs((u[:, 1] - u[:, 0]) * (v[:, 2] - v[:, 0])
+                        - (u[:, 2] - u[:, 0]) * (v[:, 1] - v[:, 0]))
+    area = np.where(front, area, np.inf)
+    centroids = corners.mean(axis=1)
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    to_camera = camera_centre(rotation, np.asarray(translation, dtype=np.float64)) - centroids
+    distance = np.linalg.norm(to_camera, axis=1)
+    cos_incidence = np.einsum("pk,pk->p", normal, to_camera) / np.maximum(distance, 1e-300)
+    return area, distance, cos_incidence
+
+
+def image_inspection(pixels: np.ndarray, area: np.ndarray, gsd_mm: np.ndarray,
+                     cos_incidence: np.ndarray, gsd_limit_mm: float, cos_limit: float,
+                     min_pixels: int, min_share: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per patch, over C images: how many images show it, (P,), and how many inspect it, (P,).
+
+    An image *shows* a patch when at least ``min_pixels`` of its pixels and ``min_share`` of
+    its projected ``area`` (C, P) px² are the patch's (``pixels`` (C, P), unoccluded pixels
+    from the renderer); it *inspects* it when it shows it at a GSD ``gsd_mm`` (C, P) mm/px no
+    coarser than ``gsd_limit_mm`` and with the cosine of the incidence ``cos_incidence``
+    (C, P) at least ``cos_limit``."""
+    pixels = np.asarray(pixels, dtype=np.float64)
+    shows = (pixels >= min_pixels) & (pixels >= min_share * np.asarray(area))
+    inspects = (shows & (np.asarray(gsd_mm) <= gsd_limit_mm * (1.0 + 1e-9))
+                & (np.asarray(cos_incidence) >= cos_limit - 1e-12))
+    return shows.sum(axis=0).astype(np.int64), inspects.sum(axis=0).astype(np.int64)
+
+
+def inspection_chain(claimed: np.ndarray, flown: np.ndarray, inspected: np.ndarray | None,
+                     realised: np.ndarray | None) -> dict:
+    """The claimed -> flown -> inspected -> realised chain over P patches (each (P,) bool;
+    None: that link was not measured): how many claimed patches survive each link (monotone:
+    each count is of the patches surviving every link before), how many each link lost
+    ("not_flown", "not_inspected", "not_realised") and which ("lost_ids")."""
+    alive = np.asarray(claimed, bool)
+    chain: dict = {"claimed": int(alive.sum())}
+    lost: dict = {}
+    lost_ids: dict = {}
+    for link, loss, kept in (("flown", "not_flown", flown),
+                             ("inspected", "not_inspected", inspected),
+                             ("realised", "not_realised", realised)):
+        if kept is None:
+            chain[link] = lost[loss] = lost_ids[loss] = None
+            continue
+        survivors = alive & np.asarray(kept, bool)
+        ids = np.flatnonzero(alive & ~survivors)
+        chain[link], lost[loss], lost_ids[loss] = int(survivors.sum()), len(ids), ids.tolist()
+        alive = survivors
+    return {**chain, "lost": lost, "lost_ids": lost_ids}

@@ -378,12 +378,73 @@ def headline(metrics: MetricsRecord) -> tuple[str, str]:
     return text, ("short" if cnr or gap > 0 else "")
 
 
+LINKS = (("not_flown", "not flown",
+          "the captured viewpoints at their true poses see them too rarely: missed or "
+          "skipped viewpoints, pose errors"),
+         ("not_inspected", "not visible in the images",
+          "shown unoccluded in too few images, or too coarse or too oblique there"),
+         ("not_realised", "not reconstructed", "inspected, but not realised"))
+
+
+def inspection_headline(metrics: MetricsRecord) -> tuple[str, str] | None:
+    """The inspection headline (gamma = 1) and its CSS class; None when the images' inspection
+    was not measured."""
+    ins = metrics.inspection
+    if metrics.inspected_coverage is None or not ins:
+        return None
+    claimed, inspected = pct_pair(metrics.claimed_coverage, metrics.inspected_coverage)
+    text = (f"The plan claims {claimed} of the {metrics.n_patches} patches are seen by at "
+            f"least {metrics.gamma} viewpoint(s); flown, at the true poses, the claim is "
+            f"{pct(metrics.flown_claimed_coverage)}; the images inspected {inspected} of them "
+            f"(shown unoccluded in at least {metrics.gamma} image(s) at a GSD of at most "
+            f"{ins['gsd_limit_mm']:.3g} mm/px and an incidence of at most "
+            f"{ins['max_incidence_deg']:g}\N{DEGREE SIGN}).")
+    short = metrics.inspected_coverage < metrics.claimed_coverage
+    return text, "short" if short else ""
+
+
+def _chain(metrics: MetricsRecord) -> str:
+    """The claimed -> flown -> inspected -> realised table and the verdict on its links."""
+    ins = metrics.inspection
+    chain, lost = ins["chain"], ins["lost"]
+    n = metrics.n_patches or 1
+    steps = [("claimed", "claimed by the plan", chain["claimed"]),
+             ("flown", "and seen by the flown views (planner's model, true poses)",
+              chain["flown"]),
+             ("inspected", "and inspected in the images", chain["inspected"]),
+             ("realised", "and reconstructed", chain["realised"])]
+    cells = "".join(f"<tr><th class=l>{_e(label)}</th><td>{'n/a' if count is None else count}"
+                    f"</td><td>{'n/a' if count is None else pct(count / n)}</td></tr>"
+                    for _, label, count in steps)
+    table = ("<table><tr><th class=l>patches</th><th>count</th><th>of all</th></tr>"
+             f"{cells}</table>")
+    parts = [f"{lost[key]} {_e(name)} ({_e(why)})" for key, name, why in LINKS
+             if lost.get(key)]
+    if parts:
+        worst = max((k for k, _, _ in LINKS if lost.get(k)), key=lambda k: lost[k])
+        name = next(label for k, label, _ in LINKS if k == worst)
+        verdict = (f"Of the {chain['claimed']} claimed patches, " + "; ".join(parts)
+                   + f". The link that lost the most: <b>{_e(name)}</b>.")
+    else:
+        verdict = "Every claimed patch survived every link measured."
+    missing = [label for key, label, _ in LINKS if lost.get(key) is None]
+    if missing:
+        verdict += f" Not measured: {_e(', '.join(missing))}"
+        verdict += f" ({_e(ins['note'])})." if ins.get("note") else "."
+    return (f'<h2>Claimed \N{RIGHTWARDS ARROW} flown \N{RIGHTWARDS ARROW} inspected '
+            f'\N{RIGHTWARDS ARROW} realised</h2>{table}<p id="verdict">{verdict}</p>')
+
+
 def _cards(metrics: MetricsRecord) -> str:
     acc = metrics.accuracy_m
     pose = metrics.pose_error
     items = [
         (pct(metrics.claimed_coverage), f"claimed coverage (\N{GREATER-THAN OR EQUAL TO} "
          f"{metrics.gamma} views)"),
+        *(((pct(metrics.flown_claimed_coverage), "flown claimed coverage"),)
+          if metrics.flown_claimed_coverage is not None else ()),
+        *(((pct(metrics.inspected_coverage), "inspected coverage (images)"),)
+          if metrics.inspected_coverage is not None else ()),
         (pct(metrics.realised_coverage), "realised coverage (patches)"),
         (pct(metrics.completeness), "completeness (surface)"),
         (pct(metrics.precision), "precision"),
@@ -528,8 +589,15 @@ def render_html(data: ReportData) -> str:
                     f"{_e(m.failure)}. Nothing of the claimed coverage is realised "
                     "(realised coverage 0 %).</div>")
     text, cls = headline(m)
-    body.append(f'<div class="headline {cls}" id="headline">{text}</div>')
+    inspection = inspection_headline(m)
+    if inspection is not None and m.inspection["headline"] == "inspection":
+        body.append(f'<div class="headline {inspection[1]}" id="headline">{inspection[0]}'
+                    f'</div><p id="reconstruction-headline">{text}</p>')
+    else:
+        body.append(f'<div class="headline {cls}" id="headline">{text}</div>')
     body.append(_cards(m))
+    if m.inspection:
+        body.append(_chain(m))
     body.append("<h2>Claimed vs realised</h2>" + _confusion_table(m))
     ids = list(m.claimed_not_realised_ids or [])
     if ids:

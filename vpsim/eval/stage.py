@@ -12,7 +12,16 @@ ground-truth target (the metrics, and how nearest-surface distances are found:
   surface samples are assigned to the patch with the nearest point on patches.ply;
 - observing images: registered images whose SfM track points lie on the patch;
 - camera poses: registered cameras (sparse/, world frame) against the true poses the flight
-  recorded in captures.json.
+  recorded in captures.json;
+- the inspection chain: *flown claimed* = the plan's claim recomputed over the viewpoints
+  actually captured, at their true poses, with the planner's own visibility model
+  (vpsim.plan.visibility; requirement counts as the plan counts them); *inspected* = shown,
+  unoccluded, in >= gamma captured images (the renderer's segmentation and depth per patch,
+  vpsim.fly.patch_pixels: at least MIN_PIXELS pixels and MIN_SHARE of the patch's projected
+  area) at a GSD no coarser than the plan's asked GSD (without one: the GSD at FOD max) and
+  within its incidence limit. The chain claimed -> flown -> inspected -> realised says which
+  link lost the claimed patches (for gamma = 1 the headline is inspection, for gamma >= 2
+  reconstruction).
 
 Crop (the region of interest, decided before any metric): a reconstructed point is dropped when
 it lies outside the target's bounding box grown by tau on every side, or when it is ground: below
@@ -43,15 +52,19 @@ import numpy as np
 import trimesh
 
 from vpsim.core import artifacts
+from vpsim.core.camera import Intrinsics, camera_centre
 from vpsim.core.errors import InputError
 from vpsim.core.records import CapturesRecord, MetricsRecord, PlanRecord, ReconSummary, SceneRecord
 from vpsim.eval.metrics import (
     DENSE_SAMPLES,
     SurfaceIndex,
+    capture_geometry,
     confusion,
     crop,
     distances,
     distances_in_box,
+    image_inspection,
+    inspection_chain,
     observing_image_counts,
     pose_errors,
     precision_curve,
@@ -59,20 +72,27 @@ from vpsim.eval.metrics import (
     realised_shares,
     surface_samples,
 )
+from vpsim.fly.patch_pixels import read_patch_pixels
+from vpsim.plan.cover import CoverProblem
+from vpsim.plan.pairs import PairRule
+from vpsim.plan.visibility import Constraints, PatchArrays, VisibilityModel, visibility_matrix
 from vpsim.recon.model import SparseModel, load_sparse_model, read_points_ply
 from vpsim.scene.exterior import ground_faces
 
 log = logging.getLogger(__name__)
 
-EVAL_ALGORITHM_VERSION = 1
+EVAL_ALGORITHM_VERSION = 2
 TAU_FRACTION = 0.005  # default tau: 0.5 % of the target's bounding-box diagonal
 CURVE_FRACTIONS = (0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02)
 REALISED_SHARE = 0.5  # a patch is realised when this share of its surface is reconstructed
+MIN_PIXELS = 9  # an image shows a patch with at least this many of its pixels (3 x 3) ...
+MIN_SHARE = 0.5  # ... making at least this share of its projected area (the rest occluded)
 SURFACE_SAMPLES = 200_000
 MAX_POINTS = 400_000  # larger clouds are subsampled (seeded) before any metric
 PATCH_COLUMNS = ["patch_id", "centroid_x", "centroid_y", "centroid_z", "area_m2",
                  "claimed_views", "claimed", "n_samples", "realised_share", "realised",
-                 "observing_images"]
+                 "observing_images", "flown_claimed_views", "flown_claimed", "image_views",
+                 "inspected_views", "inspected"]
 
 
 # -- the steps' results ---------------------------------------------------------------------
@@ -158,6 +178,21 @@ class _Patches:
 
 
 @dataclass(frozen=True)
+class _Inspection:
+    """Per patch: the claim over the flown viewpoints and what the images showed (None: not
+    measured, ``note`` says why); the chain of :func:`inspection_chain`."""
+
+    flown_views: np.ndarray | None  # (P,) requirement counts of the captured views, true poses
+    flown: np.ndarray | None  # (P,) bool, flown_views >= gamma
+    image_views: np.ndarray | None  # (P,) images showing the patch
+    inspected_views: np.ndarray | None  # (P,) images inspecting it
+    inspected: np.ndarray | None  # (P,) bool, inspected_views >= gamma
+    gsd_limit_mm: float | None  # the GSD an image must reach
+    chain: dict
+    note: str | None
+
+
+@dataclass(frozen=True)
 class _Cameras:
     """The sparse model against the flight: observing images, registration, pose errors."""
 
@@ -180,6 +215,7 @@ class _Results:
     points: _Points
     patches: _Patches
     cameras: _Cameras
+    inspection: _Inspection
     failure: str | None  # the reconstruction's, or no point near the target
 
 
@@ -213,7 +249,9 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
     patches = _patch_metrics(inputs, data, surface, points)
     with _timed(timings, "sparse"):
         cameras = _camera_metrics(inputs, data, surface, failure)
-    results = _Results(inputs, data, surface, points, patches, cameras, failure)
+    with _timed(timings, "inspection"):
+        inspection = _inspection(inputs, data, patches)
+    results = _Results(inputs, data, surface, points, patches, cameras, inspection, failure)
     metrics = _metrics_record(results, input_hash, timings)
     if surface.spacing > data.tau / 2:
         log.warning("surface samples %.3g m apart on average, coarse for tau = %.3g m",
@@ -480,6 +518,104 @@ def _image_records(summary: ReconSummary, captures: CapturesRecord | None,
     return records, np.asarray(pos, float), np.asarray(rot, float)
 
 
+# -- the inspection chain ---------------------------------------------------------------------
+
+def _inspection(inputs: EvalInputs, data: _Data, patches: _Patches) -> _Inspection:
+    """The claim over the flown viewpoints and the images' inspection, per patch, and the
+    chain from the claim to the reconstruction."""
+    plan, captures, gamma = inputs.plan, data.captures, inputs.gamma
+    note = None
+    poses = _true_poses(captures)
+    if poses is None or plan.camera is None or plan.constraints is None:
+        note = ("no flight record with true poses" if poses is None else
+                "plan.json has no camera or constraints")
+        return _Inspection(None, None, None, None, None, None,
+                           inspection_chain(patches.claimed, None, None, patches.realised), note)
+    rotations, translations = poses
+    flown_views = _flown_claim(plan, data, rotations, translations, gamma)
+    flown = flown_views >= gamma
+    image_views = inspected_views = inspected = limit = None
+    if all(c.patches for c in captures.captures) and captures.camera is not None:
+        image_views, inspected_views, limit = _image_inspection(
+            inputs, data, captures, rotations, translations)
+        inspected = inspected_views >= gamma
+    else:
+        note = "the flight did not record the patches its images show (flown before FLY 2)"
+    chain = inspection_chain(patches.claimed, flown, inspected, patches.realised)
+    return _Inspection(flown_views, flown, image_views, inspected_views, inspected, limit,
+                       chain, note)
+
+
+def _true_poses(captures: CapturesRecord | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The true ``cam_from_world`` of every capture, R (C, 3, 3) and t (C, 3); None without a
+    flight record or when a capture lacks its true pose."""
+    if captures is None:
+        return None
+    poses = [(c.actual or {}).get("cam_from_world") for c in captures.captures]
+    if not all(poses):
+        return None
+    rotations = np.array([pose["R"] for pose in poses], dtype=np.float64).reshape(-1, 3, 3)
+    translations = np.array([pose["t"] for pose in poses], dtype=np.float64).reshape(-1, 3)
+    return rotations, translations
+
+
+def _intrinsics(camera: dict) -> Intrinsics:
+    """The pinhole camera of a record's "camera" block."""
+    return Intrinsics(*(camera[k] for k in ("width", "height", "fx", "fy", "cx", "cy")))
+
+
+def _constraints(plan: PlanRecord) -> Constraints:
+    """The planner's sensor constraints as plan.json records them."""
+    c = plan.constraints
+    return Constraints(float(c["fod_min_m"]), float(c["fod_max_m"]),
+                       float(np.radians(c["max_incidence_deg"])))
+
+
+def _flown_claim(plan: PlanRecord, data: _Data, rotations: np.ndarray,
+                 translations: np.ndarray, gamma: int) -> np.ndarray:
+    """Per patch (P,): the plan's requirement count over the captured views at their true
+    poses (R (C, 3, 3), t (C, 3)), by the planner's visibility model and its rule (views, or
+    paired views when the plan asked for triangulation pairs). Zero roll about the true
+    optical axis: the gimbal holds the roll at zero."""
+    corners = np.asarray(data.patches.triangles, dtype=np.float64)
+    patch_arrays = PatchArrays.from_corners(corners)
+    if len(rotations) == 0:
+        return np.zeros(len(corners), dtype=np.int64)
+    model = VisibilityModel(data.target, patch_arrays, _intrinsics(plan.camera),
+                            _constraints(plan))
+    positions = camera_centre(rotations, translations)
+    csr = visibility_matrix(positions, rotations[:, 2], patch_arrays, model.intrinsics,
+                            model.constraints, model.occluder)
+    requirement = plan.requirement or {}
+    angle = requirement.get("triangulation_angle_deg")
+    rule = (PairRule.from_geometry(csr, positions, patch_arrays.centroids, tuple(angle))
+            if requirement.get("kind") == "triangulation" and angle else None)
+    return CoverProblem(csr, gamma, rule).counts(np.arange(len(positions)))
+
+
+def _image_inspection(inputs: EvalInputs, data: _Data, captures: CapturesRecord,
+                      rotations: np.ndarray, translations: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Per patch: the images showing it (P,) and inspecting it (P,), and the GSD limit
+    (mm/px): the plan's asked GSD, else the GSD at FOD max, with the images' focal length."""
+    corners = np.asarray(data.patches.triangles, dtype=np.float64)
+    intrinsics = _intrinsics(captures.camera)
+    focal = min(intrinsics.fx, intrinsics.fy)
+    constraints = _constraints(inputs.plan)
+    asked = inputs.plan.constraints.get("gsd_mm")
+    limit = float(asked) if asked is not None else constraints.fod_max_m * 1000.0 / focal
+    c, n = len(captures.captures), len(corners)
+    pixels, area, distance, cos_incidence = (np.zeros((c, n)) for _ in range(4))
+    for i, capture in enumerate(captures.captures):
+        pixels[i] = read_patch_pixels(inputs.flight_dir / capture.patches, n)
+        area[i], distance[i], cos_incidence[i] = capture_geometry(
+            corners, rotations[i], translations[i], intrinsics)
+    shown, inspected = image_inspection(pixels, area, distance * 1000.0 / focal, cos_incidence,
+                                        limit, float(np.cos(constraints.max_incidence_rad)),
+                                        MIN_PIXELS, MIN_SHARE)
+    return shown, inspected, limit
+
+
 # -- the record and the files -----------------------------------------------------------------
 
 def _metrics_record(r: _Results, input_hash: str, timings: dict[str, float]) -> MetricsRecord:
@@ -504,6 +640,9 @@ def _metrics_record(r: _Results, input_hash: str, timings: dict[str, float]) -> 
         failure=r.failure,
         claimed_coverage=float(patches.claimed.mean()) if n_patches else 0.0,
         plan_coverage=plan.coverage,
+        flown_claimed_coverage=_share(r.inspection.flown),
+        inspected_coverage=_share(r.inspection.inspected),
+        inspection=_inspection_record(r),
         realised_coverage=float(patches.realised.mean()) if n_patches else 0.0,
         realised_share_threshold=REALISED_SHARE,
         n_images=cameras.n_images,
@@ -539,6 +678,36 @@ def _metrics_record(r: _Results, input_hash: str, timings: dict[str, float]) -> 
                         "skipped": captures.skipped if captures is not None else []},
         timings_s=timings,
     )
+
+
+def _share(flags: np.ndarray | None) -> float | None:
+    """The share of True in ``flags`` (P,) bool; None when not measured."""
+    return None if flags is None else float(flags.mean()) if len(flags) else 0.0
+
+
+def _inspection_record(r: _Results) -> dict[str, Any]:
+    """metrics.json's "inspection": the chain, what each link lost, and the definitions."""
+    ins = r.inspection
+    constraints = r.inputs.plan.constraints or {}
+    return {
+        "headline": "inspection" if r.inputs.gamma == 1 else "reconstruction",
+        "chain": {k: ins.chain[k] for k in ("claimed", "flown", "inspected", "realised")},
+        "lost": ins.chain["lost"],
+        "lost_ids": ins.chain["lost_ids"],
+        "gsd_limit_mm": ins.gsd_limit_mm,
+        "gsd_limit": "the plan's asked GSD" if constraints.get("gsd_mm") is not None
+        else "the GSD at the plan's FOD max",
+        "max_incidence_deg": constraints.get("max_incidence_deg"),
+        "min_pixels": MIN_PIXELS,
+        "min_share": MIN_SHARE,
+        "flown_definition": "the plan's requirement counts over the captured viewpoints at "
+                            "their true poses, the planner's visibility model",
+        "inspected_definition": "shown in >= gamma captured images (>= min_pixels pixels of "
+                                "the patch, unoccluded in the renderer's segmentation and "
+                                "depth, and >= min_share of its projected area) at a GSD "
+                                "<= gsd_limit_mm and an incidence <= max_incidence_deg",
+        "note": ins.note,
+    }
 
 
 def _points_record(r: _Results) -> dict[str, Any]:
@@ -577,7 +746,7 @@ def _write_patches_and_report(r: _Results, metrics: MetricsRecord) -> None:
     from vpsim.eval.report import ReportData, write_report
 
     inputs, data, patches, cameras = r.inputs, r.data, r.patches, r.cameras
-    rows = _patch_rows(data.patches, inputs.counts, patches, cameras.observing)
+    rows = _patch_rows(data.patches, inputs.counts, patches, cameras.observing, r.inspection)
     artifacts.write_bytes(inputs.out_dir / "patches.csv", _csv_bytes(rows))
     report = ReportData(
         metrics=metrics, patch_corners=np.asarray(data.patches.triangles),
@@ -599,15 +768,19 @@ def write_metrics(inputs: EvalInputs, metrics: MetricsRecord) -> Path:
 
 
 def _patch_rows(mesh: trimesh.Trimesh, counts: np.ndarray, patches: _Patches,
-                observing: np.ndarray | None) -> list[dict]:
-    """patches.csv's rows (PATCH_COLUMNS), one per patch of ``mesh``."""
+                observing: np.ndarray | None, inspection: _Inspection) -> list[dict]:
+    """patches.csv's rows (PATCH_COLUMNS), one per patch of ``mesh`` (None: not measured)."""
     area = np.asarray(mesh.area_faces)
     centroids = patches.centroids
+    measured = {"observing_images": observing, "flown_claimed_views": inspection.flown_views,
+                "flown_claimed": inspection.flown, "image_views": inspection.image_views,
+                "inspected_views": inspection.inspected_views,
+                "inspected": inspection.inspected}
     return [{"patch_id": i, "centroid_x": centroids[i, 0], "centroid_y": centroids[i, 1],
              "centroid_z": centroids[i, 2], "area_m2": area[i], "claimed_views": int(counts[i]),
              "claimed": bool(patches.claimed[i]), "n_samples": int(patches.n_samples[i]),
              "realised_share": float(patches.share[i]), "realised": bool(patches.realised[i]),
-             "observing_images": int(observing[i]) if observing is not None else None}
+             **{k: None if v is None else v[i].item() for k, v in measured.items()}}
             for i in range(len(counts))]
 
 
