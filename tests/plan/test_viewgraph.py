@@ -116,3 +116,15 @@ def test_the_bridge_is_the_best_over_all_candidates_with_three_components():
     expected = int(np.lexsort((np.arange(12), -size, -count))[0])
     repaired = connect_views(problem, rows, k)
     assert repaired.added == [expected] == [11] and repaired.connected
+
+
+def test_a_view_seeing_fewer_than_k_patches_joins_by_sharing_most_of_what_it_sees():
+    # k = 8: view 4 sees 10-16 (7 patches) and shares 6 (>= 3/4 of 7) with view 2 (10-19);
+    # view 5 sees 0-2 and 10-14 (8 = k patches): it needs all 8 shared, and shares 5 with
+    # view 2; view 6 sees 3 patches (under k / 2): it joins nothing, though view 2 sees them
+    problem = two_islands({2: range(11, 20), 4: range(10, 17), 5: [0, 1, 2, *range(10, 15)],
+                           6: range(12, 15)}, 7)
+    graph = view_graph(problem, np.array([0, 2, 4, 5, 6]), k=8)
+    assert graph.need[1, 2] == 6 and graph.need[1, 3] == 8 and graph.need[1, 4] == 8
+    assert graph.edges() == [[1, 2, 6]]
+    assert graph.labels.tolist() == [1, 0, 0, 2, 3]

@@ -4,7 +4,10 @@ Incremental SfM registers an image only through matches with images already in t
 plan whose images fall into groups that share no features reconstructs as several models (or
 one, with the rest unregistered). Two selected views are *joined* when they share at least k
 patches that both see at a usable angle: their rays (patch centroid -> camera centre) differ
-by an angle within the triangulation range [lo, hi] (any angle when the plan has no range).
+by an angle within the triangulation range [lo, hi] (any angle when the plan has no range). A
+view that sees fewer than k patches at all (a close-up into a recess of a building: a patch
+there is many square metres of texture) is joined by sharing three quarters of what it sees
+(and at least half of k) with the other.
 :func:`connect_views` adds candidate views until the joined views form one graph.
 
 Arrays: rows index the visibility matrix A (M, N) of a :class:`vpsim.plan.cover.CoverProblem`; a
@@ -26,18 +29,22 @@ from vpsim.plan.cover import CoverProblem
 log = logging.getLogger(__name__)
 
 DEFINITION = ("views i, j are joined when they share >= k patches that both see along rays "
-              "(patch centroid -> camera centre) at an angle within the triangulation range")
+              "(patch centroid -> camera centre) at an angle within the triangulation range; "
+              "a view seeing n < k patches (n >= k / 2) when they share >= max(k / 2, 3 n / 4)")
+SMALL_VIEW_SHARE = 0.75  # of its patches a view seeing fewer than k must share to be joined
 MAX_FRONTIER = 300  # candidates tried as the first of two views bridging components
 
 
 @dataclass
 class ViewGraph:
-    """Shared patches (K, K) of a selection ``rows`` (K,), its edges (i < j, shared >= k,
-    as positions in ``rows``) and component labels (K,)."""
+    """Shared patches (K, K) of a selection ``rows`` (K,), how many each pair must share to be
+    joined (K, K: see ``need``), its edges (i < j, joined, as positions in ``rows``) and
+    component labels (K,)."""
 
     rows: np.ndarray
     shared: np.ndarray
     k: int
+    need: np.ndarray
     labels: np.ndarray
     added: list[int] = field(default_factory=list)
     connected: bool = True
@@ -49,7 +56,7 @@ class ViewGraph:
 
     def edges(self) -> list[list[int]]:
         """[[i, j, shared], ...] for i < j (positions in ``rows``), joined pairs only."""
-        i, j = np.nonzero(np.triu(self.shared >= self.k, 1))
+        i, j = np.nonzero(np.triu(self.shared >= self.need, 1))
         return [[int(a), int(b), int(self.shared[a, b])] for a, b in zip(i, j, strict=True)]
 
     def to_json(self, angle_deg: tuple[float, float] | None, repaired: bool,
@@ -116,14 +123,28 @@ def candidate_shared(problem: CoverProblem, rows: np.ndarray,
     return out.reshape(c, k)
 
 
+def need(problem: CoverProblem, rows: np.ndarray, others: np.ndarray, k: int) -> np.ndarray:
+    """(R, O) how many patches each of ``rows`` (R,) must share with each of ``others`` (O,)
+    to be joined: k; when the one of the two seeing fewer patches sees fewer than k, but at
+    least half of k, SMALL_VIEW_SHARE of what it sees (at least half of k): a view of one or
+    two patches bridges nothing."""
+    seen = np.diff(problem.csr.indptr)
+    rows, others = np.asarray(rows, dtype=np.int64), np.asarray(others, dtype=np.int64)
+    fewer = np.minimum.outer(seen[rows], seen[others])
+    half = (k + 1) // 2
+    small = np.maximum(half, np.ceil(SMALL_VIEW_SHARE * fewer).astype(np.int64))
+    return np.where((fewer >= half) & (fewer < k), np.minimum(k, small), k)
+
+
 def view_graph(problem: CoverProblem, rows: np.ndarray, k: int) -> ViewGraph:
     """The view graph of the selection ``rows`` (K,) with threshold ``k`` shared patches."""
     rows = np.asarray(rows, dtype=np.int64)
     shared = shared_patches(problem, rows)
+    required = need(problem, rows, rows, k)
     if len(rows) == 0:
-        return ViewGraph(rows, shared, k, np.zeros(0, dtype=np.int64))
-    _, labels = connected_components(sp.csr_matrix(shared >= k), directed=False)
-    return ViewGraph(rows, shared, k, _ordered_labels(labels))
+        return ViewGraph(rows, shared, k, required, np.zeros(0, dtype=np.int64))
+    _, labels = connected_components(sp.csr_matrix(shared >= required), directed=False)
+    return ViewGraph(rows, shared, k, required, _ordered_labels(labels))
 
 
 def _ordered_labels(labels: np.ndarray) -> np.ndarray:
@@ -167,7 +188,8 @@ def connect_views(problem: CoverProblem, rows: np.ndarray, k: int,
         if not step:
             graph.connected = False
             graph.note = (f"{graph.n_components} components: no candidate (or two) joins "
-                          f"any of them to another with >= {k} shared patches")
+                          f"any of them to another (>= {k} shared patches, or 3/4 of what a "
+                          f"view seeing fewer sees)")
             return graph
         rows.extend(step)
         added.extend(step)
@@ -189,7 +211,8 @@ def _bridge(problem: CoverProblem, graph: ViewGraph, k: int,
     _join(problem, graph, k, columns, ~big, joined)
     near = np.flatnonzero(joined[:, 1:].any(axis=1))
     rows = graph.rows[big]
-    joined[near, 0] = (candidate_shared(problem, rows, near) >= k).any(axis=1)
+    joined[near, 0] = (candidate_shared(problem, rows, near)
+                       >= need(problem, near, rows, k)).any(axis=1)
     joined[graph.rows] = False
     sizes = np.bincount(graph.labels, minlength=n_comp)
     count = joined.sum(axis=1)
@@ -208,7 +231,8 @@ def _bridge(problem: CoverProblem, graph: ViewGraph, k: int,
         strength = links[first][:, graph.labels == comp].sum(axis=1)
         first = first[np.lexsort((first, -strength))][:MAX_FRONTIER]
         between = candidate_shared(problem, first, others)  # (others, first)
-        if between.max(initial=0) < k:
+        between = np.where(between >= need(problem, others, first, k), between, -1)
+        if between.max(initial=-1) < 0:
             continue
         o, f = np.unravel_index(np.argmax(between), between.shape)  # first max: lowest rows
         return [int(first[f]), int(others[o])]
@@ -228,7 +252,8 @@ def _join(problem: CoverProblem, graph: ViewGraph, k: int, columns: dict[int, np
                            strict=True))
     links = np.zeros((m, len(graph.rows)), dtype=bool)
     for i in np.flatnonzero(which):
-        links[:, i] = columns[int(graph.rows[i])] >= k
+        row = graph.rows[i : i + 1]
+        links[:, i] = columns[int(row[0])] >= need(problem, np.arange(m), row, k)[:, 0]
     links[graph.rows] = False
     for c in np.unique(graph.labels[which]):
         joined[:, c] = links[:, graph.labels == c].any(axis=1)
