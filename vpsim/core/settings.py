@@ -130,6 +130,8 @@ class PlanSettings:
     gsd_mm: float | None = None  # desired GSD (mm/px): FOD max becomes
     #                                min(FOD max, GSD x focal px) (vpsim.plan.gsd)
     min_altitude_m: float = 0.3  # the lowest a camera drone holds its camera (Phantom-class)
+    safety_margin_m: float | None = None  # clearance a flight keeps from the target; None:
+    #                                       0.8 x FOD min (candidates closer are moved/dropped)
     iterations: int = 3
     candidates_per_iteration: int = 1500
     direction_noise: float = 0.1  # std dev of the Gaussian added to the unit direction (Eq. 4)
@@ -193,6 +195,10 @@ class PlanSettings:
         if self.gsd_mm is not None and not (_finite(self.gsd_mm) and self.gsd_mm > 0):
             raise InputError(f"GSD must be a positive number of mm per pixel, not "
                              f"{self.gsd_mm}", source)
+        if self.safety_margin_m is not None and not (_finite(self.safety_margin_m)
+                                                     and self.safety_margin_m >= 0):
+            raise InputError(f"safety margin must be a non-negative number of metres, not "
+                             f"{self.safety_margin_m}", source)
         if not (0 < self.max_incidence_deg <= 90):
             raise InputError(f"viewing angle must be in (0, 90] degrees, not "
                              f"{self.max_incidence_deg}", source)

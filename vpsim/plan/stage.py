@@ -41,6 +41,7 @@ from vpsim.plan.cover import (
 )
 from vpsim.plan.cover_record import cover_record
 from vpsim.plan.directions import potential_directions
+from vpsim.plan.flyable import FlightSpace, safety_margin
 from vpsim.plan.greedy import greedy_cover
 from vpsim.plan.gsd import achieved_gsd, focal_px, gsd_record, stand_off_settings
 from vpsim.plan.ilp import ilp_multicover
@@ -58,7 +59,7 @@ from vpsim.scene.remesh import decimate
 
 log = logging.getLogger(__name__)
 
-PLAN_ALGORITHM_VERSION = 4  # bump when the planner's output for the same inputs changes
+PLAN_ALGORITHM_VERSION = 5  # bump when the planner's output for the same inputs changes
 SOLID_PROXY_FACES = 8_000
 
 
@@ -126,8 +127,9 @@ class Planner:
         self.settings = settings
         self.constraints = plan_constraints(settings)
         self.model = VisibilityModel(target, patches, intrinsics, self.constraints)
-        self.timings = {"candidates": 0.0, "visibility": 0.0, "cover": 0.0}
+        self.timings = {"candidates": 0.0, "flyability": 0.0, "visibility": 0.0, "cover": 0.0}
         self._space: SamplingSpace | None = None
+        self._flight: FlightSpace | None = None
         self._problem: tuple[sp.csr_matrix, np.ndarray | None, CoverProblem] | None = None
 
     @property
@@ -235,6 +237,18 @@ class Planner:
     def _timed(self, key: str, start: float) -> None:
         self.timings[key] += time.perf_counter() - start
 
+    def flyable(self, positions: np.ndarray, directions: np.ndarray, extent: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """The candidates (M, 3) a flight reaches, moved or dropped
+        (:meth:`vpsim.plan.flyable.FlightSpace.keep`); the airspace is made at the first call,
+        over the box of ``extent`` (K, 3) m, which must hold every candidate of the plan."""
+        start = time.perf_counter()
+        if self._flight is None:
+            self._flight = FlightSpace.around(self.target, extent, self.settings)
+        kept = self._flight.keep(positions, directions)
+        self._timed("flyability", start)
+        return kept
+
     # -- methods --------------------------------------------------------------------------
     def run(self) -> PlanResult:
         method = {"sampling": self.sampling, "offset": self.offset, "sphere": self.sphere}
@@ -247,6 +261,8 @@ class Planner:
         start = time.perf_counter()
         space = self.space
         self._timed("candidates", start)
+        extent = space.origin + space.pitch * np.array([space.voxels.min(axis=0),
+                                                        space.voxels.max(axis=0) + 1])
         radius = s.attraction_radius_m or s.fod_max_m
         threshold = s.undercovered_below or 2 * s.gamma
         candidates = Candidates.empty()
@@ -267,6 +283,7 @@ class Planner:
             directions = potential_directions(positions, self.patches.centroids[attract],
                                               radius, s.direction_noise, rng)
             self._timed("candidates", start)
+            positions, directions = self.flyable(positions, directions, extent)
             candidates.extend(positions, directions, iteration)
             matrix = sp.vstack([matrix, self.visibility(positions, directions)], format="csr")
             result = self.cover(matrix, candidates.positions)
@@ -337,6 +354,7 @@ class Planner:
 
     def _single_round(self, positions: np.ndarray, directions: np.ndarray,
                       extra: dict) -> PlanResult:
+        positions, directions = self.flyable(positions, directions, positions)
         candidates = Candidates.empty()
         candidates.extend(positions, directions, 0)
         matrix = self.visibility(positions, directions)
@@ -350,6 +368,9 @@ class Planner:
                 history: list[dict], extra: dict) -> PlanResult:
         result, record, graph, warnings = self.final_cover(matrix, candidates.positions, result)
         extra = {**extra, "cover": record}
+        if self._flight is not None:
+            extra["flyability"] = self._flight.record()
+            warnings += self._flight.warnings()
         if matrix.nnz == 0:
             warnings.insert(0, "no candidate viewpoint sees any patch: the target cannot be "
                                "covered under these constraints (coverage 0)")
@@ -446,7 +467,8 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
         "camera": intrinsics.to_json(),
         "constraints": {"fod_min_m": settings.fod_min_m, "fod_max_m": settings.fod_max_m,
                         "max_incidence_deg": settings.max_incidence_deg,
-                        "min_altitude_m": settings.min_altitude_m, "gsd_mm": settings.gsd_mm},
+                        "min_altitude_m": settings.min_altitude_m, "gsd_mm": settings.gsd_mm,
+                        "safety_margin_m": safety_margin(settings)},
         "visibility_model": {
             "fov": "all three patch corners project inside the image",
             "fod": "Euclidean camera-to-centroid distance within [fod_min, fod_max]",

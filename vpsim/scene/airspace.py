@@ -16,6 +16,7 @@ route can reach from there (the free-space component of the take-off climb).
 
 from __future__ import annotations
 
+import functools
 import heapq
 import itertools
 import logging
@@ -160,6 +161,15 @@ class ObstacleMap:
             log.info("obstacle map: %d enclosed cavities are free space", len(opened))
 
     # -- queries ----------------------------------------------------------------------------
+
+    @functools.cached_property
+    def open_labels(self) -> np.ndarray:
+        """The labels (sorted) of the free-node components that reach the grid's sides or
+        top: the open air around the target (an enclosed courtyard's nodes are not)."""
+        labels = self.labels
+        rim = [labels[0], labels[-1], labels[:, 0], labels[:, -1], labels[:, :, -1]]
+        found = np.unique(np.concatenate([face.ravel() for face in rim]))
+        return found[found > 0]
 
     def clearance(self, points: np.ndarray, decide: float | np.ndarray | None = None
                   ) -> np.ndarray:
@@ -411,8 +421,9 @@ def takeoff_point(target: trimesh.Trimesh, obstacle: ObstacleMap,
     viewpoints' centroid (when the centroid sits over the centre: towards the first viewpoint,
     else +x), the first spot whose vertical column from the ground up to the climb height
     (max(min altitude, safety margin) plus a voxel) has a clearance of at least the safety
-    margin plus two voxels: the closest such ground spot outside the target's footprint on
-    the side facing the viewpoints.
+    margin plus two voxels and whose climb point (``climb_point``) snaps to the open air
+    (``ObstacleMap.open_labels``: not an enclosed courtyard): the closest such ground spot
+    outside the target's footprint on the side facing the viewpoints.
     """
     viewpoints = np.asarray(viewpoints, dtype=np.float64).reshape(-1, 3)
     tb = np.asarray(target.bounds, dtype=np.float64)
@@ -435,8 +446,11 @@ def takeoff_point(target: trimesh.Trimesh, obstacle: ObstacleMap,
         xy = centre + r * direction
         pts = np.column_stack([np.full(len(column), xy[0]), np.full(len(column), xy[1]),
                                column])
-        if np.all(obstacle.clearance(pts) >= need):
-            return np.array([xy[0], xy[1], 0.0])
+        spot = np.array([xy[0], xy[1], 0.0])
+        if np.all(obstacle.clearance(pts) >= need) and np.isin(
+                [lab for _, lab, _ in obstacle.snap_candidates(climb_point(obstacle, spot))],
+                obstacle.open_labels).any():
+            return spot
     raise ValueError("no free take-off spot found beside the target")
 
 

@@ -1,0 +1,122 @@
+"""Flyable candidates: the planner keeps only viewpoints the flight can reach, in the airspace
+the flight uses (:mod:`vpsim.scene.airspace`: the same safety margin, minimum height, box and
+take-off point, so ``vpsim fly`` neither skips nor fails to reach a planned viewpoint).
+
+A candidate inside the safety margin or below the minimum height is *moved* when a short push
+frees it: back along its viewing direction (away from what it looks at; for the offset
+baseline that is outward along the patch normal) by the margin it lacks plus a voxel, and up
+to the minimum height, each push at most one safety margin long; the moved position is checked
+again. The others, and every candidate the take-off point's free space does not reach
+(``airspace.reachable``: a courtyard under a roof, a pocket behind a gap narrower than the
+margin), are *dropped*, before the visibility matrix and the cover.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from vpsim.core.settings import PlanSettings
+from vpsim.scene.airspace import (
+    ObstacleMap,
+    airspace_box,
+    climb_point,
+    reachable,
+    takeoff_point,
+)
+
+log = logging.getLogger(__name__)
+
+PUSH_RULE = ("back along the viewing direction by the margin lacking plus a voxel, and up to "
+             "the minimum height, at most one safety margin each; checked again")
+REASONS = ("within_margin", "below_min_altitude", "unreachable")
+
+
+def safety_margin(settings: PlanSettings) -> float:
+    """The clearance (m) kept from the target: the settings', by default 0.8 x FOD min (what
+    ``vpsim fly`` keeps)."""
+    return (settings.safety_margin_m if settings.safety_margin_m is not None
+            else 0.8 * settings.fod_min_m)
+
+
+@dataclass
+class FlightSpace:
+    """The airspace a plan's candidates are checked in: its ``obstacle`` map over ``box``
+    (2, 3) m, the ``takeoff`` spot (3,) m and the ``climb`` point (3,) m above it; ``moved``
+    and ``dropped`` count candidates by reason (``REASONS``), ``checked`` all of them."""
+
+    obstacle: ObstacleMap
+    box: np.ndarray
+    takeoff: np.ndarray
+    climb: np.ndarray
+    checked: int = 0
+    moved: dict[str, int] = field(default_factory=lambda: dict.fromkeys(REASONS[:2], 0))
+    dropped: dict[str, int] = field(default_factory=lambda: dict.fromkeys(REASONS, 0))
+
+    @classmethod
+    def around(cls, target: trimesh.Trimesh, points: np.ndarray, settings: PlanSettings
+               ) -> FlightSpace:
+        """The airspace of a flight among ``points`` (K, 3) m (every candidate lies in their
+        box), taking off beside the target towards them. ValueError when there is no free
+        take-off spot."""
+        margin = safety_margin(settings)
+        box = airspace_box(target.bounds, points, margin)
+        obstacle = ObstacleMap(target, box, margin, settings.min_altitude_m)
+        takeoff = takeoff_point(target, obstacle, points)
+        return cls(obstacle, box, takeoff, climb_point(obstacle, takeoff))
+
+    def keep(self, positions: np.ndarray, directions: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """The flyable candidates of ``positions`` (M, 3) m looking along ``directions``
+        (M, 3): (M', 3) positions (moved where pushed) and their directions, in order."""
+        positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        directions = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        obstacle = self.obstacle
+        push = ~obstacle.is_free(positions)
+        low = positions[:, 2] < obstacle.min_altitude_m
+        moved = positions.copy()
+        moved[push] = self._pushed(positions[push], directions[push])
+        free = ~push
+        free[push] = obstacle.is_free(moved[push])
+        ok = reachable(obstacle, self.climb, moved)
+        self.checked += len(positions)
+        for reason, where in (("within_margin", ~low), ("below_min_altitude", low)):
+            self.moved[reason] += int((push & ok & where).sum())
+            self.dropped[reason] += int((~free & where).sum())
+        self.dropped["unreachable"] += int((free & ~ok).sum())
+        return moved[ok], directions[ok]
+
+    def _pushed(self, points: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """``points`` (K, 3) pushed by the rule of the module docstring (unchanged where the
+        push would be longer than a safety margin, or the point is inside the target)."""
+        obstacle = self.obstacle
+        margin, floor = obstacle.safety_margin_m, obstacle.min_altitude_m
+        clearance = obstacle.clearance(points, margin)
+        back = np.where(clearance < margin, margin - clearance + obstacle.pitch, 0.0)
+        short = (clearance > 0) & (back <= margin) & (floor - points[:, 2] <= margin)
+        out = points.copy()
+        out[short] -= back[short, None] * directions[short]
+        out[short, 2] = np.maximum(out[short, 2], floor)
+        return out
+
+    def record(self) -> dict:
+        """plan.json's details.flyability: the limits, box and take-off the flight reuses,
+        and the counts."""
+        return {"safety_margin_m": self.obstacle.safety_margin_m,
+                "min_altitude_m": self.obstacle.min_altitude_m, "box": self.box.tolist(),
+                "takeoff": self.takeoff.tolist(), "voxel_m": self.obstacle.pitch,
+                "checked": self.checked, "moved": dict(self.moved),
+                "dropped": dict(self.dropped), "push": PUSH_RULE}
+
+    def warnings(self) -> list[str]:
+        """A warning when candidates were dropped as unreachable (part of the space around
+        the target cannot be flown to)."""
+        n = self.dropped["unreachable"]
+        if not n:
+            return []
+        return [f"{n} of {self.checked} candidate viewpoints dropped: not reachable from the "
+                f"take-off point (enclosed, or behind gaps narrower than the safety margin "
+                f"of {self.obstacle.safety_margin_m:g} m)"]
