@@ -2,13 +2,13 @@
 
 Every pixel the segmentation buffer marks as the target is lifted to the surface point it
 shows (its metric depth times its ray, :func:`vpsim.fly.sim.render.pixel_rays`, through the
-true camera pose) and counted for the patch nearest that point: the nearest of a lattice of
-points on each patch (barycentric order ``LATTICE_ORDER``: corners, edges and interior, a
-spacing of 1 / ``LATTICE_ORDER`` of the patch's edges), so a point near a patch's edge may go
-to its neighbour. This is the patch assignment of the evaluation's surface samples (nearest
-patch of patches.ply), made on what the image shows: whatever the renderer drew in front of a
-patch (another part of the target, the ground, a body the plan did not know about) hides it,
-because its pixels show that instead.
+true camera pose) and counted for the patch nearest that point (exact point-triangle
+distances among the patches of its ``CANDIDATES`` nearest sample points, the centroids of the
+``SUBDIVISION``² triangles each patch splits into; a point whose candidates are all one patch
+goes to it without a distance). This is the patch assignment of the evaluation's surface
+samples (nearest patch of patches.ply), made on what the image shows: whatever the renderer
+drew in front of a patch (another part of the target, the ground, a body the plan did not know
+about) hides it, because its pixels show that instead.
 
 Per capture, ``patches/vp_NNNN.npy`` (beside images/ and masks/) holds the patches seen and
 their pixel counts: an (K, 2) int32 array of rows (patch id, pixels), ids ascending, only
@@ -21,12 +21,14 @@ import io
 from pathlib import Path
 
 import numpy as np
+import trimesh
 from scipy.spatial import cKDTree
 
 from vpsim.core import artifacts
 from vpsim.core.errors import InputError
 
-LATTICE_ORDER = 6  # lattice points per patch: (n + 1)(n + 2) / 2 = 28
+SUBDIVISION = 6  # sample points per patch: 36
+CANDIDATES = 4  # nearest sample points whose patches are candidates
 
 
 class PatchPixels:
@@ -34,10 +36,12 @@ class PatchPixels:
 
     def __init__(self, patch_corners: np.ndarray) -> None:
         corners = np.asarray(patch_corners, dtype=np.float64).reshape(-1, 3, 3)
-        n = LATTICE_ORDER
-        weights = np.array([(i, j, n - i - j) for i in range(n + 1) for j in range(n + 1 - i)],
-                           dtype=np.float64) / n
+        n = SUBDIVISION
+        ij = np.array([(i + o, j + o) for o, top in ((1 / 3, n - 1), (2 / 3, n - 2))
+                       for i in range(n) for j in range(n) if i + j <= top]) / n
+        weights = np.column_stack([ij, 1.0 - ij.sum(axis=1)])
         points = np.einsum("lk,pkd->pld", weights, corners).reshape(-1, 3)
+        self.corners = corners
         self.n_patches = len(corners)
         self.owner = np.repeat(np.arange(self.n_patches, dtype=np.int32), len(weights))
         self.tree = cKDTree(points) if len(points) else None
@@ -52,8 +56,18 @@ class PatchPixels:
             return np.zeros((0, 2), dtype=np.int32)
         camera = rays[target].astype(np.float64) * depth_m[target][:, None]
         world = (camera - np.asarray(translation, dtype=np.float64)) @ np.asarray(rotation)
-        _, nearest = self.tree.query(world)
-        pixels = np.bincount(self.owner[nearest], minlength=self.n_patches)
+        _, nearest = self.tree.query(world, k=min(CANDIDATES, len(self.owner)))
+        candidates = self.owner[nearest.reshape(len(world), -1)]
+        patch = candidates[:, 0].copy()
+        mixed = np.flatnonzero(np.any(candidates != candidates[:, :1], axis=1))
+        if len(mixed):
+            k = candidates.shape[1]
+            rows = np.repeat(mixed, k)
+            cols = candidates[mixed].ravel()
+            closest = trimesh.triangles.closest_point(self.corners[cols], world[rows])
+            distance = np.linalg.norm(closest - world[rows], axis=1).reshape(-1, k)
+            patch[mixed] = candidates[mixed, distance.argmin(axis=1)]
+        pixels = np.bincount(patch, minlength=self.n_patches)
         ids = np.flatnonzero(pixels)
         return np.stack([ids, pixels[ids]], axis=1).astype(np.int32)
 
