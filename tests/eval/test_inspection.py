@@ -4,6 +4,7 @@ at set poses, then the evaluation's chain."""
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pybullet
@@ -12,10 +13,10 @@ import trimesh
 
 from vpsim.core import artifacts
 from vpsim.core.camera import look_rotations
-from vpsim.core.records import CapturesRecord, SceneRecord
+from vpsim.core.records import CapturesRecord, PlanRecord, SceneRecord
 from vpsim.core.settings import FlySettings, SceneSettings
 from vpsim.eval.metrics import inspection_chain
-from vpsim.eval.stage import run_evaluation
+from vpsim.eval.stage import _flown_claim, run_evaluation
 from vpsim.fly.control import QuadParams
 from vpsim.fly.patch_pixels import read_patch_pixels
 from vpsim.fly.session import FlightSession, flight_outputs
@@ -168,6 +169,19 @@ def test_inspection_chain_counts_each_link_on_the_survivors_of_the_last() -> Non
     unmeasured = inspection_chain(claimed, flown, None, realised)
     assert unmeasured["inspected"] is None and unmeasured["lost"]["not_inspected"] is None
     assert unmeasured["realised"] == 2 and unmeasured["lost_ids"]["not_realised"] == [0]
+
+
+def test_the_flown_claim_at_the_planned_poses_is_the_plan_s_claim(box_plan: Path) -> None:
+    plan = PlanRecord.read(box_plan)
+    meshes = SimpleNamespace(**{k: trimesh.load(box_plan / getattr(plan.scene, name),
+                                                process=False)
+                                for k, name in (("target", "mesh"), ("patches", "patches"))})
+    rotations = np.array([v.cam_from_world["R"] for v in plan.viewpoints])
+    translations = np.array([v.cam_from_world["t"] for v in plan.viewpoints])
+    counts = _flown_claim(plan, meshes, rotations, translations, plan.gamma)
+    assert counts.tolist() == plan.patch_counts
+    fewer = _flown_claim(plan, meshes, rotations[1:], translations[1:], plan.gamma)
+    assert np.all(fewer <= counts) and fewer.sum() < counts.sum()
 
 
 def _csv(path: Path) -> list[dict]:
