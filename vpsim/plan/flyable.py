@@ -4,11 +4,12 @@ take-off point, so ``vpsim fly`` neither skips nor fails to reach a planned view
 
 A candidate inside the safety margin or below the minimum height is *moved* when a short push
 frees it: back along its viewing direction (away from what it looks at; for the offset
-baseline that is outward along the patch normal) by the margin it lacks plus a voxel, and up
-to the minimum height, each push at most one safety margin long; the moved position is checked
-again. The others, and every candidate the take-off point's free space does not reach
-(``airspace.reachable``: a courtyard under a roof, a pocket behind a gap narrower than the
-margin), are *dropped*, before the visibility matrix and the cover.
+baseline that is outward along the patch normal) by the margin it lacks plus a tenth of the
+margin, and up to the minimum height, each push at most one safety margin long; the moved
+position is checked again (exactly: ``ObstacleMap.is_free``). The others, and every
+candidate the take-off point's free space does not reach (``airspace.reachable``: a courtyard
+under a roof, a pocket behind a gap narrower than twice the margin), are *dropped*, before the
+visibility matrix and the cover.
 """
 
 from __future__ import annotations
@@ -30,8 +31,9 @@ from vpsim.scene.airspace import (
 
 log = logging.getLogger(__name__)
 
-PUSH_RULE = ("back along the viewing direction by the margin lacking plus a voxel, and up to "
-             "the minimum height, at most one safety margin each; checked again")
+PUSH_EXTRA = 0.1  # a push clears the margin by this share of it
+PUSH_RULE = ("back along the viewing direction by the margin lacking plus a tenth of it, and "
+             "up to the minimum height, at most one safety margin each; checked again")
 REASONS = ("within_margin", "below_min_altitude", "unreachable")
 
 
@@ -95,7 +97,7 @@ class FlightSpace:
         obstacle = self.obstacle
         margin, floor = obstacle.safety_margin_m, obstacle.min_altitude_m
         clearance = obstacle.clearance(points, margin)
-        back = np.where(clearance < margin, margin - clearance + obstacle.pitch, 0.0)
+        back = np.where(clearance < margin, (1.0 + PUSH_EXTRA) * margin - clearance, 0.0)
         short = (clearance > 0) & (back <= margin) & (floor - points[:, 2] <= margin)
         out = points.copy()
         out[short] -= back[short, None] * directions[short]

@@ -472,14 +472,18 @@ def climb_point(obstacle: ObstacleMap, takeoff: np.ndarray) -> np.ndarray:
     return top
 
 
-def reachable(obstacle: ObstacleMap, start: np.ndarray, points: np.ndarray) -> np.ndarray:
+def reachable(obstacle: ObstacleMap, start: np.ndarray, points: np.ndarray,
+              radius: int = 4) -> np.ndarray:
     """Which ``points`` (K, 3) m a flight from ``start`` (3,) (the take-off climb point,
     ``climb_point``) reaches: (K,) bool, free (``is_free``) and joined by a free straight
     segment to an A* node of a free-node component one of ``start``'s snaps lies in, so that
-    ``free_path`` (and the route) finds a path. A point whose own voxel is such a node is
-    joined to its centre (the node's clearance exceeds the margin by 3 voxels); the others
-    are snapped (``snap_candidates``). Conservative: a point the route could only reach by a
-    straight chain through other points of a pocket without nodes counts as unreachable."""
+    ``snap_candidates`` finds that component and ``free_path`` (and the route) a path.
+
+    A point whose own voxel is such a node is joined to its centre (the node's clearance
+    exceeds the margin by 3 voxels); the others are tried against their nearest such node
+    within ``radius`` voxels (one batch of segments), and snapped one by one where that
+    fails. Conservative: a point the route could only reach by a straight chain through
+    other points of a pocket without nodes counts as unreachable."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     labels = np.array(sorted({lab for _, lab, _ in obstacle.snap_candidates(start)}), int)
     result = obstacle.is_free(points) if len(labels) else np.zeros(len(points), dtype=bool)
@@ -487,8 +491,36 @@ def reachable(obstacle: ObstacleMap, start: np.ndarray, points: np.ndarray) -> n
     inside = np.all((index >= 0) & (index < obstacle.shape), axis=1)
     own = np.zeros(len(points), dtype=np.int64)
     own[inside] = obstacle.labels[tuple(index[inside].T)]
-    direct = result & np.isin(own, labels)
-    for i in np.flatnonzero(result & ~direct):
-        near = {lab for _, lab, _ in obstacle.snap_candidates(points[i])}
-        result[i] = bool(near.intersection(labels.tolist()))
+    rest = np.flatnonzero(result & ~np.isin(own, labels))
+    if len(rest):
+        near = _nearest_nodes(obstacle, points[rest], labels, radius)
+        joined = np.isfinite(near[:, 0])
+        joined[joined] = obstacle.segments_free(points[rest][joined], near[joined])
+        for i in rest[~joined]:
+            found = {lab for _, lab, _ in obstacle.snap_candidates(points[i])}
+            result[i] = bool(found.intersection(labels.tolist()))
     return result
+
+
+def _nearest_nodes(obstacle: ObstacleMap, points: np.ndarray, labels: np.ndarray,
+                   radius: int) -> np.ndarray:
+    """The centre (K, 3) m of the nearest A* node with one of ``labels`` within ``radius``
+    voxels of each of ``points`` (K, 3) m (NaN where there is none)."""
+    rng = np.arange(-radius, radius + 1)
+    offsets = np.stack(np.meshgrid(rng, rng, rng, indexing="ij"), -1).reshape(-1, 3)
+    base = np.floor((points - obstacle.origin) / obstacle.pitch).astype(np.int64)
+    out = np.full(points.shape, np.nan)
+    step = max(1, 500_000 // len(offsets))
+    for lo in range(0, len(points), step):
+        index = base[lo:lo + step, None, :] + offsets[None]  # (B, O, 3)
+        valid = np.all((index >= 0) & (index < obstacle.shape), axis=2)
+        clipped = np.clip(index, 0, np.array(obstacle.shape) - 1)
+        valid &= np.isin(obstacle.labels[tuple(np.moveaxis(clipped, 2, 0))], labels)
+        centres = obstacle.origin + (index + 0.5) * obstacle.pitch
+        dist = np.where(valid, np.linalg.norm(centres - points[lo:lo + step, None], axis=2),
+                        np.inf)
+        best = np.argmin(dist, axis=1)
+        rows = np.arange(len(best))
+        found = np.isfinite(dist[rows, best])
+        out[lo:lo + step][found] = centres[rows, best][found]
+    return out
