@@ -441,6 +441,13 @@ def _summarise_plan(plan_json: Path) -> None:
           f"{plan.n_candidates} candidates; coverage {100 * plan.coverage:.1f} % of "
           f"{plan.scene.n_patches} patches seen >= {plan.gamma} times{rule} "
           f"(coverable {100 * plan.coverable:.1f} %); {plan.timings_s['total']:.1f} s")
+    achieved = (plan.gsd or {}).get("achieved_mm") or {}
+    if achieved.get("median") is not None:
+        asked = plan.gsd.get("asked_mm")
+        meeting = (f"; {100 * plan.gsd['share_meeting_asked']:.1f} % of the patches reach the "
+                   f"{asked:g} mm/px asked" if asked is not None else "")
+        print(f"achieved GSD per patch: median {achieved['median']:.3g} mm/px, p90 "
+              f"{achieved['p90']:.3g} mm/px{meeting}")
     for warning in plan.warnings:
         print(f"warning: {warning}", file=sys.stderr)
     print(f"wrote {plan_json}")

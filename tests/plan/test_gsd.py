@@ -97,3 +97,11 @@ def test_the_scene_file_key(tmp_path):
     path.write_text('[scene]\nmesh = "box.obj"\n[plan]\ngsd_mm = 0\n')
     with pytest.raises(InputError, match="GSD"):
         load_scene_file(path)
+
+
+def test_the_plan_summary_states_the_achieved_gsd(gsd_plan, capsys):
+    from vpsim.cli import _summarise_plan
+
+    _summarise_plan(gsd_plan / "plan.json")
+    out = capsys.readouterr().out
+    assert "achieved GSD per patch: median" in out and "reach the 0.8 mm/px asked" in out
