@@ -13,6 +13,7 @@ from vpsim.core.records import PlanRecord
 from vpsim.core.settings import CameraSettings, FlySettings, PlanSettings, SceneSettings
 from vpsim.fly.control import QuadParams
 from vpsim.fly.tour import airspace, flight_limits, load_plan, plan_tour
+from vpsim.plan.flyable import FlightSpace
 from vpsim.plan.stage import run_plan
 from vpsim.scene.stage import build_scene, load_scene
 
@@ -94,3 +95,15 @@ def test_candidates_inside_the_margin_are_pushed_out(scene_dir, tmp_path):
     space = airspace(plan, flight_limits(plan, FlySettings(), QuadParams()))
     assert space.free.all()
     assert space.obstacle.clearance(space.positions).min() >= 0.75 - 1e-9
+
+
+def test_unflyable_names_each_reason_and_keeps_everything(scene_dir):
+    # what a mission import warns about: a shot in the courtyard, one 0.3 m off a wall,
+    # one 0.1 m above the ground, one in the open
+    points = np.array([[3.0, 3.0, 1.2], [-0.3, 3.0, 1.5], [-2.0, 3.0, 0.1], [-2.0, 3.0, 1.5]])
+    space = FlightSpace.around(load_scene(scene_dir).target, points,
+                               PlanSettings(**FAST))
+    found = space.unflyable(points)
+    assert {k: v.tolist() for k, v in found.items()} == {
+        "unreachable": [0], "within_margin": [1], "below_min_altitude": [2]}
+    assert space.checked == 0 and sum(space.dropped.values()) == 0

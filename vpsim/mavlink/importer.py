@@ -110,6 +110,7 @@ def _scored_plan(replayed: _Replayed, scene, camera: CameraSettings, settings: P
     viewpoints, scored with the planner's visibility model on ``scene``."""
     from vpsim.core.camera import Intrinsics
     from vpsim.plan.cover import CoverResult, patch_counts
+    from vpsim.plan.flyable import FlightSpace
     from vpsim.plan.stage import Candidates, PlanResult, plan_constraints
     from vpsim.plan.visibility import PatchArrays, VisibilityModel
 
@@ -128,7 +129,8 @@ def _scored_plan(replayed: _Replayed, scene, camera: CameraSettings, settings: P
                         coverable=counts >= settings.gamma, gamma=settings.gamma)
     candidates = Candidates.empty()
     candidates.extend(positions, directions, 0)
-    warnings = _import_warnings(replayed, settings, cover, len(patches))
+    unflyable = FlightSpace.around(scene.target, positions, settings).unflyable(positions)
+    warnings = _import_warnings(replayed, settings, cover, len(patches), unflyable)
     timings["total"] = time.perf_counter() - start
     history = [{"iteration": 1, "n_candidates": len(captures), "n_selected": len(captures),
                 "coverable": float(cover.coverable.mean()) if len(counts) else 0.0,
@@ -138,16 +140,21 @@ def _scored_plan(replayed: _Replayed, scene, camera: CameraSettings, settings: P
     return result, intrinsics
 
 
-def _import_warnings(replayed: _Replayed, settings: PlanSettings, cover, n_patches: int
-                     ) -> list[str]:
-    """The notes, then (logged) captures below the minimum altitude and patches seen by fewer
-    than gamma viewpoints (``cover``: plan.cover.CoverResult)."""
+def _import_warnings(replayed: _Replayed, settings: PlanSettings, cover, n_patches: int,
+                     unflyable: dict[str, np.ndarray]) -> list[str]:
+    """The notes, then (logged) captures a flight would skip or not reach (``unflyable``:
+    capture indices by reason, ``plan.flyable.FlightSpace.unflyable``; all are kept) and
+    patches seen by fewer than gamma viewpoints (``cover``: plan.cover.CoverResult)."""
     notes = replayed.notes
     warnings = list(notes)
-    low = [c.seq for c in replayed.captures if c.position[2] < settings.min_altitude_m]
-    if low:
-        warnings.append(f"{len(low)} captures lie below the minimum altitude "
-                        f"({settings.min_altitude_m:g} m): items {low[:20]}")
+    what = {"below_min_altitude": f"lie below the minimum altitude "
+                                  f"({settings.min_altitude_m:g} m)",
+            "within_margin": "lie inside the target or within the safety margin of it",
+            "unreachable": "cannot be reached from the take-off point"}
+    for reason, text in what.items():
+        seqs = [replayed.captures[i].seq for i in unflyable[reason]]
+        if seqs:
+            warnings.append(f"{len(seqs)} captures {text} (kept): items {seqs[:20]}")
     if cover.coverage < 1.0:
         missing = int((cover.counts < settings.gamma).sum())
         warnings.append(f"{missing} of {n_patches} patches are seen by fewer than gamma = "

@@ -91,6 +91,17 @@ class FlightSpace:
         self.dropped["unreachable"] += int((free & ~ok).sum())
         return moved[ok], directions[ok]
 
+    def unflyable(self, positions: np.ndarray) -> dict[str, np.ndarray]:
+        """The indices of ``positions`` (M, 3) m a flight would skip or not reach, by reason
+        (``REASONS``); nothing is moved or dropped (a mission import only warns)."""
+        positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        free = self.obstacle.is_free(positions)
+        low = positions[:, 2] < self.obstacle.min_altitude_m
+        ok = reachable(self.obstacle, self.climb, positions)
+        return {"within_margin": np.flatnonzero(~free & ~low),
+                "below_min_altitude": np.flatnonzero(~free & low),
+                "unreachable": np.flatnonzero(free & ~ok)}
+
     def _pushed(self, points: np.ndarray, directions: np.ndarray) -> np.ndarray:
         """``points`` (K, 3) pushed by the rule of the module docstring (unchanged where the
         push would be longer than a safety margin, or the point is inside the target)."""
