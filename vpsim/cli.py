@@ -151,7 +151,7 @@ def _add_fly_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--distortion", type=_float_pair, metavar="K1,K2",
                        help="OpenCV radial distortion of the rendered images")
     group.add_argument("--safety-margin", type=float, metavar="M",
-                       help="clearance kept from the target (default 0.8 x FOD min)")
+                       help="clearance kept from the target (default: the plan's)")
     group.add_argument("--speed", type=float, metavar="M/S", help="cruise speed")
 
 
@@ -197,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("target", help="scene file (.toml), mesh file, or built-in scene name")
     plan.add_argument("-o", "--output", required=True, type=Path, help="output folder")
     plan.add_argument("--seed", type=int)
+    plan.add_argument("--safety-margin", type=float, metavar="M",  # vpsim run: the fly option
+                      help="clearance a flight keeps from the target (default 0.8 x FOD min): "
+                           "closer candidates are moved or dropped")
     _add_plan_options(plan)
 
     fly = sub.add_parser("fly", help="fly a plan with the simulated drone and capture images")
@@ -405,7 +408,8 @@ def settings_from_args(args: argparse.Namespace, scene_file: SceneFile
         "ilp_time_limit_s": getattr(args, "ilp_time_limit", None),
         "improve": getattr(args, "improve", None),
         "triangulation_angle_deg": getattr(args, "triangulation_angle", None),
-        "view_graph_min_shared": getattr(args, "view_graph_k", None)})
+        "view_graph_min_shared": getattr(args, "view_graph_k", None),
+        "safety_margin_m": getattr(args, "safety_margin", None)})
     for obj in (scene, camera, plan):
         obj.validate()
     return scene, camera, plan

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from vpsim.cli import main
 from vpsim.core.records import PlanRecord
 from vpsim.core.settings import CameraSettings, FlySettings, PlanSettings, SceneSettings
 from vpsim.fly.control import QuadParams
@@ -107,3 +108,16 @@ def test_unflyable_names_each_reason_and_keeps_everything(scene_dir):
     assert {k: v.tolist() for k, v in found.items()} == {
         "unreachable": [0], "within_margin": [1], "below_min_altitude": [2]}
     assert space.checked == 0 and sum(space.dropped.values()) == 0
+
+
+def test_plan_safety_margin_option(tmp_path, capsys):
+    mesh = tmp_path / "box.ply"
+    trimesh.creation.box((1.0, 1.0, 1.0)).export(mesh)
+    assert main(["-q", "plan", str(mesh), "-o", str(tmp_path / "bad"),
+                 "--safety-margin", "-1"]) == 2
+    assert "safety margin" in capsys.readouterr().err
+    assert main(["-q", "plan", str(mesh), "-o", str(tmp_path / "plan"), "--safety-margin",
+                 "0.45", "--patches", "100", "--candidates", "100", "--iterations", "1"]) == 0
+    record = PlanRecord.read(tmp_path / "plan" / "plan.json")
+    assert record.constraints["safety_margin_m"] == 0.45
+    assert record.details["flyability"]["safety_margin_m"] == 0.45
