@@ -309,6 +309,16 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_inspection(m: MetricsRecord) -> None:
+    """The inspection chain's line, when the evaluation measured it."""
+    if m.inspected_coverage is None:
+        return
+    links = ("claimed", "flown", "inspected", "realised")
+    counts = " -> ".join(str(m.inspection["chain"][k]) for k in links)
+    print(f"inspection: flown claim {100 * m.flown_claimed_coverage:.1f} %, inspected "
+          f"{100 * m.inspected_coverage:.1f} % of patches; {' -> '.join(links)}: {counts}")
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from vpsim.eval.stage import run_evaluation
 
@@ -319,6 +329,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
           f"{100 * m.completeness:.1f} %, precision {100 * m.precision:.1f} % at tau = "
           f"{1000 * m.tau_m:.1f} mm; {m.patches['claimed_not_realised']} patches claimed "
           f"but not realised")
+    _print_inspection(m)
     if m.failure:
         print(f"warning: the reconstruction failed: {m.failure}", file=sys.stderr)
     print(f"wrote {metrics_path.parent / 'report.html'}")
@@ -542,6 +553,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"claimed coverage {100 * m.claimed_coverage:.1f} % of patches; realised "
           f"{100 * m.realised_coverage:.1f} %; completeness {100 * m.completeness:.1f} % "
           f"at tau = {1000 * m.tau_m:.1f} mm")
+    _print_inspection(m)
     print(f"registered images: {m.registered_images} of {m.n_images}")
     if result.failure:
         print(f"vpsim: reconstruction failed: {result.failure}", file=sys.stderr)
