@@ -82,8 +82,6 @@ def test_the_flight_skips_and_misses_none(sampling_plan):
     tour = plan_tour(plan, FlySettings(), QuadParams())
     assert tour.skipped == [] and len(tour.route.unreachable) == 0
     assert len(tour.route.order) == len(plan.views)
-    np.testing.assert_allclose(tour.route.takeoff,
-                               plan.record.details["flyability"]["takeoff"])
 
 
 def test_candidates_inside_the_margin_are_pushed_out(scene_dir, tmp_path):
@@ -95,7 +93,7 @@ def test_candidates_inside_the_margin_are_pushed_out(scene_dir, tmp_path):
     plan = load_plan(record.path)
     space = airspace(plan, flight_limits(plan, FlySettings(), QuadParams()))
     assert space.free.all()
-    assert space.obstacle.clearance(space.positions).min() >= 0.75 - 1e-9
+    assert space.obstacle.clearance(space.positions, 0.75).min() >= 0.75  # exact near 0.75
 
 
 def test_unflyable_names_each_reason_and_keeps_everything(scene_dir):

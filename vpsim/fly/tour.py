@@ -3,8 +3,8 @@ over the target and the viewpoints, and the route (flyable views in visiting ord
 
 ``load_plan`` reads plan.json and its scene; ``plan_tour`` splits the viewpoints into flyable
 and skipped ones and plans the route over the flyable ones (``route.plan_route`` from the
-take-off spot the plan recorded, or else of ``vpsim.scene.airspace.takeoff_point``).
-``vpsim mission export`` writes the same tour.
+take-off spot of ``vpsim.scene.airspace.takeoff_point``). ``vpsim mission export`` writes the
+same tour.
 """
 
 from __future__ import annotations
@@ -107,30 +107,11 @@ def flight_limits(plan: LoadedPlan, settings: FlySettings, params: QuadParams) -
     constraints = plan.record.constraints
     margin = settings.safety_margin_m
     if margin is None:
-        margin = float(constraints.get("safety_margin_m") or 0.8 * float(
-            constraints["fod_min_m"]))
+        recorded = constraints.get("safety_margin_m")
+        margin = (float(recorded) if recorded is not None
+                  else 0.8 * float(constraints["fod_min_m"]))
     return FlightLimits(margin, max(float(constraints["min_altitude_m"]),
                                     params.min_camera_height_m))
-
-
-def recorded_airspace(plan: LoadedPlan, limits: FlightLimits
-                      ) -> tuple[np.ndarray, np.ndarray] | None:
-    """The box (2, 3) m and take-off spot (3,) m the planner checked its viewpoints in
-    (plan.json's details.flyability), when the flight keeps the plan's limits; else None (an
-    older plan.json, another margin or a vehicle that cannot fly as low). A mangled record
-    raises InputError naming plan.json."""
-    record = (plan.record.details or {}).get("flyability")
-    if not record:
-        return None
-    try:
-        kept = (float(record["safety_margin_m"]), float(record["min_altitude_m"])) == (
-            limits.margin_m, limits.min_altitude_m)
-        box = np.asarray(record["box"], dtype=np.float64).reshape(2, 3)
-        takeoff = np.asarray(record["takeoff"], dtype=np.float64).reshape(3)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"details.flyability lacks or mangles a field ({exc!r})",
-                         plan.path) from exc
-    return (box, takeoff) if kept else None
 
 
 def obstacle_map(plan: LoadedPlan, limits: FlightLimits, positions: np.ndarray
@@ -144,37 +125,26 @@ def obstacle_map(plan: LoadedPlan, limits: FlightLimits, positions: np.ndarray
 @dataclass(frozen=True)
 class Airspace:
     """The obstacle map over a plan's target and viewpoints: ``obstacle``, its box (2, 3) m,
-    the viewpoints' ``positions`` (V, 3) m, which are ``free`` (V,) bool, and the take-off
-    spot the plan recorded (``recorded_takeoff`` (3,) m, None: none)."""
+    the viewpoints' ``positions`` (V, 3) m and which are ``free`` (V,) bool."""
 
     obstacle: ObstacleMap
     box: np.ndarray
     positions: np.ndarray
     free: np.ndarray
-    recorded_takeoff: np.ndarray | None = None
 
     def takeoff(self, plan: LoadedPlan) -> np.ndarray:
-        """The take-off spot (3,) m: the plan's, or else beside the target towards the free
-        viewpoints (towards the box when none is free); ValueError when there is none."""
-        if self.recorded_takeoff is not None:
-            return self.recorded_takeoff
+        """The take-off spot (3,) m beside the target, towards the free viewpoints (towards
+        the box when none is free); ValueError when there is none."""
         return takeoff_point(plan.scene.target, self.obstacle,
                              self.positions[self.free] if self.free.any() else self.box)
 
 
 def airspace(plan: LoadedPlan, limits: FlightLimits) -> Airspace:
-    """The :class:`Airspace` of the plan's viewpoints (ValueError on bad limits): the box and
-    take-off the plan recorded (``recorded_airspace``), or else over the viewpoints."""
+    """The :class:`Airspace` of the plan's viewpoints (ValueError on bad limits)."""
     positions = np.array([v.position for v in plan.views]).reshape(-1, 3)
-    recorded = recorded_airspace(plan, limits)
-    takeoff = None
-    if recorded is None:
-        obstacle, box = obstacle_map(plan, limits, positions)
-    else:
-        box, takeoff = recorded
-        obstacle = ObstacleMap(plan.scene.target, box, limits.margin_m, limits.min_altitude_m)
+    obstacle, box = obstacle_map(plan, limits, positions)
     free = obstacle.is_free(positions) if len(positions) else np.zeros(0, bool)
-    return Airspace(obstacle, box, positions, free, takeoff)
+    return Airspace(obstacle, box, positions, free)
 
 
 class Tour(NamedTuple):

@@ -1,6 +1,9 @@
 """Flyable candidates: the planner keeps only viewpoints the flight can reach, in the airspace
-the flight uses (:mod:`vpsim.scene.airspace`: the same safety margin, minimum height, box and
-take-off point, so ``vpsim fly`` neither skips nor fails to reach a planned viewpoint).
+the flight uses (:mod:`vpsim.scene.airspace`: the same clearance map, safety margin and
+minimum height, and the open air the take-off point's climb reaches), so that ``vpsim fly``
+neither skips nor fails to reach a planned viewpoint. The flight builds its own map over its
+viewpoints' box (another voxel grid, as conservative), so in a passage within a voxel or two
+of the node clearance the two could still disagree.
 
 A candidate inside the safety margin or below the minimum height is *moved* when a short push
 frees it: back along its viewing direction (away from what it looks at; for the offset
@@ -21,13 +24,7 @@ import numpy as np
 import trimesh
 
 from vpsim.core.settings import PlanSettings
-from vpsim.scene.airspace import (
-    ObstacleMap,
-    airspace_box,
-    climb_point,
-    reachable,
-    takeoff_point,
-)
+from vpsim.scene.airspace import ObstacleMap, airspace_box, reachable
 
 log = logging.getLogger(__name__)
 
@@ -46,14 +43,10 @@ def safety_margin(settings: PlanSettings) -> float:
 
 @dataclass
 class FlightSpace:
-    """The airspace a plan's candidates are checked in: its ``obstacle`` map over ``box``
-    (2, 3) m, the ``takeoff`` spot (3,) m and the ``climb`` point (3,) m above it; ``moved``
-    and ``dropped`` count candidates by reason (``REASONS``), ``checked`` all of them."""
+    """The airspace a plan's candidates are checked in: its ``obstacle`` map; ``moved`` and
+    ``dropped`` count candidates by reason (``REASONS``), ``checked`` all of them."""
 
     obstacle: ObstacleMap
-    box: np.ndarray
-    takeoff: np.ndarray
-    climb: np.ndarray
     checked: int = 0
     moved: dict[str, int] = field(default_factory=lambda: dict.fromkeys(REASONS[:2], 0))
     dropped: dict[str, int] = field(default_factory=lambda: dict.fromkeys(REASONS, 0))
@@ -61,14 +54,11 @@ class FlightSpace:
     @classmethod
     def around(cls, target: trimesh.Trimesh, points: np.ndarray, settings: PlanSettings
                ) -> FlightSpace:
-        """The airspace of a flight among ``points`` (K, 3) m (every candidate lies in their
-        box), taking off beside the target towards them. ValueError when there is no free
-        take-off spot."""
+        """The airspace of a flight among ``points`` (K, 3) m: the map over their box (every
+        candidate lies in it)."""
         margin = safety_margin(settings)
         box = airspace_box(target.bounds, points, margin)
-        obstacle = ObstacleMap(target, box, margin, settings.min_altitude_m)
-        takeoff = takeoff_point(target, obstacle, points)
-        return cls(obstacle, box, takeoff, climb_point(obstacle, takeoff))
+        return cls(ObstacleMap(target, box, margin, settings.min_altitude_m))
 
     def keep(self, positions: np.ndarray, directions: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
@@ -83,7 +73,7 @@ class FlightSpace:
         moved[push] = self._pushed(positions[push], directions[push])
         free = ~push
         free[push] = obstacle.is_free(moved[push])
-        ok = reachable(obstacle, self.climb, moved)
+        ok = reachable(obstacle, moved)
         self.checked += len(positions)
         for reason, where in (("within_margin", ~low), ("below_min_altitude", low)):
             self.moved[reason] += int((push & ok & where).sum())
@@ -97,7 +87,7 @@ class FlightSpace:
         positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
         free = self.obstacle.is_free(positions)
         low = positions[:, 2] < self.obstacle.min_altitude_m
-        ok = reachable(self.obstacle, self.climb, positions)
+        ok = reachable(self.obstacle, positions)
         return {"within_margin": np.flatnonzero(~free & ~low),
                 "below_min_altitude": np.flatnonzero(~free & low),
                 "unreachable": np.flatnonzero(free & ~ok)}
@@ -116,11 +106,9 @@ class FlightSpace:
         return out
 
     def record(self) -> dict:
-        """plan.json's details.flyability: the limits, box and take-off the flight reuses,
-        and the counts."""
+        """plan.json's details.flyability: the limits, the voxel size and the counts."""
         return {"safety_margin_m": self.obstacle.safety_margin_m,
-                "min_altitude_m": self.obstacle.min_altitude_m, "box": self.box.tolist(),
-                "takeoff": self.takeoff.tolist(), "voxel_m": self.obstacle.pitch,
+                "min_altitude_m": self.obstacle.min_altitude_m, "voxel_m": self.obstacle.pitch,
                 "checked": self.checked, "moved": dict(self.moved),
                 "dropped": dict(self.dropped), "push": PUSH_RULE}
 

@@ -11,7 +11,7 @@ target. ``clearance`` is a *lower bound* on the true distance to the target (see
 segments, ``free_path`` finds a free polyline (A* on the voxel grid plus greedy line-of-sight
 shortcutting). ``airspace_box`` is the box a map covers for a set of positions,
 ``takeoff_point`` and ``climb_point`` where a flight starts, ``reachable`` which positions the
-route can reach from there (the free-space component of the take-off climb).
+route can reach from there (the open air, the free-space component of the take-off climb).
 """
 
 from __future__ import annotations
@@ -472,11 +472,10 @@ def climb_point(obstacle: ObstacleMap, takeoff: np.ndarray) -> np.ndarray:
     return top
 
 
-def reachable(obstacle: ObstacleMap, start: np.ndarray, points: np.ndarray,
-              radius: int = 4) -> np.ndarray:
-    """Which ``points`` (K, 3) m a flight from ``start`` (3,) (the take-off climb point,
-    ``climb_point``) reaches: (K,) bool, free (``is_free``) and joined by a free straight
-    segment to an A* node of a free-node component one of ``start``'s snaps lies in, so that
+def reachable(obstacle: ObstacleMap, points: np.ndarray, radius: int = 4) -> np.ndarray:
+    """Which ``points`` (K, 3) m a flight from the take-off point reaches: (K,) bool, free
+    (``is_free``) and joined by a free straight segment to an A* node of the open air
+    (``ObstacleMap.open_labels``, where ``takeoff_point``'s climb snaps to), so that
     ``snap_candidates`` finds that component and ``free_path`` (and the route) a path.
 
     A point whose own voxel is such a node is joined to its centre (the node's clearance
@@ -485,7 +484,7 @@ def reachable(obstacle: ObstacleMap, start: np.ndarray, points: np.ndarray,
     fails. Conservative: a point the route could only reach by a straight chain through
     other points of a pocket without nodes counts as unreachable."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    labels = np.array(sorted({lab for _, lab, _ in obstacle.snap_candidates(start)}), int)
+    labels = obstacle.open_labels
     result = obstacle.is_free(points) if len(labels) else np.zeros(len(points), dtype=bool)
     index = np.floor((points - obstacle.origin) / obstacle.pitch).astype(np.int64)
     inside = np.all((index >= 0) & (index < obstacle.shape), axis=1)
@@ -497,8 +496,8 @@ def reachable(obstacle: ObstacleMap, start: np.ndarray, points: np.ndarray,
         joined = np.isfinite(near[:, 0])
         joined[joined] = obstacle.segments_free(points[rest][joined], near[joined])
         for i in rest[~joined]:
-            found = {lab for _, lab, _ in obstacle.snap_candidates(points[i])}
-            result[i] = bool(found.intersection(labels.tolist()))
+            found = [lab for _, lab, _ in obstacle.snap_candidates(points[i])]
+            result[i] = bool(np.isin(found, labels).any())
     return result
 
 
