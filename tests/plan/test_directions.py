@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from vpsim.plan.directions import potential_directions
+from vpsim.plan.directions import potential_directions, tilt_limited
 
 
 def rng():
@@ -43,3 +43,16 @@ def test_gaussian_noise_is_seeded_and_unit_length():
     angle = np.degrees(np.arccos(np.clip(np.sum(a * clean, axis=1), -1, 1)))
     # noise of 0.2 per axis on a unit vector: typical deviation ~ atan(0.2 * sqrt(2)) ~ 16 deg
     assert 8.0 < np.median(angle) < 25.0
+
+
+def test_tilt_limited_clamps_only_what_the_gimbal_cannot_reach():
+    up45 = [np.cos(np.radians(45)), 0.0, np.sin(np.radians(45))]
+    directions = np.array([up45, [0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0],
+                           [0.0, 2.0, 0.1]])
+    out, clamped = tilt_limited(directions, (-90.0, 25.0))
+    assert clamped.tolist() == [True, False, False, True, False]
+    pitch = np.degrees(np.arcsin(out[:, 2]))
+    np.testing.assert_allclose(pitch[[0, 3]], 25.0)
+    np.testing.assert_allclose(out[0, :2] / np.linalg.norm(out[0, :2]), [1.0, 0.0])  # heading
+    np.testing.assert_allclose(out[[1, 2]], directions[[1, 2]])
+    np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0)

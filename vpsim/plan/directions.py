@@ -47,3 +47,24 @@ def potential_directions(positions: np.ndarray, attractors: np.ndarray, radius_m
     direction = force / np.maximum(length, 1e-300)[:, None]
     noisy = direction + rng.normal(0.0, noise_std, size=direction.shape)
     return noisy / np.linalg.norm(noisy, axis=1, keepdims=True)
+
+
+def tilt_limited(directions: np.ndarray, pitch_range_deg: tuple[float, float]
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Unit directions (M, 3) with their tilt from the horizontal (degrees, up positive)
+    clamped into ``pitch_range_deg`` (lo, hi), their heading kept (+x for a vertical one), and
+    which were clamped (M,) bool: what a gimbal of that range can look along."""
+    directions = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    unit = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    pitch = np.degrees(np.arcsin(np.clip(unit[:, 2], -1.0, 1.0)))
+    lo, hi = pitch_range_deg
+    clamped = (pitch < lo) | (pitch > hi)
+    if not clamped.any():
+        return unit, clamped
+    heading = unit[clamped, :2]
+    length = np.linalg.norm(heading, axis=1, keepdims=True)
+    heading = np.where(length > 1e-12, heading / np.maximum(length, 1e-300), [1.0, 0.0])
+    tilt = np.radians(np.clip(pitch[clamped], lo, hi))[:, None]
+    out = unit.copy()
+    out[clamped] = np.hstack([heading * np.cos(tilt), np.sin(tilt)])
+    return out, clamped
