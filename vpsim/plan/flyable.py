@@ -17,7 +17,6 @@ visibility matrix and the cover.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,8 +24,6 @@ import trimesh
 
 from vpsim.core.settings import PlanSettings
 from vpsim.scene.airspace import ObstacleMap, airspace_box, reachable
-
-log = logging.getLogger(__name__)
 
 PUSH_EXTRA = 0.1  # a push clears the margin by this share of it
 PUSH_RULE = ("back along the viewing direction by the margin lacking plus a tenth of it, and "
