@@ -10,6 +10,7 @@ import pytest
 import trimesh
 
 from vpsim.cli import main
+from vpsim.core.errors import InputError
 from vpsim.core.records import PlanRecord
 from vpsim.core.settings import CameraSettings, FlySettings, PlanSettings, SceneSettings
 from vpsim.fly.control import QuadParams
@@ -106,6 +107,27 @@ def test_unflyable_names_each_reason_and_keeps_everything(scene_dir):
     assert {k: v.tolist() for k, v in found.items()} == {
         "unreachable": [0], "within_margin": [1], "below_min_altitude": [2]}
     assert space.checked == 0 and sum(space.dropped.values()) == 0
+
+
+def test_a_candidate_looking_up_beyond_the_gimbal_is_tilted_into_range(scene_dir):
+    # one looks 60 deg up, one level: only the first is tilted, to the range's upper end
+    points = np.array([[-2.0, 3.0, 1.5], [-2.0, 2.0, 1.5]])
+    up = [np.cos(np.radians(60)), 0.0, np.sin(np.radians(60))]
+    space = FlightSpace.around(load_scene(scene_dir).target, points,
+                               PlanSettings(**FAST, camera_pitch_deg=[-90.0, 20.0]))
+    kept, directions = space.keep(points, np.array([up, [1.0, 0.0, 0.0]]))
+    assert len(kept) == 2 and space.tilted == 1
+    np.testing.assert_allclose(np.degrees(np.arcsin(directions[:, 2])), [20.0, 0.0], atol=1e-9)
+    assert space.record()["camera_pitch_deg"] == [-90.0, 20.0]
+
+
+def test_the_plan_camera_pitch_range_is_the_gimbal_s_less_a_wind_allowance():
+    lo, hi = PlanSettings().camera_pitch_deg
+    gimbal = QuadParams()
+    assert lo == pytest.approx(np.degrees(gimbal.gimbal_lower_rad[2]))
+    assert 0 < np.degrees(gimbal.gimbal_upper_rad[2]) - hi <= 10
+    with pytest.raises(InputError, match="camera pitch range"):
+        PlanSettings(camera_pitch_deg=(30.0, 10.0)).validate()
 
 
 def test_plan_safety_margin_option(tmp_path, capsys):

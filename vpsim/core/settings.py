@@ -132,6 +132,10 @@ class PlanSettings:
     min_altitude_m: float = 0.3  # the lowest a camera drone holds its camera (Phantom-class)
     safety_margin_m: float | None = None  # clearance a flight keeps from the target; None:
     #                                       0.8 x FOD min (candidates closer are moved/dropped)
+    # the camera's tilt from the horizontal (deg, up positive) the gimbal can hold: a
+    # Phantom-class gimbal pitches -90..+30 deg against the body; the upper end kept 5 deg
+    # inside, for the body leaning into the wind (candidates beyond are tilted into range)
+    camera_pitch_deg: tuple[float, float] = (-90.0, 25.0)
     iterations: int = 3
     candidates_per_iteration: int = 1500
     direction_noise: float = 0.1  # std dev of the Gaussian added to the unit direction (Eq. 4)
@@ -178,6 +182,8 @@ class PlanSettings:
             object.__setattr__(self, "triangulation_angle_deg", tuple(angle))
         if self.view_graph_min_shared is False:
             object.__setattr__(self, "view_graph_min_shared", None)
+        if isinstance(self.camera_pitch_deg, list):
+            object.__setattr__(self, "camera_pitch_deg", tuple(self.camera_pitch_deg))
 
     def validate(self, source: Path | None = None) -> None:
         if self.method not in METHODS:
@@ -211,7 +217,16 @@ class PlanSettings:
                              f"{self.later_positions!r}", source)
         if self.direction_noise < 0:
             raise InputError("direction noise must be non-negative", source)
+        self._validate_camera(source)
         self._validate_cover(source)
+
+    def _validate_camera(self, source: Path | None) -> None:
+        pitch = self.camera_pitch_deg
+        if not (isinstance(pitch, tuple) and len(pitch) == 2
+                and all(isinstance(a, (int, float)) and _finite(a) for a in pitch)
+                and -90 <= pitch[0] < pitch[1] <= 90):
+            raise InputError(f"camera pitch range must be LO,HI degrees with -90 <= LO < HI "
+                             f"<= 90, not {pitch!r}", source)
 
     def _validate_cover(self, source: Path | None) -> None:
         if self.solver not in ("greedy", "ilp"):

@@ -13,6 +13,10 @@ position is checked again (exactly: ``ObstacleMap.is_free``). The others, and ev
 candidate the take-off point's free space does not reach (``airspace.reachable``: a courtyard
 under a roof, a pocket behind a gap narrower than twice the margin), are *dropped*, before the
 visibility matrix and the cover.
+
+A candidate looking up or down beyond what the gimbal holds (``PlanSettings.camera_pitch_deg``)
+is *tilted* into that range, its heading kept (``plan.directions.tilt_limited``): the flight
+could not settle on it.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import numpy as np
 import trimesh
 
 from vpsim.core.settings import PlanSettings
+from vpsim.plan.directions import tilt_limited
 from vpsim.scene.airspace import ObstacleMap, airspace_box, reachable
 
 PUSH_EXTRA = 0.1  # a push clears the margin by this share of it
@@ -40,11 +45,15 @@ def safety_margin(settings: PlanSettings) -> float:
 
 @dataclass
 class FlightSpace:
-    """The airspace a plan's candidates are checked in: its ``obstacle`` map; ``moved`` and
-    ``dropped`` count candidates by reason (``REASONS``), ``checked`` all of them."""
+    """The airspace a plan's candidates are checked in: its ``obstacle`` map and the camera's
+    tilt range ``pitch_range_deg`` (lo, hi); ``moved`` and ``dropped`` count candidates by
+    reason (``REASONS``), ``tilted`` those kept with their direction tilted into range,
+    ``checked`` all of them."""
 
     obstacle: ObstacleMap
+    pitch_range_deg: tuple[float, float] = (-90.0, 90.0)
     checked: int = 0
+    tilted: int = 0
     moved: dict[str, int] = field(default_factory=lambda: dict.fromkeys(REASONS[:2], 0))
     dropped: dict[str, int] = field(default_factory=lambda: dict.fromkeys(REASONS, 0))
 
@@ -55,14 +64,16 @@ class FlightSpace:
         candidate lies in it)."""
         margin = safety_margin(settings)
         box = airspace_box(target.bounds, points, margin)
-        return cls(ObstacleMap(target, box, margin, settings.min_altitude_m))
+        return cls(ObstacleMap(target, box, margin, settings.min_altitude_m),
+                   settings.camera_pitch_deg)
 
     def keep(self, positions: np.ndarray, directions: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray]:
         """The flyable candidates of ``positions`` (M, 3) m looking along ``directions``
-        (M, 3): (M', 3) positions (moved where pushed) and their directions, in order."""
+        (M, 3): (M', 3) positions (moved where pushed) and their directions (tilted into the
+        camera's range), in order."""
         positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-        directions = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        directions, tilted = tilt_limited(directions, self.pitch_range_deg)
         obstacle = self.obstacle
         push = ~obstacle.is_free(positions)
         low = positions[:, 2] < obstacle.min_altitude_m
@@ -76,6 +87,7 @@ class FlightSpace:
             self.moved[reason] += int((push & ok & where).sum())
             self.dropped[reason] += int((~free & where).sum())
         self.dropped["unreachable"] += int((free & ~ok).sum())
+        self.tilted += int((tilted & ok).sum())
         return moved[ok], directions[ok]
 
     def unflyable(self, positions: np.ndarray) -> dict[str, np.ndarray]:
@@ -107,7 +119,8 @@ class FlightSpace:
         return {"safety_margin_m": self.obstacle.safety_margin_m,
                 "min_altitude_m": self.obstacle.min_altitude_m, "voxel_m": self.obstacle.pitch,
                 "checked": self.checked, "moved": dict(self.moved),
-                "dropped": dict(self.dropped), "push": PUSH_RULE}
+                "dropped": dict(self.dropped), "push": PUSH_RULE,
+                "camera_pitch_deg": list(self.pitch_range_deg), "tilted": self.tilted}
 
     def warnings(self) -> list[str]:
         """A warning when candidates were dropped as unreachable (part of the space around

@@ -59,7 +59,7 @@ from vpsim.scene.remesh import decimate
 
 log = logging.getLogger(__name__)
 
-PLAN_ALGORITHM_VERSION = 5  # bump when the planner's output for the same inputs changes
+PLAN_ALGORITHM_VERSION = 6  # bump when the planner's output for the same inputs changes
 SOLID_PROXY_FACES = 8_000
 
 
