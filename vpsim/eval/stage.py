@@ -74,6 +74,7 @@ from vpsim.eval.metrics import (
 )
 from vpsim.fly.patch_pixels import read_patch_pixels
 from vpsim.plan.cover import CoverProblem
+from vpsim.plan.gsd import focal_px
 from vpsim.plan.pairs import PairRule
 from vpsim.plan.visibility import Constraints, PatchArrays, VisibilityModel, visibility_matrix
 from vpsim.recon.model import SparseModel, load_sparse_model, read_points_ply
@@ -600,7 +601,7 @@ def _image_inspection(inputs: EvalInputs, data: _Data, captures: CapturesRecord,
     (mm/px): the plan's asked GSD, else the GSD at FOD max, with the images' focal length."""
     corners = np.asarray(data.patches.triangles, dtype=np.float64)
     intrinsics = _intrinsics(captures.camera)
-    focal = min(intrinsics.fx, intrinsics.fy)
+    focal = focal_px(intrinsics)
     constraints = _constraints(inputs.plan)
     asked = inputs.plan.constraints.get("gsd_mm")
     limit = float(asked) if asked is not None else constraints.fod_max_m * 1000.0 / focal

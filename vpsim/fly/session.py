@@ -85,6 +85,8 @@ class FlightSession:
         self.on_step = on_step
         self.limits = flight_limits(plan, settings, params)
         self.centroids = plan.scene.patch_centroids  # (N, 3) m: the settle tolerance's target
+        self._settle_key: tuple[float, ...] | None = None  # the stop _settle is for
+        self._settle = (0.0, 0.0)  # its settle_tolerance (m, m/s)
         self.cruise_speed_mps = settings.cruise_speed_mps
         self.rng = np.random.default_rng(settings.seed)
         self.telemetry: list[list[float]] = []
@@ -185,10 +187,7 @@ class FlightSession:
         slow (both thresholds: :func:`settle_tolerance` at the target's distance from there),
         and its optical axis within the angle threshold of ``direction`` (3,)."""
         s = self.settings
-        camera = self.plan.record.camera
-        tolerance_m, speed_mps = settle_tolerance(
-            target_distance(camera_position, direction, self.centroids),
-            min(float(camera["fx"]), float(camera["fy"])), s)
+        tolerance_m, speed_mps = self._tolerance(camera_position, direction)
         state = self.world.state()
         rotation, translation = self.world.camera_pose()
         position = camera_centre(rotation, translation)
@@ -196,6 +195,19 @@ class FlightSession:
         return (np.linalg.norm(position - camera_position) <= tolerance_m
                 and np.linalg.norm(state.velocity) <= speed_mps
                 and axis_error <= s.settle_gimbal_deg)
+
+    def _tolerance(self, camera_position: np.ndarray, direction: np.ndarray
+                   ) -> tuple[float, float]:
+        """:func:`settle_tolerance` at a stop, computed once per stop (a hold asks at every
+        control step)."""
+        key = (*camera_position.tolist(), *direction.tolist())
+        if self._settle_key != key:
+            camera = self.plan.record.camera
+            self._settle_key = key
+            self._settle = settle_tolerance(
+                target_distance(camera_position, direction, self.centroids),
+                min(float(camera["fx"]), float(camera["fy"])), self.settings)
+        return self._settle
 
     def capture(self, view: PlannedView) -> Capture:
         """Render the camera's view now as ``view``'s image and mask (images/, masks/), count
