@@ -153,6 +153,28 @@ def _add_fly_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--safety-margin", type=float, metavar="M",
                        help="clearance kept from the target (default: the plan's)")
     group.add_argument("--speed", type=float, metavar="M/S", help="cruise speed")
+    _add_endurance_option(group)
+
+
+def _add_endurance_option(parser) -> None:
+    """``--endurance-min`` (``vpsim fly``, ``run``, ``sitl`` and ``mission export``)."""
+    parser.add_argument("--endurance-min", type=_endurance, metavar="MIN|off",
+                        help="one battery's flight time: the route is split into sorties "
+                             "that each fit it less a 20 %% reserve (default 28: a Phantom 4 "
+                             "class battery); 'off': one flight however long")
+
+
+def _endurance(text: str) -> float | str:
+    if text.strip().lower() == "off":
+        return "off"
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of minutes or 'off': {text!r}") \
+            from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"endurance must be positive, not {text}")
+    return value
 
 
 def _add_recon_options(parser: argparse.ArgumentParser) -> None:
@@ -237,6 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "MAV_CMD_DO_MOUNT_CONTROL for older autopilots")
     export.add_argument("--hold", type=float, default=2.0, metavar="S",
                         help="hold time at each viewpoint (s)")
+    _add_endurance_option(export)
     imp = mission_sub.add_parser("import", help="a mission from vpsim, QGroundControl or "
                                                 "Mission Planner as a plan.json")
     imp.add_argument("mission", type=Path, help=".plan or WPL (.waypoints, .txt) file")
@@ -248,6 +271,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("scenes", help="list the built-in scenes (a TARGET can name one)")
 
+    _add_sitl_parser(sub)
+    return parser
+
+
+def _add_sitl_parser(sub) -> None:
+    """``vpsim sitl``'s arguments."""
     sitl = sub.add_parser("sitl", help="a simulated MAVLink 2 vehicle that ground-control "
                                        "software can fly (a dry run)")
     sitl.add_argument("target", help="plan.json, a plan folder or a vpsim run folder (its "
@@ -271,8 +300,11 @@ def build_parser() -> argparse.ArgumentParser:
     sitl.add_argument("--link-loss-action", choices=("rtl", "land", "continue"),
                       help="what the failsafe does: return to launch (default), land where "
                            "it is, or continue")
+    sitl.add_argument("--sorties", type=int, default=1, metavar="N",
+                      help="missions the flight takes (one per battery, as `vpsim mission "
+                           "export` writes them), a battery swap after each landing "
+                           "(default 1)")
     _add_fly_options(sitl)
-    return parser
 
 
 def recon_settings_from_args(args: argparse.Namespace,
@@ -348,6 +380,9 @@ def fly_settings_from_args(args: argparse.Namespace,
         "gnss_vertical_noise_m": args.gnss_vertical_noise,
         "attitude_noise_deg": args.attitude_noise, "image_scale": args.image_scale,
         "safety_margin_m": args.safety_margin, "cruise_speed_mps": args.speed})
+    if args.endurance_min is not None:
+        settings = dataclasses.replace(settings, endurance_min=None
+                                       if args.endurance_min == "off" else args.endurance_min)
     if args.distortion is not None:
         settings = _override(settings, {"distortion_k1": args.distortion[0],
                                         "distortion_k2": args.distortion[1]})
@@ -367,6 +402,11 @@ def cmd_fly(args: argparse.Namespace) -> int:
           f"({summary['n_missed']} missed, {summary['n_skipped']} skipped); route "
           f"{summary['route_length_m']:.1f} m, {summary['sim_time_s']:.0f} s simulated in "
           f"{summary['wall_time_s']:.0f} s")
+    if summary.get("n_sorties", 0) > 1:
+        print(f"{summary['n_sorties']} sorties (battery {settings.endurance_min:g} min, "
+              f"{100 * settings.battery_reserve:.0f} % reserve): "
+              + ", ".join(f"{x['flight_time_s'] / 60:.1f}" for x in summary["sorties"])
+              + " min in the air")
     if pos["median"] is not None:
         print(f"pose error at capture: median {pos['median'] * 100:.1f} cm, "
               f"{ang['median']:.2f} deg (p90 {pos['p90'] * 100:.1f} cm, {ang['p90']:.2f} deg)")
@@ -476,9 +516,15 @@ def cmd_mission(args: argparse.Namespace) -> int:
     home = parse_home(args.home) if args.home else None
     if args.mission_command == "export":
         fmt = args.format or ("plan" if args.output.suffix.lower() == ".plan" else "wpl")
-        path = export_mission(args.plan, args.output, home, fmt,
-                              ExportOptions(gimbal=args.gimbal, hold_s=args.hold))
-        print(f"wrote {path}")
+        endurance = {} if args.endurance_min is None else {
+            "endurance_min": None if args.endurance_min == "off" else args.endurance_min}
+        paths = export_mission(args.plan, args.output, home, fmt,
+                               ExportOptions(gimbal=args.gimbal, hold_s=args.hold,
+                                             **endurance))
+        for path in paths:
+            print(f"wrote {path}")
+        if len(paths) > 1:
+            print(f"{len(paths)} sorties: fly them in this order, a fresh battery each")
         return 0
     plan_json = import_mission_for_target(args.mission, resolve_target(args.scene),
                                           args.output, home)
@@ -497,15 +543,15 @@ def cmd_sitl(args: argparse.Namespace) -> int:
     link_loss = _override(LinkLoss(), {"timeout_s": args.link_loss_timeout,
                                        "action": args.link_loss_action}).validate()
     options = SitlOptions(args.listen, args.home, args.realtime, key, settings,
-                          link_loss=link_loss)
+                          link_loss=link_loss, sorties=args.sorties)
     try:
         captures = run_sitl(args.target, args.output, options, args.timeout)
     except TimeoutError as exc:
         print(f"vpsim: sitl: {exc}", file=sys.stderr)
         return 1
     summary = CapturesRecord.read(captures).summary
-    print(f"sitl flight: {summary['n_captured']} of {summary['n_planned']} captures; wrote "
-          f"{captures}")
+    print(f"sitl flight: {summary['n_captured']} of {summary['n_planned']} captures in "
+          f"{summary['n_sorties']} sortie(s); wrote {captures}")
     return 0
 
 

@@ -69,11 +69,18 @@ def evaluation(tmp_path_factory) -> dict[str, Path]:
     (flight / "captures.json").write_text(json.dumps({
         "schema": "vpsim.captures/1", "captures": captures, "route": "route.json",
         "missed": [{"viewpoint_id": 4, "reason": "did not settle within the timeout"}],
-        "skipped": [{"viewpoint_id": 5, "reason": "inside an obstacle"}]}))
+        "skipped": [{"viewpoint_id": 5, "reason": "inside an obstacle"}],
+        "settings": {"endurance_min": 28.0, "battery_reserve": 0.2},
+        "summary": {"n_sorties": 2, "flight_time_s": 1500.0, "sorties": [
+            {"n_viewpoints": 2, "n_captured": 2, "length_m": 7.5, "est_time_s": 800.0,
+             "flight_time_s": 840.0, "battery_used": 0.5},
+            {"n_viewpoints": 1, "n_captured": 0, "length_m": 4.8, "est_time_s": 600.0,
+             "flight_time_s": 660.0, "battery_used": 0.39}]}}))
     legs = [[viewpoints[i]["position"], [0.0, 0.0, 1.6], viewpoints[i + 1]["position"]]
             for i in range(5)]
-    (flight / "route.json").write_text(json.dumps({"takeoff": [-1.5, 0.0, 0.0],
-                                                   "legs": legs, "length_m": 12.3}))
+    (flight / "route.json").write_text(json.dumps({
+        "takeoff": [-1.5, 0.0, 0.0], "legs": legs, "length_m": 12.3,
+        "sorties": [{"n_viewpoints": 2}, {"n_viewpoints": 2}]}))
 
     points, _ = trimesh.sample.sample_surface(scene.target, 80_000, seed=1)
     points = points[(points[:, 0] < 0.1) & (points[:, 2] > 1e-6)]
@@ -184,3 +191,15 @@ def test_gsd_note_states_the_achieved_gsd_and_the_share_meeting_the_asked() -> N
     assert "Asked for 1.5 mm/px" in note and "95.3 %" in note
     assert "Asked" not in _gsd_note({**gsd, "asked_mm": None})
     assert _gsd_note(None) == "" and _gsd_note({"achieved_mm": {"median": None}}) == ""
+
+
+def test_report_lists_the_sorties(evaluation: dict[str, Path]) -> None:
+    html = evaluation["ok"].read_text()
+    note = html[html.index('id="sorties"'):]
+    assert note.startswith('id="sorties">Flown in 2 sorties (one battery: 28 min, 20 % kept '
+                           'in reserve): 25.0 min in the air, path 12.3 m.</p>')
+    table = note[:note.index("</table>")]
+    rows = re.findall(r"<tr>(.*?)</tr>", table)[1:]
+    cells = [re.findall(r"<td>(.*?)</td>", row) for row in rows]
+    assert cells == [["1", "2", "2", "7.5 m", "13.3 min", "14.0 min", "50 %"],
+                     ["2", "1", "0", "4.8 m", "10.0 min", "11.0 min", "39 %"]]

@@ -86,6 +86,50 @@ def test_calm_flight_captures_every_viewpoint_with_exact_poses(tmp_path, capsys,
     assert (out / "captures.json").stat().st_mtime_ns == stamp
 
 
+def test_a_route_longer_than_a_battery_is_flown_in_sorties(tmp_path, capsys, plan_dir):
+    """A battery for about half the route: the flight lands on the take-off point between
+    sorties and swaps the battery (the drone rests on the ground for battery_swap_s), and
+    still captures every viewpoint; captures.json and route.json record the sorties."""
+    from vpsim.core.settings import FlySettings
+    from vpsim.fly.control import QuadParams
+    from vpsim.fly.tour import load_plan, plan_tour
+
+    whole = plan_tour(load_plan(plan_dir), FlySettings(endurance_min=None), QuadParams()).route
+    minutes = 0.6 * whole.est_time_s / 60.0 / (1.0 - FlySettings.battery_reserve)
+    out = tmp_path / "sorties"
+    code, err = fly(capsys, plan_dir / "plan.json", out, "--calm", "--endurance-min",
+                    f"{minutes:.6f}")
+    assert code == 0, err
+    record = json.loads((out / "captures.json").read_text())
+    route = json.loads((out / "route.json").read_text())
+    summary = record["summary"]
+    assert summary["n_sorties"] == route["n_sorties"] >= 2
+    assert summary["n_captured"] == summary["n_planned"] and record["missed"] == []
+    sorties = summary["sorties"]
+    assert sum(x["n_captured"] for x in sorties) == summary["n_captured"]
+    assert [x["n_viewpoints"] for x in sorties] == [x["n_viewpoints"] for x in route["sorties"]]
+    for flown in sorties:
+        assert 0 < flown["flight_time_s"] and 0 < flown["battery_used"] < 1
+        assert flown["est_time_s"] <= route["budget_s"] + 1e-6
+    swap = FlySettings.battery_swap_s
+    assert summary["sim_time_s"] == pytest.approx(
+        summary["flight_time_s"] + swap * (len(sorties) - 1), abs=1.0)
+    with open(out / "telemetry.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    times = np.array([float(r["time_s"]) for r in rows])
+    z = np.array([float(r["z"]) for r in rows])
+    jumps = np.flatnonzero(np.diff(times) >= swap)
+    assert len(jumps) == len(sorties) - 1  # on the ground for the swap, every time
+    takeoff = np.array(route["takeoff"])
+    for j in jumps:  # landed on the take-off point before the swap, resting there after it
+        assert z[j] < 0.3 and z[j + 1] < 0.1
+        assert np.linalg.norm([float(rows[j + 1]["x"]) - takeoff[0],
+                               float(rows[j + 1]["y"]) - takeoff[1]]) < 0.2
+    # captures are in the flown order, the sorties one after the other
+    taken = [c["time_s"] for c in record["captures"]]
+    assert taken == sorted(taken)
+
+
 def test_disturbed_flight_keeps_true_and_telemetry_poses_apart(tmp_path, capsys, plan_dir):
     out = tmp_path / "windy"
     code, err = fly(capsys, plan_dir / "plan.json", out, "--wind", "4", "--gnss-noise", "0.5",

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
 
-from vpsim.fly.route import Route, plan_route
+from vpsim.fly.route import Route, plan_route, polyline_time_s, segment_time_s
 from vpsim.fly.route_figure import route_figure
 from vpsim.scene.airspace import ObstacleMap, takeoff_point
 
@@ -40,16 +41,23 @@ def exact_clearance(target: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
 
 
 def assert_route_consistent(route: Route, viewpoints: np.ndarray, visited: np.ndarray) -> None:
+    """Every viewpoint visited once; each sortie from the take-off point through its stops
+    and back; lengths and the time model (speed 2 m/s, 3 s per stop) add up."""
     assert sorted(route.order.tolist()) == sorted(visited.tolist())
-    assert len(route.legs) == len(route.order) + 1
-    assert np.allclose(route.legs[0][0], route.takeoff)
-    assert np.allclose(route.legs[-1][-1], route.takeoff)
-    for k, v in enumerate(route.order):
-        assert np.allclose(route.legs[k][-1], viewpoints[v])
-        assert np.allclose(route.legs[k + 1][0], viewpoints[v])
+    sorties = route.sorties()
+    assert len(route.legs) == len(route.order) + len(sorties)
+    for sortie in sorties:
+        assert len(sortie.legs) == len(sortie.order) + 1
+        assert np.allclose(sortie.legs[0][0], route.takeoff)
+        assert np.allclose(sortie.legs[-1][-1], route.takeoff)
+        for k, v in enumerate(sortie.order):
+            assert np.allclose(sortie.legs[k][-1], viewpoints[v])
+            assert np.allclose(sortie.legs[k + 1][0], viewpoints[v])
+        assert sortie.est_time_s == pytest.approx(
+            sum(polyline_time_s(leg, 2.0) for leg in sortie.legs) + 3.0 * len(sortie.order))
     total = sum(float(np.linalg.norm(np.diff(leg, axis=0), axis=1).sum()) for leg in route.legs)
     assert route.length_m == pytest.approx(total)
-    assert route.est_time_s == pytest.approx(total / 2.0 + 3.0 * len(route.order))
+    assert route.est_time_s == pytest.approx(sum(x.est_time_s for x in sorties))
 
 
 def assert_legs_safe(route: Route, target: trimesh.Trimesh) -> None:
@@ -239,3 +247,66 @@ def test_the_visiting_order_is_optimal_and_deterministic_for_a_seed() -> None:
     fresh = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                            check=True).stdout.strip()
     assert fresh == str(tours[1])
+
+
+def test_time_model_is_the_trapezoid_profile():
+    # 1.5 m/s^2 up to 3 m/s takes 2 s and 3 m: a 30 m segment takes 10 s + 2 s
+    assert segment_time_s(30.0, 3.0) == pytest.approx(12.0)
+    assert segment_time_s(1.5, 3.0) == pytest.approx(2.0)  # never reaches cruise: 2 sqrt(L/a)
+    corner = np.array([[0.0, 0, 0], [30.0, 0, 0], [30.0, 30.0, 0]])  # at rest at the corner
+    assert polyline_time_s(corner, 3.0) == pytest.approx(24.0)
+
+
+def test_sorties_fit_the_battery_and_cover_every_viewpoint(box_scene):
+    """A ring of viewpoints round the box, a battery for about a third of it: every sortie
+    starts and ends at the take-off point within the budget, each viewpoint is flown once,
+    and the split is the best of the LKH order's (no fewer sorties fit)."""
+    target, obstacle = box_scene
+    n = 12
+    angle = 2 * np.pi * np.arange(n) / n
+    viewpoints = np.column_stack([3.6 * np.cos(angle), 3.6 * np.sin(angle),
+                                  1.0 + 0.2 * np.arange(n)])
+    takeoff = takeoff_point(target, obstacle, viewpoints)
+    whole = plan_route(viewpoints, obstacle, takeoff, cruise_speed_mps=2.0)
+    assert len(whole.sorties()) == 1 and whole.budget_s is None
+    assert plan_route(viewpoints, obstacle, takeoff, cruise_speed_mps=2.0,
+                      budget_s=whole.est_time_s + 1).sortie_sizes == [n]
+    budget = whole.est_time_s / 2.5
+    route = plan_route(viewpoints, obstacle, takeoff, cruise_speed_mps=2.0, budget_s=budget)
+    assert_route_consistent(route, viewpoints, np.arange(n))
+    assert_legs_safe(route, target)
+    sorties = route.sorties()
+    assert len(sorties) >= 3
+    assert all(x.est_time_s <= budget + 1e-6 for x in sorties)
+    assert route.est_time_s > whole.est_time_s  # the way out and back is paid per sortie
+    record = json.loads(json.dumps(route.to_json()))
+    assert record["n_sorties"] == len(sorties) and record["budget_s"] == pytest.approx(budget)
+    assert [x["n_viewpoints"] for x in record["sorties"]] == route.sortie_sizes
+    assert sum(route.sortie_sizes) == n
+
+
+def test_a_viewpoint_beyond_one_battery_is_named(box_scene):
+    target, obstacle = box_scene
+    viewpoints = np.array([[-3.5, -3.5, 1.0], [3.5, 3.5, 4.0]])
+    takeoff = takeoff_point(target, obstacle, viewpoints[:1])
+    with pytest.raises(ValueError, match="more than one battery"):
+        plan_route(viewpoints, obstacle, takeoff, cruise_speed_mps=2.0, budget_s=8.0)
+
+
+def test_route_figure_colours_sorties(box_scene, tmp_path):
+    target, obstacle = box_scene
+    viewpoints = np.array([[-3.5, -3.5, 1.0], [-3.5, 3.5, 1.5], [3.5, 3.5, 2.0],
+                           [3.5, -3.5, 2.5]])
+    takeoff = takeoff_point(target, obstacle, viewpoints)
+    whole = plan_route(viewpoints, obstacle, takeoff, cruise_speed_mps=2.0)
+    route = plan_route(viewpoints, obstacle, takeoff, cruise_speed_mps=2.0,
+                       budget_s=0.7 * whole.est_time_s)
+    assert len(route.sorties()) >= 2 and all(whole.straight)
+
+    def orange_pixels(r: Route, name: str) -> int:  # tab10's second colour, BGR
+        image = cv2.imread(str(route_figure(r, target, viewpoints,
+                                            np.tile([1.0, 0, 0], (4, 1)), tmp_path / name)))
+        return int((np.abs(image.astype(int) - [14, 127, 255]).sum(axis=2) < 30).sum())
+
+    one, several = orange_pixels(whole, "whole.png"), orange_pixels(route, "sorties.png")
+    assert several > 4 * one  # one sortie, no detour: only the legend's "detour" is orange

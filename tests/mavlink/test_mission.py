@@ -13,6 +13,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from pyproj import Geod
 
+from vpsim.cli import main
 from vpsim.core.errors import InputError
 from vpsim.core.records import PlanRecord
 from vpsim.core.settings import CameraSettings, FlySettings, PlanSettings, SceneFile, SceneSettings
@@ -294,7 +295,7 @@ def settings_from_plan(plan_dir: Path) -> tuple[CameraSettings, PlanSettings]:
 @pytest.mark.parametrize("fmt", ["plan", "wpl"])
 def test_export_import_round_trip(exported, box_plan, tmp_path, fmt):
     mission, views, plan = exported
-    path = export_mission(box_plan / "plan.json", tmp_path, HOME, fmt=fmt)
+    [path] = export_mission(box_plan / "plan.json", tmp_path, HOME, fmt=fmt)
     assert path == tmp_path / ("mission.plan" if fmt == "plan" else "mission.waypoints")
     read = read_mission_file(path)
     items, _ = read.items, read.home
@@ -322,6 +323,52 @@ def test_export_import_round_trip(exported, box_plan, tmp_path, fmt):
     mtime = plan_json.stat().st_mtime_ns
     import_mission(path, box_plan / "scene", out, None, camera, settings)
     assert plan_json.stat().st_mtime_ns == mtime
+
+
+def test_one_mission_file_per_sortie_round_trips_through_import(box_plan, tmp_path, capsys):
+    """A battery for less than half the route: `vpsim mission export` writes one file per
+    sortie, each from take-off to a landing at the take-off spot with its own capture
+    numbers; `vpsim mission import` of each gives back exactly that sortie's viewpoints, and
+    together the plan's."""
+    from vpsim.fly.control import QuadParams
+
+    plan = json.loads((box_plan / "plan.json").read_text())
+    views = {v["id"]: v for v in plan["viewpoints"]}
+    whole = plan_tour(load_plan(box_plan), FlySettings(endurance_min=None), QuadParams()).route
+    minutes = 0.45 * whole.est_time_s / 60.0 / (1.0 - FlySettings.battery_reserve)
+    mission = plan_to_mission(box_plan, HOME, ExportOptions(endurance_min=minutes))
+    assert len(mission.sorties) >= 2
+    with pytest.raises(ValueError, match="sorties"):
+        _ = mission.items
+    assert sorted(mission.viewpoint_ids) == sorted(views)
+    out = tmp_path / "mission.plan"
+    assert main(["-q", "mission", "export", str(box_plan), "-o", str(out), "--home",
+                 "47.3977,8.5456,488", "--endurance-min", f"{minutes:.6f}"]) == 0
+    printed = capsys.readouterr().out
+    files = sorted(tmp_path.glob("mission_sortie*.plan"))
+    assert len(files) == len(mission.sorties) and not out.exists()
+    assert f"{len(files)} sorties" in printed
+    camera, settings = settings_from_plan(box_plan)
+    first = 1
+    for k, (path, sortie) in enumerate(zip(files, mission.sorties, strict=True), start=1):
+        assert path.name == f"mission_sortie{k}.plan"
+        items = read_mission_file(path).items
+        assert items[0].command == mc.CMD_NAV_TAKEOFF and items[-1].command == mc.CMD_NAV_LAND
+        numbers = [int(it.param4) for it in items if it.command == mc.CMD_IMAGE_START_CAPTURE]
+        assert numbers == list(range(first, first + len(sortie.viewpoint_ids)))
+        first += len(numbers)
+        assert (items[0].x, items[0].y) == pytest.approx((items[-1].x, items[-1].y), abs=1e-9)
+        imported = json.loads(import_mission(path, box_plan / "scene", tmp_path / f"in{k}",
+                                             None, camera, settings).read_text())
+        assert imported["n_viewpoints"] == len(sortie.viewpoint_ids)
+        for vp, vid in zip(imported["viewpoints"], sortie.viewpoint_ids, strict=True):
+            assert np.linalg.norm(np.subtract(vp["position"], views[vid]["position"])) < 1e-6
+            assert angle_deg(vp["direction"], views[vid]["direction"]) < 1e-4
+    assert first - 1 == len(views)
+    # 'off': one mission, however long
+    assert main(["-q", "mission", "export", str(box_plan), "-o", str(tmp_path / "one.plan"),
+                 "--home", "47.3977,8.5456,488", "--endurance-min", "off"]) == 0
+    assert (tmp_path / "one.plan").is_file()
 
 
 def test_qgc_style_plan_with_complex_item_and_jump(box_plan, tmp_path):

@@ -314,6 +314,75 @@ def test_mission_upload_fly_capture_download(tmp_path, box_plan):
                 record["sitl"]["messages_sent"], record["sitl"]["dropped"])
 
 
+def test_a_flight_of_two_sorties_with_a_battery_swap(tmp_path, box_plan):
+    """The missions `vpsim mission export` writes for a battery shorter than the route, one
+    per sortie, flown one after the other: the vehicle lands, swaps its battery (SYS_STATUS
+    full again) and takes the next; the flight folder holds every sortie's captures under
+    their own ids, with each sortie's record."""
+    from vpsim.fly.control import QuadParams
+    from vpsim.fly.tour import load_plan, plan_tour
+    from vpsim.mavlink.export import ExportOptions
+    from vpsim.mavlink.sitl.recorder import SORTIE_ID_STRIDE
+
+    whole = plan_tour(load_plan(box_plan), FlySettings(endurance_min=None), QuadParams()).route
+    minutes = 0.6 * whole.est_time_s / 60.0 / (1.0 - FlySettings.battery_reserve)
+    mission = plan_to_mission(box_plan, HOME, ExportOptions(endurance_min=minutes))
+    sorties = mission.sorties[:2]
+    assert len(mission.sorties) >= 2
+    port = free_port()
+    settings = dataclasses.replace(FAST, endurance_min=minutes)
+    vehicle = vehicle_for(box_plan, tmp_path / "flight", port, settings=settings,
+                          item_timeout_s=0.5, sorties=2)
+    running = Running(vehicle, timeout_s=200.0, linger_s=1.0)
+    gcs = Gcs(port)
+    at_start = []
+    try:
+        connect(gcs)
+        for k, sortie in enumerate(sorties):
+            assert upload(gcs, sortie.items) == mavutil.mavlink.MAV_MISSION_ACCEPTED
+            at_start.append(gcs.wait("SYS_STATUS", 3.0).battery_remaining)
+            assert gcs.command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == \
+                mavutil.mavlink.MAV_RESULT_ACCEPTED
+            seen = len(gcs.texts)
+            assert gcs.command(mavutil.mavlink.MAV_CMD_MISSION_START).result == \
+                mavutil.mavlink.MAV_RESULT_ACCEPTED
+            landed = "battery swapped" if k == 0 else "landed and disarmed"
+            deadline = time.monotonic() + 90.0
+            while time.monotonic() < deadline and not any(landed in t
+                                                          for t in gcs.texts[seen:]):
+                gcs.wait("STATUSTEXT", 0.5)
+            assert any(landed in t for t in gcs.texts[seen:]), gcs.texts
+        at_end = gcs.wait("SYS_STATUS", 3.0).battery_remaining
+        path = running.finish()
+    finally:
+        gcs.close()
+        if running.thread.is_alive():
+            running.finish()
+    record = json.loads(path.read_text())
+    # full at the start of each sortie (swapped after the first), drained by the last
+    assert at_start == [100, 100]
+    assert at_end == pytest.approx(100 * (1 - record["summary"]["sorties"][1]["battery_used"]),
+                                   abs=1.5)
+    assert at_end < 90
+    summary = record["summary"]
+    assert summary["n_sorties"] == record["sitl"]["n_sorties"] == 2
+    n = sum(len(x.viewpoint_ids) for x in sorties)
+    assert summary["n_captured"] == n and record["missed"] == []
+    ids = [c["viewpoint_id"] for c in record["captures"]]
+    first = [i for i in ids if i < SORTIE_ID_STRIDE]
+    second = [i - SORTIE_ID_STRIDE for i in ids if i >= SORTIE_ID_STRIDE]
+    assert len(first) == len(sorties[0].viewpoint_ids) and len(second) == \
+        len(sorties[1].viewpoint_ids)
+    assert len(set(ids)) == n and all((path.parent / c["image"]).is_file()
+                                      for c in record["captures"])
+    for flown in summary["sorties"]:
+        assert flown["flight_time_s"] > 0 and flown["length_m"] > 0
+        assert 0 < flown["battery_used"] < 1
+    assert summary["sim_time_s"] >= summary["flight_time_s"] + settings.battery_swap_s
+    assert (path.parent / "mission_sortie1.plan").is_file()
+    assert (path.parent / "mission_sortie2.plan").is_file()
+
+
 def valid_command_packet(target_system: int = 1, command: int = 512, param1: float = 242.0):
     mav = mavutil.mavlink.MAVLink(None, 255, 190)
     msg = mav.command_long_encode(target_system, 1, command, 0, param1, 0, 0, 0, 0, 0, 0)

@@ -289,8 +289,20 @@ class FlySettings:
     settle_velocity_mps: float = 0.05
     settle_gimbal_deg: float = 0.2  # ... and the gimbal within this of its target
     capture_timeout_s: float = 30.0  # per viewpoint: give up and record a missed capture
+    # one battery's flight time (min; DJI Phantom 4: about 28 min), None: no limit; the route
+    # is split into sorties that each fit it less the reserve, with a battery swap between
+    endurance_min: float | None = 28.0
+    battery_reserve: float = 0.2  # the share of the endurance kept in reserve
+    battery_swap_s: float = 120.0  # on the ground between sorties: landing, swap, checks
     physics_hz: int = 240
     control_hz: int = 48
+
+    @property
+    def battery_budget_s(self) -> float | None:
+        """The flight time (s) a sortie may take: the endurance less the reserve."""
+        if self.endurance_min is None:
+            return None
+        return 60.0 * self.endurance_min * (1.0 - self.battery_reserve)
 
     def validate(self, source: Path | None = None) -> None:
         if not 0 < self.image_scale <= 4:
@@ -306,6 +318,16 @@ class FlySettings:
         if self.gust_time_s <= 0 or self.cruise_speed_mps <= 0 or self.capture_timeout_s <= 0:
             raise InputError("gust time, cruise speed and capture timeout must be positive",
                              source)
+        if self.endurance_min is not None and not (_finite(self.endurance_min)
+                                                   and self.endurance_min > 0):
+            raise InputError(f"endurance_min must be a positive number of minutes, not "
+                             f"{self.endurance_min}", source)
+        if not (_finite(self.battery_reserve) and 0 <= self.battery_reserve < 1):
+            raise InputError(f"battery_reserve must be a share in [0, 1), not "
+                             f"{self.battery_reserve}", source)
+        if not (_finite(self.battery_swap_s) and self.battery_swap_s >= 0):
+            raise InputError(f"battery_swap_s must be a non-negative number of seconds, not "
+                             f"{self.battery_swap_s}", source)
         if self.physics_hz < 240 or self.control_hz < 48 or self.physics_hz % self.control_hz:
             raise InputError("physics must run at >= 240 Hz and control at >= 48 Hz, physics "
                              "a multiple of control", source)

@@ -193,21 +193,28 @@ def route_figure(data: ReportData) -> str | None:
     if not vps:
         return None
     route = data.route or {}
+    every_leg = route.get("legs") or []
     legs, straight = [], []
-    for k, leg in enumerate(route.get("legs") or []):
+    for k, leg in enumerate(every_leg):
         if len(leg) > 1:
             legs.append(np.asarray(leg, float).reshape(-1, 3))
             flags = route.get("leg_straight") or []
             straight.append(bool(flags[k]) if k < len(flags) else True)
     takeoff = route.get("takeoff")
+    sizes = [int(x.get("n_viewpoints", 0)) for x in route.get("sorties") or []]
+    leg_sorties = [k for k, size in enumerate(sizes) for _ in range(size + 1)]
+    leg_sorties = [k for k, leg in zip(leg_sorties, every_leg, strict=True) if len(leg) > 1] \
+        if len(leg_sorties) == len(every_leg) else []
     title = f"{len(vps)} viewpoints" + (f", route {route.get('length_m', 0):.1f} m"
                                         if data.route else " (no route recorded)")
+    if len(sizes) > 1:
+        title += f" in {len(sizes)} sorties"
     fig = draw_route(RouteDrawing(
         np.asarray(data.patch_corners, float).reshape(-1, 3, 3),
         np.array([v["position"] for v in vps], float),
         np.array([v["direction"] for v in vps], float), legs, straight,
         None if takeoff is None else np.asarray(takeoff, float), np.zeros(0, int),
-        np.zeros(0, int), title))
+        np.zeros(0, int), title, leg_sorties))
     return _png(fig)
 
 
@@ -534,6 +541,36 @@ def _failures(data: ReportData) -> str:
     return "".join(parts)
 
 
+def _sorties_table(data: ReportData) -> str:
+    """The sorties flown (captures.json's summary): their count, total flight time and path
+    length, and per sortie its viewpoints, captures, length, estimated and flown time and
+    the battery it used. Empty without a flight record of them."""
+    summary = data.captures.summary if data.captures is not None else {}
+    sorties = summary.get("sorties") or []
+    if not sorties:
+        return ""
+    settings = data.captures.settings or {}
+    endurance = settings.get("endurance_min")
+    battery = (f"one battery: {endurance:g} min, {pct(settings.get('battery_reserve'), 0)} "
+               f"kept in reserve" if endurance else "no battery limit")
+    total_m = sum(float(x["length_m"]) for x in sorties)
+    text = (f"Flown in {len(sorties)} sortie{'s' if len(sorties) > 1 else ''} ({battery}): "
+            f"{float(summary.get('flight_time_s', 0.0)) / 60:.1f} min in the air, path "
+            f"{length(total_m)}.")
+    rows = "".join(
+        f"<tr><td>{k}</td><td>{x['n_viewpoints']}</td><td>{x['n_captured']}</td>"
+        f"<td>{length(x['length_m'])}</td><td>{_minutes(x['est_time_s'])}</td>"
+        f"<td>{_minutes(x['flight_time_s'])}</td><td>{pct(x['battery_used'], 0)}</td></tr>"
+        for k, x in enumerate(sorties, start=1))
+    return (f'<p class=note id="sorties">{_e(text)}</p><table><tr><th>sortie</th>'
+            "<th>viewpoints</th><th>captured</th><th>path</th><th>estimated</th>"
+            f"<th>flown</th><th>battery used</th></tr>{rows}</table>")
+
+
+def _minutes(seconds: float | None) -> str:
+    return "n/a" if seconds is None else f"{seconds / 60:.1f} min"
+
+
 def _gsd_note(gsd: dict | None) -> str:
     """One paragraph on the GSD the plan achieves per patch (plan.json's "gsd")."""
     achieved = (gsd or {}).get("achieved_mm") or {}
@@ -629,6 +666,7 @@ def render_html(data: ReportData) -> str:
     body.append("<h2>Viewpoints and route</h2>" + _gsd_note(data.plan_gsd))
     route = route_figure(data)
     body.append(_img(route, "viewpoints and route") if route else "<p>No viewpoints.</p>")
+    body.append(_sorties_table(data))
     graph_fig = view_graph_figure(data)
     if graph_fig:
         body.append("<h3>View graph</h3><p class=note>Views joined when they share enough "

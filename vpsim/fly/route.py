@@ -6,8 +6,14 @@ plan's viewpoints (pure numpy/scipy over the obstacle map, no PyBullet).
     segment is free, otherwise a free path of the obstacle map
     (:meth:`vpsim.scene.airspace.ObstacleMap.free_path`), from the take-off spot of
     :func:`vpsim.scene.airspace.takeoff_point`.
+    With a battery budget, the tour is split into sorties that each start and end at the
+    take-off point (route first, cluster second: :func:`vpsim.fly.sorties.split_tour` on the
+    LKH order, both ways round).
 ``Route``
     The tour planned (route.json); :mod:`vpsim.fly.route_figure` draws it.
+``polyline_time_s``
+    The time model of a leg: every straight segment flown with the trapezoidal speed profile
+    of the flight (:class:`vpsim.fly.session.PathProfile`), at rest at its corners.
 """
 
 from __future__ import annotations
@@ -20,22 +26,45 @@ import scipy.sparse as sp
 from scipy.sparse import csgraph
 
 from vpsim.core import artifacts
+from vpsim.fly.sorties import split_tour
 from vpsim.scene.airspace import ObstacleMap, climb_point
 
 log = logging.getLogger(__name__)
 
+ACCELERATION_MPS2 = 1.5  # of the flight's speed profile (gentle, as for photography)
+MAX_ROUNDS = 6  # of re-solving with the planned lengths of the legs an estimate stood for
+
+
+@dataclass(frozen=True)
+class Sortie:
+    """One flight of a route from the take-off point and back: ``order`` (k,) indices into
+    the route's viewpoints in visiting order, its k + 1 ``legs`` (polylines (K_i, 3) m) with
+    their ``straight`` flags, and its estimated flight time ``est_time_s``."""
+
+    order: np.ndarray
+    legs: list[np.ndarray]
+    straight: list[bool]
+    est_time_s: float
+
+    @property
+    def length_m(self) -> float:
+        return float(sum(polyline_length(leg) for leg in self.legs))
+
 
 @dataclass
 class Route:
-    """A closed tour from the take-off point through the reachable viewpoints.
+    """Closed tours (sorties) from the take-off point through the reachable viewpoints.
 
-    ``order`` (V',) indices into the given viewpoints in visiting order; ``legs`` V' + 1
-    polylines (K_i, 3): take-off -> first, ..., last -> take-off, each starting at the previous
-    stop and ending at the next (the first and last include the vertical climb from and
-    descent to the take-off point); ``straight`` per leg whether it is the straight segment
-    (climb/descent aside); ``unreachable`` indices of viewpoints with no free path (left out).
-    ``est_time_s`` = length / cruise speed + stop time x visited viewpoints (constant speed,
-    no acceleration; a hover of ``stop_time_s`` at each viewpoint for the capture)."""
+    ``order`` (V',) indices into the given viewpoints in visiting order; ``legs`` V' + S
+    polylines (K_i, 3), sortie by sortie: take-off -> first, ..., last -> take-off, each
+    starting at the previous stop and ending at the next (the first and last of a sortie
+    include the vertical climb from and descent to the take-off point); ``straight`` per leg
+    whether it is the straight segment (climb/descent aside); ``unreachable`` indices of
+    viewpoints with no free path (left out); ``sortie_sizes`` (S,) the viewpoints of each
+    sortie (empty: one sortie, all of them); ``budget_s`` the flight time one battery allows
+    (None: no limit). ``est_time_s``: every leg's :func:`polyline_time_s` at the cruise speed
+    plus a hover of ``stop_time_s`` at each viewpoint for the capture (the flight time, the
+    battery swaps between sorties not included)."""
 
     takeoff: np.ndarray
     order: np.ndarray
@@ -46,21 +75,44 @@ class Route:
     unreachable: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     cruise_speed_mps: float = 0.0
     stop_time_s: float = 0.0
+    sortie_sizes: list[int] = field(default_factory=list)
+    budget_s: float | None = None
 
     @property
     def leg_lengths_m(self) -> list[float]:
         return [polyline_length(leg) for leg in self.legs]
 
+    def sorties(self) -> list[Sortie]:
+        """The route's sorties, in flying order (one when ``sortie_sizes`` is empty)."""
+        sizes = self.sortie_sizes or [len(self.order)]
+        out, stop, leg = [], 0, 0
+        for size in sizes:
+            legs = self.legs[leg:leg + size + 1]
+            out.append(Sortie(self.order[stop:stop + size], legs,
+                              list(self.straight[leg:leg + size + 1]),
+                              sum(polyline_time_s(p, self.cruise_speed_mps) for p in legs)
+                              + self.stop_time_s * size))
+            stop, leg = stop + size, leg + size + 1
+        return out
+
     def to_json(self) -> dict:
+        sorties = self.sorties()
         return artifacts.to_jsonable({
             "takeoff": self.takeoff,
             "order": self.order,
             "unreachable": self.unreachable,
             "length_m": self.length_m,
             "est_time_s": self.est_time_s,
-            "time_model": "length / cruise speed + stop time per visited viewpoint",
+            "time_model": "every straight segment at the cruise speed with a trapezoidal "
+                          f"profile ({ACCELERATION_MPS2:g} m/s^2, at rest at corners), plus "
+                          "the stop time per visited viewpoint",
             "cruise_speed_mps": self.cruise_speed_mps,
             "stop_time_s": self.stop_time_s,
+            "budget_s": self.budget_s,
+            "n_sorties": len(sorties),
+            "sorties": [{"order": x.order, "n_viewpoints": len(x.order),
+                         "length_m": x.length_m, "est_time_s": x.est_time_s}
+                        for x in sorties],
             "leg_lengths_m": self.leg_lengths_m,
             "leg_straight": self.straight,
             "n_detoured_legs": int(sum(not s for s in self.straight)),
@@ -72,6 +124,25 @@ def polyline_length(points: np.ndarray) -> float:
     points = np.asarray(points, dtype=np.float64)
     return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum()) if len(points) > 1 \
         else 0.0
+
+
+def segment_time_s(length_m: float, speed_mps: float,
+                   accel_mps2: float = ACCELERATION_MPS2) -> float:
+    """The time (s) of a straight segment flown from rest to rest: accelerating at
+    ``accel_mps2`` up to ``speed_mps`` (if it is long enough), cruising, decelerating."""
+    ramp = speed_mps / accel_mps2
+    if length_m >= speed_mps * ramp:  # reaches cruise speed
+        return length_m / speed_mps + ramp
+    return 2.0 * float(np.sqrt(max(length_m, 0.0) / accel_mps2))
+
+
+def polyline_time_s(points: np.ndarray, speed_mps: float,
+                    accel_mps2: float = ACCELERATION_MPS2) -> float:
+    """The time (s) of a polyline (K, 3) m flown segment by segment with
+    :func:`segment_time_s` (at rest at every corner)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    lengths = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    return float(sum(segment_time_s(x, speed_mps, accel_mps2) for x in lengths if x > 1e-9))
 
 
 def _solve_tsp(matrix: np.ndarray, seed: int) -> list[int]:
@@ -95,8 +166,10 @@ def _solve_tsp(matrix: np.ndarray, seed: int) -> list[int]:
 
 
 def plan_route(viewpoints: np.ndarray, obstacle: ObstacleMap, takeoff: np.ndarray,
-               cruise_speed_mps: float, stop_time_s: float = 3.0, seed: int = 0) -> Route:
-    """Plan the closed tour take-off -> viewpoints -> take-off (deterministic).
+               cruise_speed_mps: float, stop_time_s: float = 3.0, seed: int = 0,
+               budget_s: float | None = None) -> Route:
+    """Plan the closed tour take-off -> viewpoints -> take-off (deterministic), split into
+    sorties of at most ``budget_s`` flight time each when one tour takes longer.
 
     ``viewpoints`` (V, 3) must be free (``obstacle.is_free``; filter them first): a ValueError
     names the ones that are not. Leg lengths are collision-aware: the straight distance where
@@ -109,7 +182,8 @@ def plan_route(viewpoints: np.ndarray, obstacle: ObstacleMap, takeoff: np.ndarra
     order is solved again until every leg of the tour has its planned length (<= 6 rounds).
     Viewpoints that no free path reaches (their free-node component differs from the
     take-off's and no chain of free segments joins them) are left out and listed in
-    ``Route.unreachable``.
+    ``Route.unreachable``. The sorties (see :func:`_split`) split the LKH order; a
+    viewpoint no battery reaches and returns from raises ValueError naming it.
     """
     viewpoints = np.asarray(viewpoints, dtype=np.float64).reshape(-1, 3)
     takeoff = np.asarray(takeoff, dtype=np.float64).reshape(3)
@@ -128,18 +202,92 @@ def plan_route(viewpoints: np.ndarray, obstacle: ObstacleMap, takeoff: np.ndarra
     if len(unreachable):
         log.warning("%d viewpoints are unreachable from the take-off point", len(unreachable))
     tour = stops.tour(keep, graph, seed)
-    legs, is_straight = stops.legs(keep, tour)
-    if not np.array_equal(climb, takeoff):
-        legs[0] = np.vstack([takeoff[None], legs[0]])
-        legs[-1] = np.vstack([legs[-1], takeoff[None]])
-    if len(tour) == 1:  # no viewpoint: a single degenerate leg
-        legs = [np.array([takeoff, takeoff])]
-    order = np.array([int(keep[t]) - 1 for t in tour[1:]], dtype=np.int64)
-    length = float(sum(polyline_length(leg) for leg in legs))
-    est = length / cruise_speed_mps + stop_time_s * len(order)
-    return Route(takeoff=takeoff, order=order, legs=legs, length_m=length, est_time_s=est,
-                 straight=is_straight, unreachable=unreachable.astype(np.int64),
-                 cruise_speed_mps=float(cruise_speed_mps), stop_time_s=float(stop_time_s))
+    nodes = [int(keep[t]) for t in tour[1:]]  # the viewpoints' stops in visiting order
+    timing = _Timing(stops, takeoff, float(cruise_speed_mps), float(stop_time_s))
+    groups = [nodes] if budget_s is None or timing.sortie_s(nodes) <= budget_s \
+        else _split(timing, nodes, graph, keep, float(budget_s))
+    legs: list[np.ndarray] = []
+    is_straight: list[bool] = []
+    for group in groups:
+        for a, b in zip([0, *group], [*group, 0], strict=True):
+            legs.append(stops.leg(a, b))
+            is_straight.append(bool(stops.straight[a, b]))
+        if not np.array_equal(climb, takeoff):
+            start = len(legs) - len(group) - 1
+            legs[start] = np.vstack([takeoff[None], legs[start]])
+            legs[-1] = np.vstack([legs[-1], takeoff[None]])
+    if not nodes:  # no viewpoint: a single degenerate leg
+        legs, is_straight = [np.array([takeoff, takeoff])], [True]
+    order = np.array([n - 1 for group in groups for n in group], dtype=np.int64)
+    route = Route(takeoff=takeoff, order=order, legs=legs,
+                  length_m=float(sum(polyline_length(leg) for leg in legs)), est_time_s=0.0,
+                  straight=is_straight, unreachable=unreachable.astype(np.int64),
+                  cruise_speed_mps=float(cruise_speed_mps), stop_time_s=float(stop_time_s),
+                  sortie_sizes=[len(g) for g in groups],
+                  budget_s=None if budget_s is None else float(budget_s))
+    route.est_time_s = float(sum(x.est_time_s for x in route.sorties()))
+    if len(groups) > 1:
+        log.info("route: %d sorties of at most %.0f s (%s s)", len(groups), budget_s,
+                 ", ".join(f"{x.est_time_s:.0f}" for x in route.sorties()))
+    return route
+
+
+class _Timing:
+    """Flight times (s) between the route's stops (``_Stops``; 0: the climb point over the
+    take-off point): a leg's :func:`polyline_time_s` at ``speed``, the climb from and the
+    descent to the take-off point, ``stop_s`` at each viewpoint."""
+
+    def __init__(self, stops: _Stops, takeoff: np.ndarray, speed: float, stop_s: float) -> None:
+        self.stops, self.speed, self.stop_s = stops, speed, stop_s
+        self.vertical_s = segment_time_s(float(np.linalg.norm(stops.nodes[0] - takeoff)),
+                                         speed)
+
+    def leg_s(self, a: int, b: int) -> float:
+        """The planned leg's time from stop a to stop b (the climb or descent included)."""
+        return polyline_time_s(self.stops.leg(a, b), self.speed) + (
+            self.vertical_s if 0 in (a, b) else 0.0)
+
+    def sortie_s(self, nodes: list[int]) -> float:
+        """The flight time of a sortie through ``nodes`` (stops) in order."""
+        path = [0, *nodes, 0]
+        return sum(self.leg_s(a, b) for a, b in zip(path[:-1], path[1:], strict=True)) \
+            + self.stop_s * len(nodes)
+
+
+def _split(timing: _Timing, nodes: list[int], graph: np.ndarray, keep: np.ndarray,
+           budget_s: float) -> list[list[int]]:
+    """The visiting order ``nodes`` (stops) split into sorties of at most ``budget_s`` each
+    with the least total flight time (:func:`vpsim.fly.sorties.split_tour`, both ways round).
+    The legs out to and back from a viewpoint are estimated first (the estimate graph's
+    shortest path from the climb point, as one segment), the sorties' first and last legs
+    then planned and their times put back, until the split uses only planned legs (<= 6
+    rounds)."""
+    stops, n = timing.stops, len(nodes)
+    home = csgraph.shortest_path(sp.csr_matrix(graph[np.ix_(keep, keep)]), directed=False,
+                                 indices=0)
+    where = {int(k): i for i, k in enumerate(keep)}
+    travel = np.zeros((n + 1, n + 1))  # 0: the take-off point; k: nodes[k - 1]
+    for k, node in enumerate(nodes, start=1):
+        straight = bool(stops.straight[0, node])
+        length = stops.euclid[0, node] if straight else home[where[node]]
+        travel[0, k] = travel[k, 0] = timing.vertical_s + segment_time_s(length, timing.speed)
+        if k < n:
+            travel[k, k + 1] = travel[k + 1, k] = timing.leg_s(node, nodes[k])
+    planned = np.zeros(n + 1, dtype=bool)
+    service = np.full(n, timing.stop_s)
+    for _ in range(MAX_ROUNDS):
+        forward = split_tour(np.arange(1, n + 1), travel, service, budget_s)
+        backward = split_tour(np.arange(n, 0, -1), travel, service, budget_s)
+        best = forward if forward.total_s <= backward.total_s else backward
+        ends = np.unique(np.concatenate([[s[0], s[-1]] for s in best.stops]))
+        pending = ends[~planned[ends]]
+        if not len(pending):
+            break
+        for k in pending:
+            out, back = timing.leg_s(0, nodes[k - 1]), timing.leg_s(nodes[k - 1], 0)
+            travel[0, k], travel[k, 0] = out, back
+            planned[k] = True
+    return [[nodes[k - 1] for k in s] for s in best.stops]
 
 
 class _Stops:
@@ -239,21 +387,15 @@ class _Stops:
             tour = _solve_tsp(matrix, seed)
         return tour
 
-    def legs(self, keep: np.ndarray, tour: list[int]) -> tuple[list[np.ndarray], list[bool]]:
-        """The tour's legs (polylines (K_i, 3) m, back to the climb point) and whether each is
-        the straight segment."""
-        legs: list[np.ndarray] = []
-        is_straight: list[bool] = []
-        stops = tour + [0] if len(tour) > 1 else [0, 0]
-        for a, b in zip(stops[:-1], stops[1:], strict=True):
-            i, j = int(keep[a]), int(keep[b])
-            p = np.array([self.nodes[i], self.nodes[j]]) if self.straight[i, j] \
-                else self.path(i, j)
-            if p is None:  # pragma: no cover - reachable stops always have a path
-                raise RuntimeError(f"no free path between route stops {i} and {j}")
-            legs.append(p)
-            is_straight.append(bool(self.straight[i, j]))
-        return legs, is_straight
+    def leg(self, i: int, j: int) -> np.ndarray:
+        """The leg (polyline (K, 3) m) from stop i to stop j: the straight segment where it
+        is free, else the free path."""
+        if self.straight[i, j]:
+            return np.array([self.nodes[i], self.nodes[j]])
+        p = self.path(i, j)
+        if p is None:  # pragma: no cover - reachable stops always have a path
+            raise RuntimeError(f"no free path between route stops {i} and {j}")
+        return p
 
 
 def _share_label(sa: list, sb: list) -> bool:

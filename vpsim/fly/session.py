@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -37,12 +38,14 @@ from vpsim.fly.control import (
     yaw_of,
 )
 from vpsim.fly.patch_pixels import PatchPixels, write_patch_pixels
-from vpsim.fly.route import Route
+from vpsim.fly.route import ACCELERATION_MPS2, Route, segment_time_s
 from vpsim.fly.tour import LoadedPlan, PlannedView, Tour, flight_limits, plan_tour
 from vpsim.fly.wind import Wind
 
+log = logging.getLogger(__name__)
+
 LANDING_HEIGHT_M = 0.15  # a flight ends hovering this low over the take-off point
-ACCELERATION_MPS2 = 1.5  # of the setpoint's speed profile (gentle, as for photography)
+REST_HEIGHT_M = 0.05  # the body's centre over the ground, resting on its feet
 
 TELEMETRY_COLUMNS = ["time_s", "x", "y", "z", "roll_deg", "pitch_deg", "yaw_deg", "vx", "vy",
                      "vz", "gimbal_yaw_deg", "gimbal_roll_deg", "gimbal_pitch_deg",
@@ -53,8 +56,9 @@ TELEMETRY_COLUMNS = ["time_s", "x", "y", "z", "roll_deg", "pitch_deg", "yaw_deg"
 class FlightOutcome:
     """What a flight did, for captures.json: its ``captures`` (``FlightSession.capture``'s),
     ``missed`` and ``skipped`` views ({"viewpoint_id", "reason"}), the ``route``
-    written to route.json, the number of views planned, the simulated time (s) and the wall
-    time (s) of the flight loop, rendering included."""
+    written to route.json, the number of views planned, the simulated time (s), the wall
+    time (s) of the flight loop, rendering included, and the ``sorties`` flown
+    (:func:`sortie_record`'s records)."""
 
     captures: list[Capture]
     missed: list[dict]
@@ -63,6 +67,7 @@ class FlightOutcome:
     n_planned: int
     sim_time_s: float
     flight_wall_s: float
+    sorties: list[dict] = dataclasses.field(default_factory=list)
 
 
 class FlightSession:
@@ -106,7 +111,8 @@ class FlightSession:
         from vpsim.fly.sim.world import SimWorld
 
         s = self.settings
-        world = SimWorld(self.params, s.physics_hz, start_position=takeoff + [0, 0, 0.05])
+        world = SimWorld(self.params, s.physics_hz,
+                         start_position=takeoff + [0, 0, REST_HEIGHT_M])
         try:
             renderer = Renderer(world.client, self.plan.scene, seed=s.seed)
         except BaseException:
@@ -119,6 +125,15 @@ class FlightSession:
         self.wind = Wind(s.wind_mps, s.wind_direction_deg, s.gust_mps, s.gust_time_s, s.seed,
                          s.wind_reference_height_m, s.wind_shear_exponent)
         self.steps_per_control = s.physics_hz // s.control_hz
+
+    def swap_battery(self, spot: np.ndarray, leg: int) -> None:
+        """Land on ``spot`` (3,) m on the ground (from hovering at the landing height over
+        it) and swap the battery: the drone rests there for ``battery_swap_s`` of the clock,
+        and the controller starts afresh (telemetry rows numbered ``leg``)."""
+        self.world.rest_at(spot + [0, 0, REST_HEIGHT_M], self.settings.battery_swap_s)
+        self.controller = CascadedController(self.params, 1.0 / self.settings.control_hz)
+        self.rotors = np.zeros(4)
+        self._log_row(self.world.state(), leg)
 
     def close(self) -> None:
         """Release the renderer and the world (idempotent)."""
@@ -302,6 +317,9 @@ class FlightSession:
                 "n_skipped": len(outcome.skipped),
                 "route_length_m": outcome.route.length_m,
                 "sim_time_s": outcome.sim_time_s,
+                "n_sorties": len(outcome.sorties),
+                "sorties": outcome.sorties,
+                "flight_time_s": float(sum(x["flight_time_s"] for x in outcome.sorties)),
                 # the flight loop's wall time without rendering, and the rendering's
                 "simulation_wall_s": loop_wall_s,
                 "render_wall_s": self.render_wall_s,
@@ -319,6 +337,20 @@ class FlightSession:
         )
         record.outputs = flight_outputs(self.out_dir, record)
         return record
+
+
+def sortie_record(n_viewpoints: int, n_captured: int, length_m: float,
+                  est_time_s: float | None, flight_s: float, settings: FlySettings) -> dict:
+    """captures.json's record of one sortie flown: its viewpoints and captures, path length
+    (m), estimated (None: no estimate) and simulated flight time (s) and the battery it used
+    (share of the endurance, None without one; a warning when it ate into the reserve)."""
+    endurance_s = None if settings.endurance_min is None else 60.0 * settings.endurance_min
+    used = None if endurance_s is None else flight_s / endurance_s
+    if used is not None and used > 1.0 - settings.battery_reserve:
+        log.warning("a sortie flew %.0f s: %.0f %% of the battery, into the %.0f %% reserve",
+                    flight_s, 100 * used, 100 * settings.battery_reserve)
+    return {"n_viewpoints": n_viewpoints, "n_captured": n_captured, "length_m": length_m,
+            "est_time_s": est_time_s, "flight_time_s": flight_s, "battery_used": used}
 
 
 def flight_outputs(out_dir: Path, record: CapturesRecord) -> dict[str, str]:
@@ -369,22 +401,16 @@ class PathProfile:
         self.speed, self.accel = speed, accel
         lengths = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
         self.lengths = lengths
-        self.durations = np.array([self._duration(length) for length in lengths])
+        self.durations = np.array([segment_time_s(x, speed, accel) for x in lengths])
         self.starts = np.concatenate([[0.0], np.cumsum(self.durations)])
         self.duration_s = float(self.starts[-1])
-
-    def _duration(self, length: float) -> float:
-        ramp = self.speed / self.accel
-        if length >= self.speed * ramp:  # reaches cruise speed
-            return length / self.speed + ramp
-        return 2.0 * np.sqrt(length / self.accel)
 
     def _along(self, length: float, t: float) -> tuple[float, float, float]:
         """Distance, speed and acceleration at time t of a segment of this length."""
         a = self.accel
         v = min(self.speed, np.sqrt(length * a))  # peak speed
         ramp = v / a
-        total = self._duration(length)
+        total = segment_time_s(length, self.speed, a)
         if t <= ramp:
             return 0.5 * a * t * t, a * t, a
         if t <= total - ramp:

@@ -4,8 +4,9 @@ Route (TSP order, collision-free legs; ``vpsim.fly.tour``) -> PyBullet flight le
 (``vpsim.fly.session``) -> at each viewpoint the body turns and the gimbal points the camera
 along the planned direction with zero roll; once settled, the camera pose is read from the
 simulation and the view is rendered with exactly the plan's intrinsics (scaled by
-``image_scale``). Writes images/, masks/, captures.json, telemetry.csv, route.json and
-route.png.
+``image_scale``). A route longer than one battery is flown in sorties, each from the take-off
+point and back, with a landing and a battery swap between them. Writes images/, masks/,
+captures.json, telemetry.csv, route.json and route.png.
 """
 
 from __future__ import annotations
@@ -23,12 +24,12 @@ from vpsim.core.records import CapturesRecord
 from vpsim.core.settings import FlySettings
 from vpsim.fly.control import QuadParams
 from vpsim.fly.route_figure import route_figure
-from vpsim.fly.session import LANDING_HEIGHT_M, FlightOutcome, FlightSession
+from vpsim.fly.session import LANDING_HEIGHT_M, FlightOutcome, FlightSession, sortie_record
 from vpsim.fly.tour import Tour, load_plan
 
 log = logging.getLogger(__name__)
 
-FLY_ALGORITHM_VERSION = 3
+FLY_ALGORITHM_VERSION = 4
 
 
 def run_flight(plan_path: Path, out_dir: Path, settings: FlySettings,
@@ -56,9 +57,10 @@ def run_flight(plan_path: Path, out_dir: Path, settings: FlySettings,
 
 
 def fly_tour(session: FlightSession, tour: Tour) -> FlightOutcome:
-    """Write the tour's route.json and route.png, fly it (a settled capture at each flyable
-    view, in the route's order, then back over the take-off point) and write telemetry.csv.
-    Closes the session."""
+    """Write the tour's route.json and route.png, fly it sortie by sortie (a settled capture
+    at each flyable view, in the route's order, then back down over the take-off point,
+    landing and a battery swap before the next sortie) and write telemetry.csv. Closes the
+    session."""
     s = session.settings
     flyable, route, skipped = tour
     artifacts.write_json(session.out_dir / "route.json", route.to_json())
@@ -69,31 +71,39 @@ def fly_tour(session: FlightSession, tour: Tour) -> FlightOutcome:
     missed = [{"viewpoint_id": flyable[int(i)].id, "reason": "unreachable: no free path"}
               for i in route.unreachable]
     session.start(route.takeoff)
-    captures = []
+    captures, flown = [], []
     flight_start = time.perf_counter()
     try:
-        order = [int(i) for i in route.order]
-        with progress(len(order), "flight", "view") as bar:
-            for leg_index, leg in enumerate(route.legs[:-1]):
-                view = flyable[order[leg_index]]
-                ok = session.fly_leg(leg, view.direction, leg_index,
-                                     hold=True, timeout_extra=s.capture_timeout_s)
-                if ok:
-                    captures.append(session.capture(view))
-                else:
-                    log.warning("viewpoint %d missed: did not settle within the timeout",
-                                view.id)
-                    missed.append({"viewpoint_id": view.id, "reason":
-                                   f"did not settle within {s.capture_timeout_s} s"})
-                bar.update(1)
-        home = np.array(route.legs[-1], dtype=float)
-        home[-1, 2] = max(home[-1, 2], LANDING_HEIGHT_M)
-        session.fly_leg(home, None, len(route.legs) - 1, hold=False,
-                        timeout_extra=s.capture_timeout_s)
+        leg_index = 0
+        with progress(len(route.order), "flight", "view") as bar:
+            for number, sortie in enumerate(route.sorties()):
+                if number:
+                    session.swap_battery(route.takeoff, leg_index)
+                takeoff_s, before = session.time_s, len(captures)
+                for leg, i in zip(sortie.legs[:-1], sortie.order, strict=True):
+                    view = flyable[int(i)]
+                    if session.fly_leg(leg, view.direction, leg_index, hold=True,
+                                       timeout_extra=s.capture_timeout_s):
+                        captures.append(session.capture(view))
+                    else:
+                        log.warning("viewpoint %d missed: did not settle within the timeout",
+                                    view.id)
+                        missed.append({"viewpoint_id": view.id, "reason":
+                                       f"did not settle within {s.capture_timeout_s} s"})
+                    leg_index += 1
+                    bar.update(1)
+                home = np.array(sortie.legs[-1], dtype=float)
+                home[-1, 2] = max(home[-1, 2], LANDING_HEIGHT_M)
+                session.fly_leg(home, None, leg_index, hold=False,
+                                timeout_extra=s.capture_timeout_s)
+                leg_index += 1
+                flown.append(sortie_record(len(sortie.order), len(captures) - before,
+                                           sortie.length_m, sortie.est_time_s,
+                                           session.time_s - takeoff_s, s))
         sim_time = session.time_s
         flight_wall_s = time.perf_counter() - flight_start
     finally:
         session.close()
     session.write_telemetry()
     return FlightOutcome(captures, missed, skipped, route, len(session.plan.views), sim_time,
-                         flight_wall_s)
+                         flight_wall_s, flown)

@@ -3,8 +3,8 @@ over the target and the viewpoints, and the route (flyable views in visiting ord
 
 ``load_plan`` reads plan.json and its scene; ``plan_tour`` splits the viewpoints into flyable
 and skipped ones and plans the route over the flyable ones (``route.plan_route`` from the
-take-off spot of ``vpsim.scene.airspace.takeoff_point``). ``vpsim mission export`` writes the
-same tour.
+take-off spot of ``vpsim.scene.airspace.takeoff_point``), split into battery sorties
+(``FlySettings.battery_budget_s``). ``vpsim mission export`` writes the same tour.
 """
 
 from __future__ import annotations
@@ -179,5 +179,6 @@ def _tour(plan: LoadedPlan, settings: FlySettings, limits: FlightLimits) -> Tour
             skipped.append({"viewpoint_id": view.id, "reason": reason})
     flyable = [v for v, ok in zip(plan.views, space.free, strict=True) if ok]
     route = plan_route(np.array([v.position for v in flyable]).reshape(-1, 3), space.obstacle,
-                       space.takeoff(plan), settings.cruise_speed_mps, seed=settings.seed)
+                       space.takeoff(plan), settings.cruise_speed_mps, seed=settings.seed,
+                       budget_s=settings.battery_budget_s)
     return Tour(flyable, route, skipped)

@@ -5,9 +5,12 @@
 with the default FlySettings, so ``airspace.ObstacleMap``, the plan's take-off point and
 ``route.plan_route`` with the plan's safety margin, by default 0.8 x FOD min) as a list of MAVLink
 mission items, and write it as a QGroundControl ``.plan`` (JSON) or a ``QGC WPL 110`` waypoint
-file (``vpsim.mavlink.files``).
+file (``vpsim.mavlink.files``). A route longer than one battery (``ExportOptions.endurance_min``,
+as ``vpsim fly`` splits it) is one mission per sortie, each from take-off to landing at the
+take-off spot, written as one file per sortie; the capture sequence numbers go on counting
+from one sortie to the next, so every shot of the flight has its own number.
 
-The mission as written (``plan_to_mission``; ``seq`` counts from 0 without a home item)
+A sortie's mission as written (``plan_to_mission``; ``seq`` counts from 0 without a home item)
     0. NAV_TAKEOFF at the take-off spot to the climb height of ``vpsim fly``'s first leg.
     (DO_CHANGE_SPEED to ``cruise_speed_mps`` when one is given: None leaves the vehicle's own
     speed.) Then for every viewpoint, in visiting order:
@@ -49,7 +52,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -83,13 +86,16 @@ class ExportOptions:
     """How the flown route becomes items: ``gimbal`` "manager" or "mount"; ``hold_s`` the hold
     at each viewpoint (s); ``cruise_speed_mps`` None: FlySettings' speed for the route and no
     DO_CHANGE_SPEED; ``condition_yaw`` a CONDITION_YAW after each view's waypoint (None: only
-    in WPL files, see :func:`export_mission`); ``finish`` "land" or "rtl"."""
+    in WPL files, see :func:`export_mission`); ``finish`` "land" or "rtl";
+    ``endurance_min`` one battery's flight time (None: one mission however long), the
+    reserve FlySettings'."""
 
     gimbal: str = "manager"
     hold_s: float = 2.0
     cruise_speed_mps: float | None = None
     condition_yaw: bool | None = None
     finish: str = "land"
+    endurance_min: float | None = FlySettings.endurance_min
 
     def validate(self) -> ExportOptions:
         """These options, or InputError for an unknown gimbal or finish or a bad hold."""
@@ -104,32 +110,58 @@ class ExportOptions:
 
 
 @dataclass
-class ExportedMission:
-    """``items`` of the flown route; ``viewpoint_ids`` the plan's viewpoint ids in visiting
-    order (capture sequence number k + 1 is ``viewpoint_ids[k]``); ``takeoff_enu`` (3,) m;
-    ``skipped`` and ``unreachable`` the viewpoints ``vpsim fly`` would leave out too (id,
-    reason); ``cruise_speed_mps`` the route's speed."""
+class SortieMission:
+    """One sortie's ``items``, from take-off to landing; ``viewpoint_ids`` the plan's
+    viewpoint ids in visiting order (capture sequence number ``first_capture + k`` is
+    ``viewpoint_ids[k]``)."""
 
     items: list[MissionItem]
     viewpoint_ids: list[int]
+    first_capture: int = 1
+
+
+@dataclass
+class ExportedMission:
+    """The flown route as missions: ``sorties`` (one mission each, in flying order);
+    ``takeoff_enu`` (3,) m; ``skipped`` and ``unreachable`` the viewpoints ``vpsim fly`` would
+    leave out too (id, reason); ``cruise_speed_mps`` the route's speed."""
+
+    sorties: list[SortieMission]
     takeoff_enu: np.ndarray
-    skipped: list[dict] = field(default_factory=list)
-    unreachable: list[int] = field(default_factory=list)
-    cruise_speed_mps: float = 0.0
+    skipped: list[dict]
+    unreachable: list[int]
+    cruise_speed_mps: float
+
+    @property
+    def items(self) -> list[MissionItem]:
+        """The mission's items (ValueError when the route takes several sorties)."""
+        return self._only().items
+
+    @property
+    def viewpoint_ids(self) -> list[int]:
+        """The viewpoint ids in visiting order, sortie after sortie."""
+        return [vid for sortie in self.sorties for vid in sortie.viewpoint_ids]
+
+    def _only(self) -> SortieMission:
+        if len(self.sorties) != 1:
+            raise ValueError(f"the route takes {len(self.sorties)} sorties: one mission each")
+        return self.sorties[0]
 
 
 def plan_to_mission(plan_path: Path, home: Home, options: ExportOptions | None = None
                     ) -> ExportedMission:
-    """The mission of the route ``vpsim fly`` flies for plan.json (see the module docstring
-    for the item sequence; ``home`` anchors the world origin): its items, the viewpoint ids of
-    the captures and what was left out."""
+    """The missions of the route ``vpsim fly`` flies for plan.json, one per sortie (see the
+    module docstring for the item sequence; ``home`` anchors the world origin), the viewpoint
+    ids of the captures and what was left out."""
     from vpsim.fly.control import QuadParams
     from vpsim.fly.tour import load_plan, plan_tour
 
     options = (options or ExportOptions()).validate()
     home = home.check()
-    fly_settings = FlySettings() if options.cruise_speed_mps is None else \
-        FlySettings(cruise_speed_mps=float(options.cruise_speed_mps))
+    fly_settings = FlySettings(endurance_min=options.endurance_min)
+    if options.cruise_speed_mps is not None:
+        fly_settings = dataclasses.replace(fly_settings,
+                                           cruise_speed_mps=float(options.cruise_speed_mps))
     fly_settings.validate()
     plan = load_plan(Path(plan_path))
     params = QuadParams()
@@ -137,15 +169,20 @@ def plan_to_mission(plan_path: Path, home: Home, options: ExportOptions | None =
     unreachable = [flyable[int(i)].id for i in route.unreachable]
     for vid in unreachable:
         log.warning("viewpoint %d left out of the mission: unreachable (no free path)", vid)
-    views = [flyable[int(i)] for i in route.order]
-    if not views:
+    if not len(route.order):
         raise InputError("no viewpoint of the plan can be flown (all skipped or unreachable)",
                          plan.path)
-    items = _route_items(route, views, home, params.min_camera_height_m, options)
-    log.info("mission: %d items, %d captures (%d viewpoints skipped, %d unreachable)",
-             len(items), len(views), len(skipped), len(unreachable))
-    return ExportedMission(items, [v.id for v in views],
-                           np.asarray(route.takeoff, dtype=np.float64), list(skipped),
+    sorties, first = [], 1
+    for sortie in route.sorties():
+        views = [flyable[int(i)] for i in sortie.order]
+        items = _sortie_items(route.takeoff, sortie.legs, views, home,
+                              params.min_camera_height_m, options, first)
+        sorties.append(SortieMission(items, [v.id for v in views], first))
+        first += len(views)
+    log.info("mission: %d sorties, %d items, %d captures (%d viewpoints skipped, "
+             "%d unreachable)", len(sorties), sum(len(x.items) for x in sorties),
+             first - 1, len(skipped), len(unreachable))
+    return ExportedMission(sorties, np.asarray(route.takeoff, dtype=np.float64), list(skipped),
                            unreachable, fly_settings.cruise_speed_mps)
 
 
@@ -167,13 +204,15 @@ class _Items:
         self.add(FRAME_GLOBAL_RELATIVE_ALT, command, p1, 0.0, 0.0, p4, lat, lon, alt)
 
 
-def _route_items(route, views: list, home: Home, min_camera_height_m: float,
-                 options: ExportOptions) -> list[MissionItem]:
-    """The items of ``route`` (fly.route.Route) over ``views`` in visiting order."""
+def _sortie_items(takeoff: np.ndarray, legs: list[np.ndarray], views: list, home: Home,
+                  min_camera_height_m: float, options: ExportOptions,
+                  first_capture: int) -> list[MissionItem]:
+    """The items of one sortie: its ``legs`` (fly.route.Sortie's) over ``views`` in visiting
+    order from ``takeoff`` (3,) m, captures numbered from ``first_capture``."""
     out = _Items(home)
     angles = [direction_to_pitch_yaw(v.direction) for v in views]
-    legs = [np.asarray(leg, dtype=np.float64) for leg in route.legs]
-    takeoff = np.asarray(route.takeoff, dtype=np.float64)
+    legs = [np.asarray(leg, dtype=np.float64) for leg in legs]
+    takeoff = np.asarray(takeoff, dtype=np.float64)
     first = legs[0]
     climbs = (len(first) >= 2 and np.allclose(first[1, :2], takeoff[:2], atol=1e-9)
               and first[1, 2] > takeoff[2])
@@ -187,7 +226,7 @@ def _route_items(route, views: list, home: Home, min_camera_height_m: float,
         if np.linalg.norm(leg[-1] - view.position) > 1e-6:  # pragma: no cover - route contract
             raise RuntimeError(f"leg {k} does not end at viewpoint {view.id}")
         inner = leg[2:-1] if (k == 0 and climbs) else leg[1:-1]
-        _add_view(out, angles[k], inner, view.position, k + 1, options)
+        _add_view(out, angles[k], inner, view.position, first_capture + k, options)
     last_yaw = angles[-1][1]
     if options.finish == "land":
         for point in legs[-1][1:-1]:
@@ -230,11 +269,12 @@ def _signed(deg: float) -> float:
 
 
 def export_mission(plan_path: Path, out: Path, home: Home, fmt: str = "plan",
-                   options: ExportOptions | None = None) -> Path:
-    """Write the flown route of plan.json (or its folder) as a mission file: ``fmt`` "plan"
-    (QGC .plan, PX4) or "wpl" (QGC WPL 110, the ArduPilot ground stations' format).
-    ``options.condition_yaw`` None: only for WPL. ``out`` is the file, or an existing folder
-    (then mission.plan / mission.waypoints in it). Returns the file's path."""
+                   options: ExportOptions | None = None) -> list[Path]:
+    """Write the flown route of plan.json (or its folder) as mission files, one per sortie:
+    ``fmt`` "plan" (QGC .plan, PX4) or "wpl" (QGC WPL 110, the ArduPilot ground stations'
+    format). ``options.condition_yaw`` None: only for WPL. ``out`` is the file, or an existing
+    folder (then mission.plan / mission.waypoints in it); with several sorties, sortie k's
+    file is the name with ``_sortie<k>`` before the suffix. Returns the files' paths."""
     if fmt not in ("plan", "wpl"):
         raise InputError(f"mission format must be 'plan' or 'wpl', not {fmt!r}")
     options = options or ExportOptions()
@@ -244,10 +284,15 @@ def export_mission(plan_path: Path, out: Path, home: Home, fmt: str = "plan",
     out = Path(out)
     if out.is_dir():
         out = out / ("mission.plan" if fmt == "plan" else "mission.waypoints")
-    if fmt == "plan":
-        path = write_qgc_plan(out, exported.items, home, exported.cruise_speed_mps)
-    else:
-        path = write_wpl(out, exported.items, home)
-    log.info("wrote %s: %d items, %d captures", path, len(exported.items),
-             len(exported.viewpoint_ids))
-    return path
+    paths = []
+    for k, sortie in enumerate(exported.sorties, start=1):
+        target = out if len(exported.sorties) == 1 else \
+            out.with_name(f"{out.stem}_sortie{k}{out.suffix}")
+        if fmt == "plan":
+            path = write_qgc_plan(target, sortie.items, home, exported.cruise_speed_mps)
+        else:
+            path = write_wpl(target, sortie.items, home)
+        log.info("wrote %s: %d items, captures %d-%d", path, len(sortie.items),
+                 sortie.first_capture, sortie.first_capture + len(sortie.viewpoint_ids) - 1)
+        paths.append(path)
+    return paths

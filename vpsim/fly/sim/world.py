@@ -141,6 +141,19 @@ class SimWorld:
         p.stepSimulation(physicsClientId=cid)
         self.time_s += self.dt
 
+    def rest_at(self, position, duration_s: float = 0.0) -> None:
+        """Put the body at rest at ``position`` (3,) m, level, keeping its heading, for
+        ``duration_s`` s of the clock (a landing and a battery swap: the motors stopped, the
+        drone on its feet)."""
+        cid, body = self.client, self.body_id
+        _, orn = p.getBasePositionAndOrientation(body, physicsClientId=cid)
+        yaw = p.getEulerFromQuaternion(orn)[2]
+        p.resetBasePositionAndOrientation(body, list(map(float, position)),
+                                          p.getQuaternionFromEuler([0.0, 0.0, yaw]),
+                                          physicsClientId=cid)
+        p.resetBaseVelocity(body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=cid)
+        self.time_s += float(duration_s)
+
     # ------------------------------------------------------------------ reading
 
     def state(self) -> QuadState:

@@ -158,6 +158,10 @@ class Autopilot:
         self.radio.statustext(mavlink.MAV_SEVERITY_INFO, "landed and disarmed")
         if vehicle.recorder.flown is not None:
             vehicle.recorder.write(time.perf_counter() - wall_start)
+            if vehicle.recorder.more_sorties:
+                vehicle.flight.swap_battery()
+                self.radio.statustext(mavlink.MAV_SEVERITY_INFO,
+                                      "battery swapped: ready for the next sortie")
 
     def _act(self, action: tuple) -> tuple | None:
         """Fly one action; the next one (None: landed)."""

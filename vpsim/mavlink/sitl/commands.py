@@ -152,7 +152,7 @@ class Commands:
             return ACCEPTED, None
         if pilot.mode in (RTL, LAND):
             return DENIED, None
-        if self.vehicle.recorder.captures_path is not None:
+        if self.vehicle.recorder.done_at is not None:
             self.radio.statustext(mavlink.MAV_SEVERITY_WARNING,
                                   "flight recorded: restart vpsim sitl to fly again")
             return DENIED, None

@@ -49,7 +49,25 @@ class SitlFlight:
         self.stop: np.ndarray | None = None  # the point the camera holds (None: on the ground)
         self.legs: list[np.ndarray] = []
         self.leg_index = 0
+        self.battery_start_s = 0.0  # the simulated time the battery in it was put in
         self.session.start(self.launch)  # last: what it acquires, it releases on failure
+
+    def battery_remaining(self) -> float | None:
+        """The share of the battery left (0..1; the endurance less the time flown on it),
+        None without an endurance."""
+        minutes = self.session.settings.endurance_min
+        if minutes is None:
+            return None
+        used = (self.session.time_s - self.battery_start_s) / (60.0 * minutes)
+        return float(min(1.0, max(0.0, 1.0 - used)))
+
+    def swap_battery(self) -> None:
+        """Land where the drone hovers (over the ground) and swap the battery
+        (:meth:`vpsim.fly.session.FlightSession.swap_battery`)."""
+        here = self.session.state().position
+        self.session.swap_battery(np.array([here[0], here[1], self.launch[2]]),
+                                  self.leg_index)
+        self.battery_start_s = self.session.time_s
 
     def camera_position(self) -> np.ndarray:
         """The camera's optical centre (3,) m now."""
@@ -129,9 +147,11 @@ class SitlFlight:
         return np.vstack([anchor[:1], middle, landing[None]])
 
     def finish(self, captures: list[Capture], missed: list[dict], skipped: list[dict],
-               views: list[PlannedView], flight_wall_s: float) -> FlightOutcome:
+               views: list[PlannedView], flight_wall_s: float, sorties: list[dict]
+               ) -> FlightOutcome:
         """Write telemetry.csv, route.json (the legs flown) and route.png; the flight's
-        outcome for the captures.json record (``views``: the mission's captures)."""
+        outcome for the captures.json record (``views``: the missions' captures,
+        ``sorties``: the missions flown, ``vpsim.fly.session.sortie_record``'s)."""
         session = self.session
         session.write_telemetry()
         legs = self.legs or [np.array([self.launch, self.launch])]
@@ -149,7 +169,7 @@ class SitlFlight:
                      np.array([v.direction for v in views]).reshape(-1, 3),
                      session.out_dir / "route.png")
         return FlightOutcome(captures, missed, skipped, route, len(views), sim_time,
-                             flight_wall_s)
+                             flight_wall_s, sorties)
 
     def close(self) -> None:
         """Release the simulation (idempotent)."""

@@ -7,7 +7,9 @@ reads them in wall time; a flight faster than real time would flood it on the si
 one): HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE and MISSION_CURRENT at 1 Hz,
 GLOBAL_POSITION_INT at 5 Hz, ATTITUDE at 10 Hz (MAV_CMD_SET_MESSAGE_INTERVAL changes them).
 Times since boot (``time_boot_ms``) are the vehicle's clock: simulated while the simulation
-steps, wall time otherwise. Positions are WGS84 at ``home``; attitudes NED / FRD.
+steps, wall time otherwise. Positions are WGS84 at ``home``; attitudes NED / FRD. SYS_STATUS
+carries the battery left (the endurance less the simulated time flown on it; full again
+after a swap between sorties) and a 4S pack's voltage for it.
 """
 
 from __future__ import annotations
@@ -136,9 +138,13 @@ class Streams:
         # health also carries GEOFENCE (no fence, so never breached): ArduPilot does the
         # same, and MAVProxy announces a "fence breach" when that bit is clear
         health = SENSORS | mavlink.MAV_SYS_STATUS_GEOFENCE
-        self.radio.send(self.radio.mav.sys_status_encode(SENSORS, SENSORS, health, 100, 16800,
-                                                         -1, 100, 0, min(errors, 65535), 0, 0,
-                                                         0, 0))
+        left = self.vehicle.flight.battery_remaining()
+        percent = -1 if left is None else int(round(100 * left))
+        # a 4S pack: 4.2 V a cell full, 3.5 V empty (the endurance's end)
+        millivolts = int(round(16800 - 2800 * (1.0 - (1.0 if left is None else left))))
+        self.radio.send(self.radio.mav.sys_status_encode(SENSORS, SENSORS, health, 100,
+                                                         millivolts, -1, percent, 0,
+                                                         min(errors, 65535), 0, 0, 0, 0))
 
     def send_extended_state(self) -> None:
         pilot = self.vehicle.autopilot

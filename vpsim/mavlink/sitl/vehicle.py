@@ -71,7 +71,9 @@ class SitlOptions:
     ``realtime`` (pace the flight to the wall clock), the 32-byte ``signing_key`` that
     MAVLink 2 signing requires (None: no signing), the flight ``settings`` and vehicle
     ``params`` (None: the defaults), the mission upload's ``item_timeout_s`` and
-    ``item_retries``, and the ``link_loss`` failsafe (None: return to launch after 5 s)."""
+    ``item_retries``, the ``link_loss`` failsafe (None: return to launch after 5 s) and the
+    number of ``sorties`` (missions, each flown from a take-off to a landing, with a battery
+    swap between) the flight takes before its folder is complete."""
 
     listen: str = DEFAULT_LISTEN
     home: Home | str | None = None
@@ -82,6 +84,7 @@ class SitlOptions:
     item_timeout_s: float = ITEM_TIMEOUT_S
     item_retries: int = ITEM_RETRIES
     link_loss: LinkLoss | None = None
+    sorties: int = 1
 
 
 def resolve_target(target: str | Path) -> Path:
@@ -116,6 +119,8 @@ class SitlVehicle:
         settings = options.settings or FlySettings()
         settings.validate()
         link_loss = (options.link_loss or LinkLoss()).validate()
+        if not (isinstance(options.sorties, int) and options.sorties >= 1):
+            raise InputError(f"sorties must be a whole number >= 1, not {options.sorties!r}")
         key = options.signing_key
         if key is not None and len(key) != 32:
             raise InputError(f"a signing key has 32 bytes, not {len(key)}")
@@ -155,7 +160,7 @@ class SitlVehicle:
         self.streams = Streams(self)
         self.commands = Commands(self)
         self.failsafe = LinkWatch(self, link_loss)
-        self.recorder = FlightRecorder(self)
+        self.recorder = FlightRecorder(self, options.sorties)
         self.deadline: float | None = None
         self.stop_requested = False
         self.idle_s = 0.0
@@ -210,7 +215,8 @@ class SitlVehicle:
         self.stop_requested = True
 
     def serve(self, timeout_s: float | None = None, linger_s: float = 3.0) -> Path | None:
-        """Serve MAVLink until a mission has been flown, landed and written (then ``linger_s``
+        """Serve MAVLink until the flight's missions (``SitlOptions.sorties``) have been flown,
+        landed and written (then ``linger_s``
         more seconds, for the ground station to see the vehicle landed), ``timeout_s`` wall
         seconds have passed (a flight then returns to launch and is written) or :meth:`stop`
         is called. Returns captures.json's path, or None when no mission was flown."""
