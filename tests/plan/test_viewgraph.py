@@ -57,6 +57,10 @@ def test_repair_reports_when_the_graph_cannot_be_connected():
     graph = connect_views(problem, np.arange(4), k=3)
     assert not graph.connected and graph.added == [] and graph.n_components == 2
     assert "no candidate" in graph.note
+    # ... and which views are stranded, how close each came: views 2 and 3 see 10 patches,
+    # share none with island A (views 0, 1), and need 3
+    assert "view 2 sees 10 patches and shares at most 0 with view 0 of another component " \
+        "(needs 3); view 3 sees 10 patches" in graph.note
     record = graph.to_json(None, True, 0.0)
     assert record["connected"] is False and record["component_sizes"] == [2, 2]
 

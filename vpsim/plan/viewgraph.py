@@ -189,11 +189,28 @@ def connect_views(problem: CoverProblem, rows: np.ndarray, k: int,
             graph.connected = False
             graph.note = (f"{graph.n_components} components: no candidate (or two) joins "
                           f"any of them to another (>= {k} shared patches, or 3/4 of what a "
-                          f"view seeing fewer sees)")
+                          f"view seeing fewer sees); {_stranded(problem, graph)}")
             return graph
         rows.extend(step)
         added.extend(step)
         log.debug("view graph: %d components; added rows %s", graph.n_components, step)
+
+
+def _stranded(problem: CoverProblem, graph: ViewGraph, shown: int = 5) -> str:
+    """Which views are outside the largest component and how close each comes to joining
+    it: the patches it sees and the most it shares with a view of another component (the
+    first ``shown``; views are positions in the selection)."""
+    outside = np.flatnonzero(graph.labels != 0)
+    seen = np.diff(problem.csr.indptr)[graph.rows]
+    parts = []
+    for p in outside[:shown]:
+        other = np.flatnonzero(graph.labels != graph.labels[p])
+        q = other[int(np.argmax(graph.shared[p, other]))]
+        parts.append(f"view {int(p)} sees {int(seen[p])} patches and shares at "
+                     f"most {int(graph.shared[p, q])} with view {int(q)} of another "
+                     f"component (needs {int(graph.need[p, q])})")
+    more = f"; and {len(outside) - shown} more views" if len(outside) > shown else ""
+    return "; ".join(parts) + more
 
 
 def _bridge(problem: CoverProblem, graph: ViewGraph, k: int,
