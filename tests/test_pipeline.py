@@ -54,6 +54,7 @@ def test_a_run_writes_every_stage_config_log_and_summary(finished):
     for record in RECORDS:
         assert (out / record).is_file(), record
     assert (out / "eval" / "report.html").stat().st_size > 10_000
+    assert "Flown in 1 sortie (one battery: 28 min" in (out / "eval" / "report.html").read_text()
     m = _metrics(out)
     assert m["registered_images"] >= 0.9 * m["n_images"]
     assert m["claimed_coverage"] > 0.9 and m["completeness"] > 0.6
@@ -170,6 +171,22 @@ def test_command_line_overrides_the_scene_file(tmp_path, capsys):
     default = run_config_from_args(build_parser().parse_args(["run", "-o", str(tmp_path)]))
     assert default.name == "statue" and default.plan.max_incidence_deg == 80.0
     assert os.path.basename(default.mesh) == "statue.ply"
+
+
+def test_an_inspection_task_skips_dense_stereo_unless_asked(tmp_path):
+    """gamma = 1 (the tower's inspection task): dense "auto" means off; an explicit --dense
+    is kept; gamma = 2 keeps "auto"."""
+    from vpsim.cli import build_parser, run_config_from_args
+    from vpsim.pipeline import reconstruction_settings
+
+    def dense(*argv: str) -> str:
+        args = build_parser().parse_args(["run", str(SMALL), "-o", str(tmp_path), *argv])
+        return reconstruction_settings(run_config_from_args(args)).dense
+
+    assert dense("--gamma", "1") == "off"
+    assert dense("--gamma", "1", "--dense", "cpu") == "cpu"
+    assert dense("--gamma", "2") == "auto"
+    assert dense("--gamma", "3", "--dense", "off") == "off"
 
 
 def test_stale_temporaries_files_and_folders_are_cleaned_before_a_run(tmp_path):

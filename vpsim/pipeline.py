@@ -7,11 +7,18 @@ and every file is written atomically (vpsim.core.artifacts), so a run that was k
 it stopped and a finished run repeated does nothing. ``force`` reruns one stage, by removing
 its record first; the stages after it rerun when what it made changed (hashes cover content,
 not how long it took).
+
+An inspection task (gamma = 1: every patch seen once) is judged by the inspection, from the
+images, not by a reconstruction (one view a patch cannot triangulate it): there ``dense =
+"auto"`` means no dense stereo (``run_settings``), so a building-scale inspection run takes
+minutes, not the better part of an hour; structure from motion still runs and its sparse
+model is evaluated. An explicit ``--dense cpu`` or ``cuda`` runs dense stereo anyway.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import logging
 import shutil
@@ -23,7 +30,7 @@ from pathlib import Path
 from vpsim.core import artifacts
 from vpsim.core.errors import InputError
 from vpsim.core.records import CapturesRecord, MetricsRecord, PlanRecord, ReconSummary
-from vpsim.core.settings import SceneFile
+from vpsim.core.settings import ReconSettings, SceneFile
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +98,17 @@ def _exclusive(out_dir: Path) -> Iterator[None]:
         lock.close()
 
 
+def reconstruction_settings(config: SceneFile) -> ReconSettings:
+    """The reconstruction settings a run uses: ``config``'s, with ``dense = "auto"`` turned
+    off for an inspection task (gamma = 1; see the module docstring)."""
+    settings = config.reconstruct
+    if settings.dense == "auto" and config.plan.gamma < 2:
+        log.info("an inspection task (gamma = %d): no dense stereo (the verdict is the "
+                 "inspection; --dense cpu or cuda for it)", config.plan.gamma)
+        return dataclasses.replace(settings, dense="off")
+    return settings
+
+
 def _run_stages(config: SceneFile, out_dir: Path, force: str | None) -> RunResult:
     from vpsim.eval.stage import run_evaluation
     from vpsim.fly.stage import run_flight
@@ -105,7 +123,7 @@ def _run_stages(config: SceneFile, out_dir: Path, force: str | None) -> RunResul
     result = RunResult(out_dir)
     from vpsim.recon.stage import dense_backend
 
-    recon_settings, dense = dense_backend(config.reconstruct)
+    recon_settings, dense = dense_backend(reconstruction_settings(config))
 
     def reconstruct() -> Path:
         try:

@@ -129,6 +129,63 @@ def test_dense_points_cover_the_visible_target(flight, dense):
     assert np.mean(gap < 0.01 * diag) >= 0.55
 
 
+def test_one_matching_gives_both_views_of_a_pair_their_depth(flight):
+    """The left-right check matches a pair both ways: the depth it gives the second view is
+    the one matching the pair the other way round gives, and both lie on the target."""
+    from vpsim.core.settings import ReconSettings as Settings
+    from vpsim.recon import mvs
+
+    work, mesh, captures = flight
+    rec = _reconstruction(captures, mesh)
+    ids = sorted(rec.point3D_ids())
+    xyz = np.array([rec.point3D(i).xyz for i in ids])
+    masks = {Path(c["image"]).name: work / "flight" / c["mask"] for c in captures["captures"]}
+    views = mvs._load_views(rec, work / "flight" / "images", masks, Settings(),
+                            {pid: k for k, pid in enumerate(ids)})
+    a, b = next((i, j) for i, partners in enumerate(mvs._select_neighbours(views, xyz))
+                for j in partners)
+    depth_a, depth_b = mvs._pair_depths(views[a], views[b], xyz, True)
+    reversed_b, none = mvs._pair_depths(views[b], views[a], xyz, False)
+    assert none is None and depth_a is not None and depth_b is not None
+    both = np.isfinite(depth_b) & np.isfinite(reversed_b)
+    assert both.sum() > 0.5 * np.isfinite(reversed_b).sum()
+    assert np.median(np.abs(depth_b[both] / reversed_b[both] - 1.0)) < 0.005
+    diag = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
+    for view, depth in ((views[a], depth_a), (views[b], depth_b)):
+        v, u = np.nonzero(np.isfinite(depth))
+        rays = view.ray_grid()[v, u]
+        cam = np.column_stack([rays, np.ones(len(u))]) * depth[v, u, None]
+        world = (cam - view.t) @ view.R  # X = R^T (X_cam - t)
+        _, dist, _ = trimesh.proximity.closest_point(mesh, world[::max(1, len(world) // 3000)])
+        assert np.median(dist) < 0.003 * diag
+
+
+def test_working_scale_is_no_finer_than_the_fused_cloud_keeps(flight):
+    """A box seen from 1-4 m keeps its images whole (a pixel there is far finer than a
+    quarter voxel only at much larger focal lengths); a working focal length a quarter of
+    the camera's shrinks them, down to MIN_WORKING_SIZE px and no further."""
+    from vpsim.core.settings import ReconSettings as Settings
+    from vpsim.recon import mvs
+
+    work, mesh, captures = flight
+    rec = _reconstruction(captures, mesh)
+    ids = sorted(rec.point3D_ids())
+    xyz = np.array([rec.point3D(i).xyz for i in ids])
+    index = {pid: k for k, pid in enumerate(ids)}
+    voxel = 0.002
+    depth = np.median([np.median(np.linalg.norm(
+        xyz - np.array(c["actual"]["position"]), axis=1)) for c in captures["captures"]])
+    focal = mvs.footprint_focal(rec, xyz, voxel)
+    assert focal == pytest.approx(mvs.SAMPLES_PER_VOXEL * depth / voxel, rel=0.25)
+    cam = captures["camera"]
+    images = work / "flight" / "images"
+    whole = mvs._load_views(rec, images, None, Settings(), index, focal)
+    assert whole[0].size == (cam["width"], cam["height"])  # 600 x 400: kept
+    shrunk = mvs._load_views(rec, images, None, Settings(), index, cam["fx"] / 4)
+    assert shrunk[0].size == (mvs.MIN_WORKING_SIZE, round(cam["height"] * 0.8))
+    assert shrunk[0].K[0, 0] == pytest.approx(0.8 * cam["fx"])
+
+
 def test_masks_keep_the_ground_out(flight, dense):
     _, mesh, _ = flight
     (points, _), _ = dense

@@ -9,11 +9,17 @@ pycolmap has CUDA), so the CPU path (:func:`dense_cpu`) is pairwise rectified st
 2. pairwise stereo: rectify the pair (``cv2.initUndistortRectifyMap`` + ``cv2.remap``, with the
    camera's distortion where it has some), semi-global matching (``cv2.StereoSGBM``) over the
    disparity range that the sparse points imply, a left-right consistency check, then
-   disparity -> depth along the reference camera's rays;
+   disparity -> depth along the reference camera's rays; the check matches both ways, so a
+   pair that both views chose is matched once and gives both their depths;
 3. masks: only depths inside the (slightly dilated) target mask of the reference view;
 4. fusion: per reference view the median of the neighbours' consistent depths; a pixel survives
    only if its 3D point re-projects into >= 1 other view whose depth map agrees within 1 %;
    the survivors, averaged with the agreeing views' points, are subsampled to a voxel grid.
+
+The images are matched at a working scale no finer than the fused cloud keeps (a pixel at the
+scene's median depth a quarter of the fusion voxel, :func:`footprint_focal`), at most
+``dense_max_image_size`` wide: a small target's images stay whole, a building's seen from tens
+of metres shrink, and the matching time with them.
 
 Conventions: OpenCV pixels (centre of the top-left pixel at (0, 0)) inside this module; COLMAP's
 principal point is 0.5 px larger and is converted on the way in. Poses are COLMAP's
@@ -55,6 +61,11 @@ SPECKLE_RANGE = 2  # disparity units (OpenCV multiplies by 16)
 LR_MAX_DIFF = 1.0  # px, left-right consistency
 DISPARITY_MARGIN = 0.15  # relative widening of the sparse points' disparity range
 MAX_DISPARITIES = 256
+
+# Working scale: no finer than the fused cloud keeps (a pixel at the median depth a quarter of
+# its voxel: the statue's images stay whole, a tower's seen from 40 m shrink to about half)
+SAMPLES_PER_VOXEL = 4.0
+MIN_WORKING_SIZE = 480  # px, the longer side: semi-global matching's blocks stay small
 
 # Fusion.
 MASK_DILATION = 4  # px
@@ -131,9 +142,33 @@ def camera_intrinsics(camera: pycolmap.Camera) -> tuple[np.ndarray, np.ndarray |
     return K, dist
 
 
+def footprint_focal(rec: pycolmap.Reconstruction, xyz: np.ndarray, voxel: float) -> float:
+    """The working focal length (px) at which a pixel at the scene's median depth (over the
+    registered images' sparse points, m) is ``voxel`` / SAMPLES_PER_VOXEL wide: finer
+    depth maps only add points the fusion's voxel grid averages away. Infinite without
+    points."""
+    point_ids = sorted(rec.point3D_ids())
+    index = {pid: k for k, pid in enumerate(point_ids)}
+    depths = []
+    for image_id in rec.reg_image_ids():
+        im = rec.image(image_id)
+        ids = [index[p.point3D_id] for p in im.points2D
+               if p.has_point3D() and p.point3D_id in index]
+        if ids:
+            pose = im.cam_from_world()
+            cam = xyz[ids] @ np.asarray(pose.rotation.matrix()).T + np.asarray(pose.translation)
+            depths.append(np.median(cam[:, 2]))
+    if not depths or voxel <= 0:
+        return float("inf")
+    return SAMPLES_PER_VOXEL * float(np.median(depths)) / voxel
+
+
 def _load_views(rec: pycolmap.Reconstruction, image_dir: Path,
                 mask_paths: dict[str, Path] | None, settings: ReconSettings,
-                point_index: dict[int, int]) -> list[_View]:
+                point_index: dict[int, int], focal: float = float("inf")) -> list[_View]:
+    """The registered images as stereo views at the working scale: at most
+    ``settings.dense_max_image_size`` wide and no finer than the working focal length
+    ``focal`` (px) asks (but at least MIN_WORKING_SIZE px wide)."""
     views = []
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
                                        (2 * MASK_DILATION + 1, 2 * MASK_DILATION + 1))
@@ -149,7 +184,9 @@ def _load_views(rec: pycolmap.Reconstruction, image_dir: Path,
         h0, w0 = img.shape[:2]
         if (w0, h0) != (cam.width, cam.height):
             K[:2] *= np.array([[w0 / cam.width], [h0 / cam.height]])
-        scale = min(1.0, settings.dense_max_image_size / max(w0, h0))
+        f0 = float(max(K[0, 0], K[1, 1]))
+        scale = min(1.0, settings.dense_max_image_size / max(w0, h0),
+                    max(focal / f0, MIN_WORKING_SIZE / max(w0, h0)))
         if scale < 1.0:
             w, h = max(1, round(w0 * scale)), max(1, round(h0 * scale))
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
@@ -269,30 +306,45 @@ class _Rectification:
     B: float  # m, the baseline
 
 
-def _pair_depth(ref: _View, other: _View, xyz: np.ndarray) -> np.ndarray | None:
-    """Depth map (H, W) float32 of `ref` from stereo with `other`; NaN where unknown. None
-    when the pair cannot be rectified or gives no disparity range or region."""
+def _pair_depths(ref: _View, other: _View, xyz: np.ndarray, want_other: bool
+                 ) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Depth maps (H, W) float32 of ``ref`` and (with ``want_other``) of ``other`` from one
+    semi-global matching of the pair (the left-right check computes both disparities); NaN
+    where unknown; None for a view the pair gives nothing (no rectification, disparity
+    range or region)."""
     rect = _rectification(ref, other)
     if rect is None:
-        return None
-    disparities = _disparity_range(ref, xyz, rect)
+        return None, None
+    disparities = _disparity_range(ref, other if want_other else None, xyz, rect)
     if disparities is None:
-        return None
+        return None, None
     d0, num_disp = disparities
-    extent = _rectified_extent(ref, rect)
-    if extent is None:
-        return None
-    u_lo, v_lo, width, height = extent
+    extents = [_rectified_extent(ref, rect.R_ref, rect.f)]
+    if want_other:
+        extent = _rectified_extent(other, rect.R_oth, rect.f)
+        # the other's pixels sit d0 columns right of the left frame's (principal cx_l + d0)
+        extents.append(None if extent is None else
+                       (extent[0] + d0, extent[1], extent[2] + d0, extent[3]))
+    present = [e for e in extents if e is not None]
+    if not present:
+        return None, None
+    u_lo, v_lo = min(e[0] for e in present), min(e[1] for e in present)
+    u_hi, v_hi = max(e[2] for e in present), max(e[3] for e in present)
+    width, height = int(np.ceil(u_hi - u_lo)) + 2, int(np.ceil(v_hi - v_lo)) + 2
     w, h = ref.size
-    if width * height > 6 * w * h:
+    if width * height > 6 * (1 + want_other) * w * h:
         log.debug("dense: pair %s-%s rectifies too obliquely, skipped", ref.name, other.name)
-        return None
+        return None, None
     cx_l = -u_lo + num_disp + 1
     cy = -v_lo + 1
     canvas = (width + 2 * num_disp, height)
     left, right = _rectify(ref, other, rect, (cx_l, cy, d0), canvas)
-    disp_l, valid = _disparity(left, right, num_disp, d0, canvas)
-    return _reference_depth(ref, rect, disp_l, valid, cx_l, cy)
+    (disp_l, valid_l), (disp_r, valid_r) = _disparity(left, right, num_disp, d0, canvas)
+    depth_ref = None if extents[0] is None else _reference_depth(
+        ref, rect.R_ref, rect, disp_l, valid_l, cx_l, cy)
+    depth_other = None if not want_other or extents[1] is None else _reference_depth(
+        other, rect.R_oth, rect, disp_r, valid_r, cx_l + d0, cy)
+    return depth_ref, depth_other
 
 
 def _rectification(ref: _View, other: _View) -> _Rectification | None:
@@ -313,15 +365,18 @@ def _rectification(ref: _View, other: _View) -> _Rectification | None:
     return _Rectification(R_rect, R_rect @ ref.R.T, R_rect @ other.R.T, f, B)
 
 
-def _disparity_range(ref: _View, xyz: np.ndarray,
+def _disparity_range(ref: _View, other: _View | None, xyz: np.ndarray,
                      rect: _Rectification) -> tuple[int, int] | None:
     """(d0, number of disparities): the range (px, widened by DISPARITY_MARGIN, a multiple of
-    16 up to MAX_DISPARITIES) that the sparse points (K, 3) in front of both rectified cameras
-    imply; None when there are none."""
+    16 up to MAX_DISPARITIES) that the sparse points (K, 3) ``ref`` (and ``other``, when
+    given) observe imply, those in front of both rectified cameras; None when there are
+    none."""
     depths = _scene_depths(ref, xyz)
     if len(depths) == 0:
         return None
     ids = ref.point_ids if len(ref.point_ids) >= 10 else np.arange(len(xyz))
+    if other is not None and len(other.point_ids) >= 10 and len(ref.point_ids) >= 10:
+        ids = np.union1d(ids, other.point_ids)
     P = (xyz[ids] - ref.centre) @ rect.R_rect.T
     P = P[P[:, 2] > 0]
     if len(P) == 0:
@@ -335,13 +390,15 @@ def _disparity_range(ref: _View, xyz: np.ndarray,
     return d0, min(max(num_disp, 16), MAX_DISPARITIES)
 
 
-def _rectified_extent(ref: _View,
-                      rect: _Rectification) -> tuple[float, float, int, int] | None:
-    """The region of interest, the (masked) reference image, in rectified pixel coordinates:
-    (u_lo, v_lo, width, height); None when the mask is empty."""
-    w, h = ref.size
-    if ref.mask is not None:
-        ys, xs = np.nonzero(ref.mask)
+def _rectified_extent(view: _View, R_view: np.ndarray, f: float
+                      ) -> tuple[float, float, float, float] | None:
+    """The region of interest, the (masked) image of ``view``, in rectified pixel
+    coordinates of its own rectified camera (``R_view``: its frame -> the rectified frame,
+    focal length ``f``, principal point 0): (u_lo, v_lo, u_hi, v_hi); None when the mask is
+    empty."""
+    w, h = view.size
+    if view.mask is not None:
+        ys, xs = np.nonzero(view.mask)
         if len(xs) == 0:
             return None
         x0, x1, y0, y1 = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
@@ -353,11 +410,11 @@ def _rectified_extent(ref: _View,
         np.stack([x0 + s * (x1 - x0), np.full_like(s, y1)], 1),
         np.stack([np.full_like(s, x0), y0 + s * (y1 - y0)], 1),
         np.stack([np.full_like(s, x1), y0 + s * (y1 - y0)], 1)])
-    norm = cv2.undistortPoints(border.reshape(-1, 1, 2), ref.K, ref.dist,
-                               R=rect.R_ref).reshape(-1, 2)
-    u_lo, v_lo = norm.min(0) * rect.f
-    u_hi, v_hi = norm.max(0) * rect.f
-    return u_lo, v_lo, int(np.ceil(u_hi - u_lo)) + 2, int(np.ceil(v_hi - v_lo)) + 2
+    norm = cv2.undistortPoints(border.reshape(-1, 1, 2), view.K, view.dist,
+                               R=R_view).reshape(-1, 2)
+    u_lo, v_lo = norm.min(0) * f
+    u_hi, v_hi = norm.max(0) * f
+    return float(u_lo), float(v_lo), float(u_hi), float(v_hi)
 
 
 def _rectify(ref: _View, other: _View, rect: _Rectification,
@@ -378,33 +435,43 @@ def _rectify(ref: _View, other: _View, rect: _Rectification,
 
 
 def _disparity(left: np.ndarray, right: np.ndarray, num_disp: int, d0: int,
-               canvas: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Semi-global matching of a rectified pair with a left-right check: the left image's
-    disparity (H', W') float32 px (d0 added; 0 where invalid) and where it is valid (bool)."""
+               canvas: tuple[int, int]
+               ) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """Semi-global matching of a rectified pair both ways with a left-right check: for the
+    left and for the right image its disparity (H', W') float32 px (d0 added; 0 where
+    invalid) and where it is valid (bool)."""
     matcher = _sgbm(num_disp)
     disp_l = matcher.compute(left, right).astype(np.float32) / 16.0
     disp_r = matcher.compute(right[:, ::-1].copy(), left[:, ::-1].copy())
-    disp_r = (disp_r.astype(np.float32) / 16.0)[:, ::-1]
-    valid = disp_l >= 0
-    # left-right check: the right view's disparity at the matched pixel must agree
-    cols = np.arange(canvas[0], dtype=np.float32)[None, :] - disp_l
+    disp_r = np.ascontiguousarray((disp_r.astype(np.float32) / 16.0)[:, ::-1])
     rows = np.broadcast_to(np.arange(canvas[1], dtype=np.float32)[:, None], disp_l.shape)
-    back = cv2.remap(disp_r, np.ascontiguousarray(cols), np.ascontiguousarray(rows),
-                     cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
-    valid &= (back >= 0) & (np.abs(back - disp_l) <= LR_MAX_DIFF)
-    valid[:, :num_disp] = False
-    return np.where(valid, disp_l + d0, 0.0).astype(np.float32), valid
+    columns = np.arange(canvas[0], dtype=np.float32)[None, :]
+    rows = np.ascontiguousarray(rows)
+
+    def checked(disp: np.ndarray, against: np.ndarray, sign: float) -> np.ndarray:
+        # the other image's disparity at the matched pixel (left x - d, right x + d) agrees
+        back = cv2.remap(against, np.ascontiguousarray(columns - sign * disp), rows,
+                         cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+        return (disp >= 0) & (back >= 0) & (np.abs(back - disp) <= LR_MAX_DIFF)
+
+    valid_l, valid_r = checked(disp_l, disp_r, 1.0), checked(disp_r, disp_l, -1.0)
+    valid_l[:, :num_disp] = False  # the search would run off the right image's left edge
+    valid_r[:, canvas[0] - num_disp:] = False  # ... off the left image's right edge
+    return ((np.where(valid_l, disp_l + d0, 0.0).astype(np.float32), valid_l),
+            (np.where(valid_r, disp_r + d0, 0.0).astype(np.float32), valid_r))
 
 
-def _reference_depth(ref: _View, rect: _Rectification, disp_l: np.ndarray, valid: np.ndarray,
-                     cx_l: float, cy: float) -> np.ndarray:
-    """The rectified disparity sampled back at each reference pixel: depth (H, W) float32 m
-    along the reference camera's z axis, NaN where unknown or outside its mask."""
+def _reference_depth(ref: _View, R_view: np.ndarray, rect: _Rectification,
+                     disp_l: np.ndarray, valid: np.ndarray, cx_l: float, cy: float
+                     ) -> np.ndarray:
+    """The rectified disparity (of the view's own rectified image: ``R_view`` its frame ->
+    the rectified frame, principal point (cx_l, cy)) sampled back at each of its pixels:
+    depth (H, W) float32 m along its z axis, NaN where unknown or outside its mask."""
     w, h = ref.size
     f = rect.f
     rays = ref.ray_grid()  # undistorted normalised coordinates
     ray3 = np.concatenate([rays, np.ones((h, w, 1), np.float32)], axis=-1)
-    rr = ray3 @ rect.R_ref.T.astype(np.float32)  # rays in the rectified frame
+    rr = ray3 @ R_view.T.astype(np.float32)  # rays in the rectified frame
     qz = rr[..., 2]
     behind = qz <= 1e-6  # rays parallel to or behind the rectified image plane: no disparity
     qz_safe = np.where(behind, 1.0, qz)
@@ -482,22 +549,39 @@ def dense_cpu(reconstruction: pycolmap.Reconstruction, image_dir: Path,
     if len(xyz) == 0:
         log.warning("dense: the sparse model has no points")
         return None
-    views = _load_views(rec, Path(image_dir), mask_paths, settings, point_index)
+    lo, hi = np.percentile(xyz, [1, 99], axis=0)
+    voxel = VOXEL_FRACTION * float(np.linalg.norm(hi - lo))
+    views = _load_views(rec, Path(image_dir), mask_paths, settings, point_index,
+                        footprint_focal(rec, xyz, voxel))
     if len(views) < 2:
         return None
+    log.info("dense: %d views at %d x %d px", len(views), *views[0].size)
     neighbours = _select_neighbours(views, xyz)
     depth_dir = Path(out_dir) / "depth"
     depth_dir.mkdir(parents=True, exist_ok=True)
 
+    wanted = {(i, j) for i, partners in enumerate(neighbours) for j in partners}
+    pending: dict[int, list[np.ndarray]] = {}  # depths of later views from earlier pairs
+
     def work(i: int) -> np.ndarray | None:
-        pairs = (_pair_depth(views[i], views[j], xyz) for j in neighbours[i])
-        stack = [d for d in pairs if d is not None]
+        stack = pending.pop(i, [])
+        for j in neighbours[i]:
+            if j < i and (j, i) in wanted:
+                continue  # matched as view j's pair: its depth for view i is in ``pending``
+            back = j > i and (j, i) in wanted
+            depth, other = _pair_depths(views[i], views[j], xyz, back)
+            if depth is not None:
+                stack.append(depth)
+            if other is not None:
+                pending.setdefault(j, []).append(other)
         if not stack:
             return None
         merged = _merge(stack)
         _save_depth(depth_dir / (Path(views[i].name).stem + ".npy"), merged)
         return merged
 
+    log.info("dense: %d stereo pairs for %d views (%d partners each at most)",
+             len({(min(i, j), max(i, j)) for i, j in wanted}), len(views), MAX_NEIGHBOURS)
     depths = [work(i) for i in _ticking(range(len(views)), "dense stereo")]
     all_pts, all_rgb = _fuse(views, depths)
     if not all_pts:
@@ -505,8 +589,6 @@ def dense_cpu(reconstruction: pycolmap.Reconstruction, image_dir: Path,
         return None
     pts = np.concatenate(all_pts)
     rgb = np.concatenate(all_rgb)
-    lo, hi = np.percentile(xyz, [1, 99], axis=0)
-    voxel = VOXEL_FRACTION * float(np.linalg.norm(hi - lo))
     if voxel > 0:
         pts, rgb = _voxel_average(pts, rgb, voxel)
     log.info("dense: %d points from %d views", len(pts), len(views))
