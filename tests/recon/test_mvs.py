@@ -220,3 +220,25 @@ def test_cuda_patch_match_needs_cuda_and_masks_filter_points(flight, tmp_path):
     far = on_target + np.array([0.0, 0.0, 25.0])  # 25 m above: in no view's mask
     keep = points_in_masks(rec, np.vstack([on_target, far]), masks)
     assert keep[:500].mean() > 0.95 and not keep[500:].any()
+
+
+def test_the_voxel_grid_averages_as_one_pass_would_however_the_points_come():
+    """Points added view by view are averaged per voxel exactly as all of them at once."""
+    from vpsim.recon.mvs import _VoxelGrid
+
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-3.0, 3.0, (20_000, 3))
+    rgb = rng.integers(0, 256, (20_000, 3)).astype(np.uint8)
+    whole, parts = _VoxelGrid(0.5), _VoxelGrid(0.5)
+    whole.add(pts, rgb)
+    for chunk in np.array_split(np.arange(len(pts)), 7):
+        parts.add(pts[chunk], rgb[chunk])
+    (a, ca), (b, cb) = whole.points(), parts.points()
+    order_a, order_b = np.lexsort(a.T), np.lexsort(b.T)
+    np.testing.assert_allclose(a[order_a], b[order_b])
+    np.testing.assert_array_equal(ca[order_a], cb[order_b])
+    assert len(a) == len(np.unique(np.floor(pts / 0.5), axis=0)) == 12 ** 3
+    cell = np.all(np.floor(pts / 0.5) == [0, 0, 0], axis=1)  # one voxel by hand
+    k = np.flatnonzero(np.all(np.floor(a / 0.5) == [0, 0, 0], axis=1))
+    np.testing.assert_allclose(a[k[0]], pts[cell].mean(axis=0))
+    assert _VoxelGrid(0.5).points() is None

@@ -583,21 +583,21 @@ def dense_cpu(reconstruction: pycolmap.Reconstruction, image_dir: Path,
     log.info("dense: %d stereo pairs for %d views (%d partners each at most)",
              len({(min(i, j), max(i, j)) for i, j in wanted}), len(views), MAX_NEIGHBOURS)
     depths = [work(i) for i in _ticking(range(len(views)), "dense stereo")]
-    all_pts, all_rgb = _fuse(views, depths)
-    if not all_pts:
+    grid = _VoxelGrid(voxel)
+    _fuse(views, depths, grid)
+    fused = grid.points()
+    if fused is None:
         log.warning("dense: no depth survived the consistency checks")
         return None
-    pts = np.concatenate(all_pts)
-    rgb = np.concatenate(all_rgb)
-    if voxel > 0:
-        pts, rgb = _voxel_average(pts, rgb, voxel)
+    pts, rgb = fused
     log.info("dense: %d points from %d views", len(pts), len(views))
-    return pts.astype(np.float64), rgb.astype(np.uint8)
+    return pts, rgb
 
 
-def _fuse(views: list[_View], depths: list[np.ndarray | None],
-          min_consistent: int = MIN_CONSISTENT) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Multi-view geometric consistency: world points and RGB colours kept per reference view."""
+def _fuse(views: list[_View], depths: list[np.ndarray | None], grid: _VoxelGrid,
+          min_consistent: int = MIN_CONSISTENT) -> None:
+    """Multi-view geometric consistency: the world points and RGB colours each reference
+    view keeps, added to ``grid`` view by view (its ray grid released once fused)."""
     n = len(views)
     overlap = np.zeros((n, n))
     sets = [set(v.point_ids.tolist()) for v in views]
@@ -605,7 +605,6 @@ def _fuse(views: list[_View], depths: list[np.ndarray | None],
         for j in range(n):
             if i != j:
                 overlap[i, j] = len(sets[i] & sets[j])
-    all_pts, all_rgb = [], []
     for i, ref in enumerate(_ticking(views, "dense fusion")):
         D = depths[i]
         if D is None:
@@ -639,11 +638,10 @@ def _fuse(views: list[_View], depths: list[np.ndarray | None],
             acc[agree] += (Xj[agree] * scale - vj.t) @ vj.R
             count[agree] += 1
         keep = count >= min_consistent
-        if not keep.any():
-            continue
-        all_pts.append(acc[keep] / (count[keep] + 1)[:, None])
-        all_rgb.append(ref.image[rows[keep], cols[keep], ::-1])
-    return all_pts, all_rgb
+        ref.rays = None  # (H, W, 2) float32 a view: not needed again
+        if keep.any():
+            grid.add(acc[keep] / (count[keep] + 1)[:, None],
+                     ref.image[rows[keep], cols[keep], ::-1])
 
 
 def _ticking(items, desc: str):
@@ -654,15 +652,47 @@ def _ticking(items, desc: str):
             bar.update(1)
 
 
-def _voxel_average(pts: np.ndarray, rgb: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    keys = np.floor((pts - pts.min(0)) / voxel).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+class _VoxelGrid:
+    """Points averaged per voxel of edge ``voxel`` (m; <= 0: kept as they are), added a view
+    at a time and reduced as they come, so that the fused cloud's memory is its voxels', not
+    every depth pixel's."""
+
+    BITS = 21  # per axis of a packed voxel key: 2 million voxels along each
+
+    def __init__(self, voxel: float) -> None:
+        self.voxel = voxel
+        self.parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def add(self, pts: np.ndarray, rgb: np.ndarray) -> None:
+        """Add points (N, 3) m with their colours (N, 3) uint8."""
+        if self.voxel <= 0:
+            keys = np.arange(len(pts), dtype=np.int64) + sum(len(p[0]) for p in self.parts)
+        else:
+            cells = np.floor(pts / self.voxel).astype(np.int64) + (1 << (self.BITS - 1))
+            if cells.min() < 0 or cells.max() >= 1 << self.BITS:
+                raise ValueError("the dense cloud spans more voxels than a key holds")
+            keys = (cells[:, 0] << (2 * self.BITS)) | (cells[:, 1] << self.BITS) | cells[:, 2]
+        self.parts.append(_reduce(keys, pts.astype(np.float64),
+                                  rgb.astype(np.float64), np.ones(len(pts))))
+
+    def points(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The averaged points (M, 3) float64 and colours (M, 3) uint8; None when empty."""
+        if not self.parts:
+            return None
+        keys, xyz, col, count = _reduce(*(np.concatenate(x) for x in zip(*self.parts,
+                                                                        strict=True)))
+        return xyz / count[:, None], np.clip(np.round(col / count[:, None]), 0,
+                                             255).astype(np.uint8)
+
+
+def _reduce(keys: np.ndarray, xyz: np.ndarray, col: np.ndarray, count: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sums of ``xyz`` (N, 3), ``col`` (N, 3) and ``count`` (N,) per distinct key (N,)."""
+    unique, inverse = np.unique(keys, return_inverse=True)
     inverse = inverse.ravel()
-    m = len(counts)
-    out = np.zeros((m, 3))
-    col = np.zeros((m, 3))
-    np.add.at(out, inverse, pts)
-    np.add.at(col, inverse, rgb.astype(np.float64))
-    out /= counts[:, None]
-    col /= counts[:, None]
-    return out, np.clip(np.round(col), 0, 255).astype(np.uint8)
+    out_xyz = np.zeros((len(unique), 3))
+    out_col = np.zeros((len(unique), 3))
+    np.add.at(out_xyz, inverse, xyz)
+    np.add.at(out_col, inverse, col)
+    return unique, out_xyz, out_col, np.bincount(inverse, weights=count,
+                                                 minlength=len(unique))
