@@ -175,7 +175,7 @@ def test_working_scale_is_no_finer_than_the_fused_cloud_keeps(flight):
     voxel = 0.002
     depth = np.median([np.median(np.linalg.norm(
         xyz - np.array(c["actual"]["position"]), axis=1)) for c in captures["captures"]])
-    focal = mvs.footprint_focal(rec, xyz, voxel)
+    focal = mvs.footprint_focal(rec, voxel)
     assert focal == pytest.approx(mvs.SAMPLES_PER_VOXEL * depth / voxel, rel=0.25)
     cam = captures["camera"]
     images = work / "flight" / "images"

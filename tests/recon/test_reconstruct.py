@@ -19,7 +19,14 @@ from tqdm import tqdm
 from vpsim.cli import main
 from vpsim.core.errors import InputError
 from vpsim.core.settings import ReconSettings
-from vpsim.recon.align import ransac_sim3, refine_sim3_with_attitudes, umeyama
+from vpsim.recon.align import (
+    MIN_ALIGNMENT_ERROR_M,
+    inlier_threshold,
+    ransac_sim3,
+    refine_sim3_with_attitudes,
+    robust_scale,
+    umeyama,
+)
 from vpsim.recon.model import read_points_ply
 from vpsim.recon.sfm import (
     CHUNK_FILE,
@@ -360,6 +367,27 @@ def test_ransac_sim3_recovers_a_similarity_despite_outliers():
     np.testing.assert_allclose(t, [1, 2, 3], atol=1e-2)
     s2, r2, _ = umeyama(src[5:], dst[5:])
     assert s2 == pytest.approx(2.5, rel=1e-3)
+
+
+def test_the_inlier_threshold_grows_with_the_sfm_error_at_the_scene_depth():
+    """A statue seen from 3 m: the SfM's centre error (0.3 px of 833 px, ~1 mm) is nothing
+    against RTK noise and the 5 cm floor holds; a tower seen from 40 m (0.34 px of 556 px:
+    2.4 cm) needs three standard deviations of both."""
+    assert inlier_threshold(0.015, 0.3, 3.0, 833.0) == MIN_ALIGNMENT_ERROR_M
+    tower = inlier_threshold(0.015, 0.335, 39.3, 556.0)
+    assert tower == pytest.approx(3 * np.hypot(0.015, 39.3 * 0.335 / 556.0))
+    assert 0.08 < tower < 0.09
+    assert inlier_threshold(0.5, 0.3, 3.0, 833.0) == pytest.approx(1.5, rel=1e-3)
+    assert inlier_threshold(0.015, 0.3, float("nan"), 833.0) == MIN_ALIGNMENT_ERROR_M
+
+
+def test_robust_scale_ignores_outliers():
+    rng = np.random.default_rng(2)
+    src = rng.normal(size=(40, 3))
+    dst = 22.0 * src + rng.normal(0, 1e-3, (40, 3))
+    dst[::9] += 50.0  # five wild positions
+    assert robust_scale(src, dst) == pytest.approx(22.0, rel=0.05)
+    assert robust_scale(src[:1], dst[:1]) == 1.0
 
 
 def test_a_failed_dense_step_is_tried_again(flight, tmp_path):

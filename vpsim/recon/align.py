@@ -1,6 +1,8 @@
 """Alignment of an SfM model to the world frame: a robust Sim3 from its camera centres to the
 TELEMETRY positions (never the true poses), its rotation refined with the telemetry attitudes
-when the flight records their noise; and the similarity fits it uses (pure numpy)."""
+when the flight records their noise; and the similarity fits it uses (pure numpy). The inlier
+threshold is three standard deviations of the expected centre error, the GNSS noise and the
+SfM's own (its reprojection error at the scene's depth, :func:`inlier_threshold`)."""
 
 from __future__ import annotations
 
@@ -11,11 +13,12 @@ from typing import Any
 
 import numpy as np
 
+from vpsim.recon.model import median_depth
 from vpsim.recon.run import Run
 
 log = logging.getLogger(__name__)
 
-MIN_ALIGNMENT_ERROR_M = 0.05  # Sim3 RANSAC inlier threshold: max(3 x GNSS noise, this)
+MIN_ALIGNMENT_ERROR_M = 0.05  # the Sim3 inlier threshold's floor (see inlier_threshold)
 
 Sim3 = tuple[float, np.ndarray, np.ndarray]  # (scale s, rotation R (3, 3), translation t (3,))
 
@@ -41,7 +44,10 @@ def align(run: Run, rec: Any) -> bool:
     names = [image.name for image in images]
     centres = _Centres(names, np.array([image.projection_center() for image in images]),
                        np.array([run.by_name[n].position for n in names]))
-    max_error = max(3.0 * run.flight.gnss_noise_m, MIN_ALIGNMENT_ERROR_M)
+    focal = float(np.mean([rec.camera(i).mean_focal_length() for i in rec.cameras]))
+    max_error = inlier_threshold(
+        run.flight.gnss_noise_m, float(rec.compute_mean_reprojection_error()),
+        median_depth(rec) * robust_scale(centres.model, centres.telemetry), focal)
     fit, method = _robust_fit(run, rec, centres, max_error)
     if fit is None:
         run.timings["alignment"] = time.perf_counter() - t
@@ -128,6 +134,28 @@ def _alignment_record(run: Run, fit: Sim3, method: str, centres: _Centres,
 
 
 # -- similarity fits (pure) -------------------------------------------------------------------
+
+def inlier_threshold(gnss_noise_m: float, reprojection_px: float, depth_m: float,
+                     focal_px: float) -> float:
+    """The Sim3 inlier threshold (m): three standard deviations of a camera centre's error
+    against its telemetry position, the GNSS noise (m) and the SfM centre's own error (a
+    ``reprojection_px`` error at the scene's median depth ``depth_m`` with a ``focal_px``
+    camera: a statue's sub-millimetre, a tower's seen from 40 m a few centimetres), at least
+    MIN_ALIGNMENT_ERROR_M."""
+    sfm = depth_m * reprojection_px / focal_px if np.isfinite(depth_m) and focal_px > 0 else 0.0
+    return max(MIN_ALIGNMENT_ERROR_M, 3.0 * float(np.hypot(gnss_noise_m, sfm)))
+
+
+def robust_scale(src: np.ndarray, dst: np.ndarray) -> float:
+    """The scale from ``src`` (N, 3) to ``dst`` (N, 3) that no outlier moves: the median
+    ratio of the distances of each point to the next (in order); 1 with fewer than 2."""
+    if len(src) < 2:
+        return 1.0
+    a = np.linalg.norm(np.diff(src, axis=0), axis=1)
+    b = np.linalg.norm(np.diff(dst, axis=0), axis=1)
+    ok = a > 1e-12
+    return float(np.median(b[ok] / a[ok])) if ok.any() else 1.0
+
 
 def umeyama(src: np.ndarray, dst: np.ndarray) -> Sim3:
     """Least-squares similarity dst ~ s R src + t of point sets (N, 3): (s, R (3, 3), t (3,))."""

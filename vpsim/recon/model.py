@@ -1,6 +1,7 @@
 """A reconstruction's models and point clouds as numpy arrays: the points of a model
-(pycolmap.Reconstruction), the sparse model of a reconstruction folder (sparse/) read into a
-:class:`SparseModel`, and the point-cloud PLY files (sparse.ply, points.ply) written and read."""
+(pycolmap.Reconstruction) and its median depth, the sparse model of a reconstruction folder
+(sparse/) read into a :class:`SparseModel`, and the point-cloud PLY files (sparse.ply,
+points.ply) written and read."""
 
 from __future__ import annotations
 
@@ -49,6 +50,21 @@ def model_points(rec: Any) -> tuple[np.ndarray, np.ndarray]:
     xyz = np.array([p.xyz for p in points.values()], np.float64)
     rgb = np.array([p.color for p in points.values()], np.uint8)
     return xyz, rgb
+
+
+def median_depth(rec: Any) -> float:
+    """The scene's median depth in the model's units: over the registered images, the median
+    of each one's median depth (along its optical axis) to the points it observes; NaN
+    without any."""
+    depths = []
+    for image_id in rec.reg_image_ids():
+        image = rec.image(image_id)
+        xyz = [rec.point3D(p.point3D_id).xyz for p in image.points2D if p.has_point3D()]
+        if xyz:
+            pose = image.cam_from_world()
+            z = np.asarray(xyz) @ np.asarray(pose.rotation.matrix())[2] + pose.translation[2]
+            depths.append(float(np.median(z)))
+    return float(np.median(depths)) if depths else float("nan")
 
 
 def load_sparse_model(recon_dir: Path) -> SparseModel | None:

@@ -41,6 +41,7 @@ import pycolmap
 from vpsim.core.camera import camera_centre
 from vpsim.core.progress import progress
 from vpsim.core.settings import ReconSettings
+from vpsim.recon.model import median_depth
 
 log = logging.getLogger(__name__)
 
@@ -142,25 +143,14 @@ def camera_intrinsics(camera: pycolmap.Camera) -> tuple[np.ndarray, np.ndarray |
     return K, dist
 
 
-def footprint_focal(rec: pycolmap.Reconstruction, xyz: np.ndarray, voxel: float) -> float:
-    """The working focal length (px) at which a pixel at the scene's median depth (over the
-    registered images' sparse points, m) is ``voxel`` / SAMPLES_PER_VOXEL wide: finer
-    depth maps only add points the fusion's voxel grid averages away. Infinite without
-    points."""
-    point_ids = sorted(rec.point3D_ids())
-    index = {pid: k for k, pid in enumerate(point_ids)}
-    depths = []
-    for image_id in rec.reg_image_ids():
-        im = rec.image(image_id)
-        ids = [index[p.point3D_id] for p in im.points2D
-               if p.has_point3D() and p.point3D_id in index]
-        if ids:
-            pose = im.cam_from_world()
-            cam = xyz[ids] @ np.asarray(pose.rotation.matrix()).T + np.asarray(pose.translation)
-            depths.append(np.median(cam[:, 2]))
-    if not depths or voxel <= 0:
+def footprint_focal(rec: pycolmap.Reconstruction, voxel: float) -> float:
+    """The working focal length (px) at which a pixel at the scene's median depth
+    (``model.median_depth``, m) is ``voxel`` / SAMPLES_PER_VOXEL wide: finer depth maps only
+    add points the fusion's voxel grid averages away. Infinite without points."""
+    depth = median_depth(rec)
+    if not np.isfinite(depth) or voxel <= 0:
         return float("inf")
-    return SAMPLES_PER_VOXEL * float(np.median(depths)) / voxel
+    return SAMPLES_PER_VOXEL * depth / voxel
 
 
 def _load_views(rec: pycolmap.Reconstruction, image_dir: Path,
@@ -552,7 +542,7 @@ def dense_cpu(reconstruction: pycolmap.Reconstruction, image_dir: Path,
     lo, hi = np.percentile(xyz, [1, 99], axis=0)
     voxel = VOXEL_FRACTION * float(np.linalg.norm(hi - lo))
     views = _load_views(rec, Path(image_dir), mask_paths, settings, point_index,
-                        footprint_focal(rec, xyz, voxel))
+                        footprint_focal(rec, voxel))
     if len(views) < 2:
         return None
     log.info("dense: %d views at %d x %d px", len(views), *views[0].size)
