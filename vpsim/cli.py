@@ -16,9 +16,13 @@ from vpsim import __version__
 from vpsim.core.errors import InputError
 from vpsim.core.records import CapturesRecord, MetricsRecord, PlanRecord, ReconSummary
 from vpsim.core.settings import (
+    CAPTURE_MODES,
+    CONDITION_PRESETS,
+    EXPOSURES,
     METHODS,
     UP_AXES,
     CameraSettings,
+    ConditionsSettings,
     FlySettings,
     PlanSettings,
     ReconSettings,
@@ -154,6 +158,63 @@ def _add_fly_options(parser: argparse.ArgumentParser) -> None:
                        help="clearance kept from the target (default: the plan's)")
     group.add_argument("--speed", type=float, metavar="M/S", help="cruise speed")
     _add_endurance_option(group)
+    _add_conditions_options(parser)
+
+
+def _add_conditions_options(parser: argparse.ArgumentParser) -> None:
+    """Photometric conditions (``vpsim fly``, ``run`` and ``sitl``): a preset and overrides."""
+    group = parser.add_argument_group("conditions (light, surface, camera)")
+    group.add_argument("--conditions", choices=tuple(CONDITION_PRESETS), metavar="PRESET",
+                       help="ideal, overcast (default), sunny or harsh")
+    group.add_argument("--sun", type=_float_pair, metavar="AZ,EL",
+                       help="sun azimuth (deg clockwise from north) and elevation (deg)")
+    group.add_argument("--sun-time", metavar="LAT,LON,ISO_UTC",
+                       help="the sun from a place and a UTC time, e.g. "
+                            "47.4,8.5,2026-06-21T10:00:00")
+    group.add_argument("--shadows", action=argparse.BooleanOptionalAction, default=None,
+                       help="cast shadows")
+    group.add_argument("--surface-contrast", type=float, metavar="F",
+                       help="multiply the target texture's contrast")
+    group.add_argument("--exposure", choices=EXPOSURES, help="fixed or auto exposure")
+    group.add_argument("--ev", type=float, help="exposure compensation (EV)")
+    group.add_argument("--shutter", type=float, metavar="S",
+                       help="shutter time (0: no motion blur)")
+    group.add_argument("--rolling-shutter", type=float, metavar="S",
+                       help="row read-out time (0: global shutter)")
+    group.add_argument("--iso", type=float, help="sensor ISO (0: no noise)")
+    group.add_argument("--jpeg-quality", type=int, metavar="Q", help="JPEG images at Q")
+    group.add_argument("--png", action="store_true", help="lossless PNG images")
+    group.add_argument("--capture-mode", choices=CAPTURE_MODES,
+                       help="stop at each viewpoint (default) or shoot while flying through")
+
+
+def conditions_from_args(args: argparse.Namespace, base: ConditionsSettings
+                         ) -> ConditionsSettings:
+    """The conditions of ``base`` (a preset given resets what the scene file overrode)
+    with the command line's overrides."""
+    conditions = base if args.conditions is None else ConditionsSettings(
+        preset=args.conditions, capture_mode=base.capture_mode)
+    given = {"shadows": args.shadows, "surface_contrast": args.surface_contrast,
+             "exposure": args.exposure, "ev": args.ev, "shutter_s": args.shutter,
+             "rolling_row_time_s": args.rolling_shutter, "iso": args.iso,
+             "jpeg_quality": args.jpeg_quality, "capture_mode": args.capture_mode}
+    if args.jpeg_quality is not None:
+        given["image_format"] = "jpeg"
+    if args.png:
+        given["image_format"] = "png"
+    if args.sun is not None:
+        given["sun_azimuth_deg"], given["sun_elevation_deg"] = args.sun
+    if args.sun_time is not None:
+        parts = args.sun_time.split(",")
+        if len(parts) != 3:
+            raise InputError(f"--sun-time takes LAT,LON,ISO_UTC, not {args.sun_time!r}")
+        try:
+            given["latitude_deg"], given["longitude_deg"] = float(parts[0]), float(parts[1])
+        except ValueError:
+            raise InputError(f"--sun-time: bad latitude or longitude in {args.sun_time!r}") \
+                from None
+        given["time_utc"] = parts[2]
+    return _override(conditions, given)
 
 
 def _add_endurance_option(parser) -> None:
@@ -380,6 +441,8 @@ def fly_settings_from_args(args: argparse.Namespace,
         "gnss_vertical_noise_m": args.gnss_vertical_noise,
         "attitude_noise_deg": args.attitude_noise, "image_scale": args.image_scale,
         "safety_margin_m": args.safety_margin, "cruise_speed_mps": args.speed})
+    settings = dataclasses.replace(settings,
+                                   conditions=conditions_from_args(args, settings.conditions))
     if args.endurance_min is not None:
         settings = dataclasses.replace(settings, endurance_min=None
                                        if args.endurance_min == "off" else args.endurance_min)

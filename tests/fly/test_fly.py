@@ -130,6 +130,36 @@ def test_a_route_longer_than_a_battery_is_flown_in_sorties(tmp_path, capsys, pla
     assert taken == sorted(taken)
 
 
+def test_fly_through_shoots_each_viewpoint_on_the_move(tmp_path, capsys, plan_dir):
+    """--capture-mode fly-through: every viewpoint shot once, passing it at speed (the
+    camera moving at the shot), in less time than stopping at each; the pose error is what
+    the flight made of it (larger than a settled capture's), recorded as such."""
+    out = tmp_path / "through"
+    code, err = fly(capsys, plan_dir / "plan.json", out, "--calm", "--capture-mode",
+                    "fly-through", "--conditions", "ideal")
+    assert code == 0, err
+    record = json.loads((out / "captures.json").read_text())
+    plan = json.loads((plan_dir / "plan.json").read_text())
+    summary = record["summary"]
+    assert summary["n_captured"] == plan["n_viewpoints"] and record["missed"] == []
+    assert record["settings"]["conditions"]["capture_mode"] == "fly-through"
+    with open(out / "telemetry.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    times = np.array([float(r["time_s"]) for r in rows])
+    speeds = np.linalg.norm([[float(r[k]) for k in ("vx", "vy", "vz")] for r in rows], axis=1)
+    shot_speeds = [speeds[np.searchsorted(times, c["time_s"]) - 1] for c in record["captures"]]
+    assert np.median(shot_speeds) > 1.0  # on the move (3 m/s cruise)
+    stop = tmp_path / "stop"
+    assert fly(capsys, plan_dir / "plan.json", stop, "--calm", "--conditions", "ideal")[0] == 0
+    stopped = json.loads((stop / "captures.json").read_text())["summary"]
+    assert summary["sim_time_s"] < 0.6 * stopped["sim_time_s"]
+    assert summary["position_error_m"]["median"] > stopped["position_error_m"]["median"]
+    for capture in record["captures"]:
+        planned = np.array(capture["planned"]["position"])
+        actual = np.array(capture["actual"]["position"])
+        assert capture["error"]["position_m"] == pytest.approx(np.linalg.norm(actual - planned))
+
+
 def test_disturbed_flight_keeps_true_and_telemetry_poses_apart(tmp_path, capsys, plan_dir):
     out = tmp_path / "windy"
     code, err = fly(capsys, plan_dir / "plan.json", out, "--wind", "4", "--gnss-noise", "0.5",

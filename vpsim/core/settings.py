@@ -60,6 +60,7 @@ UP_AXES = ("x", "y", "z")
 METHODS = ("sampling", "offset", "sphere")
 CONFIG_SCHEMA = "vpsim.config/1"
 STAGE_SECTIONS = ("scene", "camera", "plan", "fly", "reconstruct", "evaluate")  # config tables
+CONDITIONS_SECTION = "conditions"  # a table of its own, FlySettings.conditions inside
 
 
 @dataclass(frozen=True)
@@ -258,6 +259,116 @@ class PlanSettings:
                              f"{k!r}", source)
 
 
+#: The photometric presets (``ConditionsSettings.preset``): each sets every condition (a sun
+#: azimuth and elevation of None: the renderer's fixed light direction, 142 deg, 55 deg up).
+#: ``ideal`` is the rendering of before (fixed light, no shadows, no camera effects, PNG);
+#: ``overcast`` (the default) soft diffuse light, mild noise, 1/500 s, JPEG 92; ``sunny`` a
+#: high sun with cast shadows, auto exposure; ``harsh`` a low sun, hard shadows, a
+#: low-contrast surface, 1/100 s with a rolling shutter, ISO 800, JPEG 85.
+CONDITION_PRESETS: dict[str, dict[str, Any]] = {
+    "ideal": {"sun_azimuth_deg": None, "sun_elevation_deg": None, "ambient": 0.6,
+              "diffuse": 0.4, "shadows": False, "surface_contrast": 1.0, "exposure": "fixed",
+              "ev": 0.0, "shutter_s": 0.0, "rolling_row_time_s": 0.0, "iso": 0.0,
+              "vignetting": 0.0, "image_format": "png", "jpeg_quality": 95},
+    "overcast": {"sun_azimuth_deg": None, "sun_elevation_deg": None, "ambient": 0.8,
+                 "diffuse": 0.2, "shadows": False, "surface_contrast": 1.0,
+                 "exposure": "auto", "ev": 0.0, "shutter_s": 1 / 500, "rolling_row_time_s": 0.0,
+                 "iso": 200.0, "vignetting": 0.2, "image_format": "jpeg", "jpeg_quality": 92},
+    "sunny": {"sun_azimuth_deg": 160.0, "sun_elevation_deg": 50.0, "ambient": 0.35,
+              "diffuse": 0.65, "shadows": True, "surface_contrast": 1.0, "exposure": "auto",
+              "ev": 0.0, "shutter_s": 1 / 1000, "rolling_row_time_s": 0.0, "iso": 100.0,
+              "vignetting": 0.2, "image_format": "jpeg", "jpeg_quality": 92},
+    "harsh": {"sun_azimuth_deg": 250.0, "sun_elevation_deg": 12.0, "ambient": 0.2,
+              "diffuse": 0.8, "shadows": True, "surface_contrast": 0.35, "exposure": "auto",
+              "ev": 0.0, "shutter_s": 1 / 100, "rolling_row_time_s": 30e-6, "iso": 800.0,
+              "vignetting": 0.4, "image_format": "jpeg", "jpeg_quality": 85},
+}
+EXPOSURES = ("fixed", "auto")
+IMAGE_FORMATS = ("png", "jpeg")
+CAPTURE_MODES = ("stop", "fly-through")
+
+
+@dataclass(frozen=True)
+class ConditionsSettings:
+    """The light, the surface and the camera a flight's images are taken in (the
+    ``[conditions]`` table): a ``preset`` (CONDITION_PRESETS) and any of its settings
+    overridden (None: the preset's). The sun from azimuth (deg clockwise from north) and
+    elevation (deg), or, when ``time_utc`` (ISO 8601) is given, from ``latitude_deg``,
+    ``longitude_deg`` and that time; ``ambient`` and ``diffuse`` light shares; cast
+    ``shadows``; ``surface_contrast`` multiplies the target texture's luminance contrast;
+    ``exposure`` "fixed" (at ``ev``) or "auto" (metering the frame, then ``ev``);
+    ``shutter_s`` (0: no motion blur); ``rolling_row_time_s`` (0: global shutter); ``iso``
+    (0: no sensor noise); ``vignetting`` (0..1); ``image_format`` "png" or "jpeg" at
+    ``jpeg_quality`` (1..100; masks stay lossless); ``capture_mode`` "stop" (settle at each
+    viewpoint) or "fly-through" (shoot while passing it at the cruise speed)."""
+
+    preset: str = "overcast"
+    sun_azimuth_deg: float | None = None
+    sun_elevation_deg: float | None = None
+    latitude_deg: float | None = None
+    longitude_deg: float | None = None
+    time_utc: str | None = None
+    ambient: float | None = None
+    diffuse: float | None = None
+    shadows: bool | None = None
+    surface_contrast: float | None = None
+    exposure: str | None = None
+    ev: float | None = None
+    shutter_s: float | None = None
+    rolling_row_time_s: float | None = None
+    iso: float | None = None
+    vignetting: float | None = None
+    image_format: str | None = None
+    jpeg_quality: int | None = None
+    capture_mode: str = "stop"
+
+    def resolved(self) -> dict[str, Any]:
+        """Every setting: the preset's, overridden by those given."""
+        values = dataclasses.asdict(self)
+        for key, value in CONDITION_PRESETS[self.preset].items():
+            if values[key] is None:
+                values[key] = value
+        return values
+
+    def validate(self, source: Path | None = None) -> None:
+        if self.preset not in CONDITION_PRESETS:
+            raise InputError(f"conditions preset must be one of "
+                             f"{', '.join(CONDITION_PRESETS)}, not {self.preset!r}", source)
+        v = self.resolved()
+        choices = {"exposure": EXPOSURES, "image_format": IMAGE_FORMATS,
+                   "capture_mode": CAPTURE_MODES}
+        for name, allowed in choices.items():
+            if v[name] not in allowed:
+                raise InputError(f"conditions {name} must be one of {', '.join(allowed)}, "
+                                 f"not {v[name]!r}", source)
+        for name in ("shutter_s", "rolling_row_time_s", "iso", "ambient", "diffuse",
+                     "surface_contrast", "vignetting"):
+            if not (isinstance(v[name], (int, float)) and _finite(v[name]) and v[name] >= 0):
+                raise InputError(f"conditions {name} must be a non-negative number, not "
+                                 f"{v[name]!r}", source)
+        if v["vignetting"] > 1:
+            raise InputError(f"conditions vignetting must be in [0, 1], not {v['vignetting']}",
+                             source)
+        quality = v["jpeg_quality"]
+        if not (isinstance(quality, int) and not isinstance(quality, bool)
+                and 1 <= quality <= 100):
+            raise InputError(f"conditions jpeg_quality must be a whole number in 1..100, not "
+                             f"{quality!r}", source)
+        if not (isinstance(v["ev"], (int, float)) and _finite(v["ev"])):
+            raise InputError(f"conditions ev must be a number, not {v['ev']!r}", source)
+        elevation = v["sun_elevation_deg"]
+        if elevation is not None and not (isinstance(elevation, (int, float))
+                                          and -90 <= elevation <= 90):
+            raise InputError(f"conditions sun_elevation_deg must be in [-90, 90], not "
+                             f"{elevation!r}", source)
+        if (v["sun_azimuth_deg"] is None) != (elevation is None):
+            raise InputError("conditions: give sun_azimuth_deg and sun_elevation_deg together",
+                             source)
+        if v["time_utc"] is not None and (v["latitude_deg"] is None
+                                          or v["longitude_deg"] is None):
+            raise InputError("conditions time_utc needs latitude_deg and longitude_deg", source)
+
+
 @dataclass(frozen=True)
 class FlySettings:
     """How the simulated drone flies a plan and captures its images (`vpsim fly`)."""
@@ -296,6 +407,7 @@ class FlySettings:
     battery_swap_s: float = 120.0  # on the ground between sorties: landing, swap, checks
     physics_hz: int = 240
     control_hz: int = 48
+    conditions: ConditionsSettings = field(default_factory=ConditionsSettings)
 
     @property
     def battery_budget_s(self) -> float | None:
@@ -328,6 +440,7 @@ class FlySettings:
         if not (_finite(self.battery_swap_s) and self.battery_swap_s >= 0):
             raise InputError(f"battery_swap_s must be a non-negative number of seconds, not "
                              f"{self.battery_swap_s}", source)
+        self.conditions.validate(source)
         if self.physics_hz < 240 or self.control_hz < 48 or self.physics_hz % self.control_hz:
             raise InputError("physics must run at >= 240 Hz and control at >= 48 Hz, physics "
                              "a multiple of control", source)
@@ -396,9 +509,10 @@ class SceneFile:
         """The resolved settings of every stage (config.json); the mesh path is relative to
         the folder ``relative_to`` (where the file goes)."""
         mesh = Path(os.path.relpath(self.mesh.resolve(), Path(relative_to).resolve()))
-        return {"schema": CONFIG_SCHEMA, "name": self.name, "mesh": mesh.as_posix(),
-                **{section: dataclasses.asdict(getattr(self, section))
-                   for section in STAGE_SECTIONS}}
+        tables = {section: dataclasses.asdict(getattr(self, section))
+                  for section in STAGE_SECTIONS}
+        tables[CONDITIONS_SECTION] = tables["fly"].pop("conditions")
+        return {"schema": CONFIG_SCHEMA, "name": self.name, "mesh": mesh.as_posix(), **tables}
 
 
 
@@ -450,7 +564,8 @@ def load_scene_file(path: Path) -> SceneFile:
         raise InputError("no such file", path) from exc
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"not a valid TOML scene file ({exc})", path) from exc
-    unknown = sorted(set(data) - set(STAGE_SECTIONS) - {"variants", "name", "description"})
+    unknown = sorted(set(data) - set(STAGE_SECTIONS)
+                     - {"variants", "name", "description", CONDITIONS_SECTION})
     if unknown:
         raise InputError(f"unknown table or key {unknown[0]!r}", path)
     scene_table = dict(data.get("scene", {}))
@@ -487,7 +602,15 @@ def _stage_tables(data: dict[str, Any], path: Path) -> dict[str, Any]:
         table = data.get(section, {})
         if not isinstance(table, dict):
             raise InputError(f"{section} must be a table of settings", path)
+        if section == "fly" and "conditions" in table:
+            raise InputError("conditions go in a [conditions] table of their own, not in [fly]",
+                             path)
         out[section] = _build(cls, table, section, path)
+    conditions = data.get(CONDITIONS_SECTION, {})
+    if not isinstance(conditions, dict):
+        raise InputError(f"{CONDITIONS_SECTION} must be a table of settings", path)
+    out["fly"] = dataclasses.replace(
+        out["fly"], conditions=_build(ConditionsSettings, conditions, CONDITIONS_SECTION, path))
     return out
 
 
@@ -504,7 +627,8 @@ def load_run_config(path: Path) -> SceneFile:
         raise InputError(f"not a valid JSON run config ({exc})", path) from exc
     if not isinstance(data, dict) or data.get("schema") != CONFIG_SCHEMA:
         raise InputError(f"not a vpsim run config (schema must be {CONFIG_SCHEMA!r})", path)
-    unknown = sorted(set(data) - set(STAGE_SECTIONS) - {"schema", "name", "mesh"})
+    unknown = sorted(set(data) - set(STAGE_SECTIONS)
+                     - {"schema", "name", "mesh", CONDITIONS_SECTION})
     if unknown:
         raise InputError(f"unknown key {unknown[0]!r}", path)
     if not isinstance(data.get("mesh"), str) or not data["mesh"]:

@@ -50,6 +50,15 @@ class Sortie:
     def length_m(self) -> float:
         return float(sum(polyline_length(leg) for leg in self.legs))
 
+    def path(self) -> tuple[np.ndarray, np.ndarray]:
+        """The sortie as one polyline (K, 3) m, its legs joined, and the vertex index of each
+        viewpoint on it (k,), in visiting order."""
+        points, at = [np.asarray(self.legs[0], dtype=np.float64)], []
+        for leg in self.legs[1:]:
+            at.append(sum(len(x) for x in points) - 1)
+            points.append(np.asarray(leg, dtype=np.float64)[1:])
+        return np.vstack(points), np.array(at, dtype=np.int64)
+
 
 @dataclass
 class Route:

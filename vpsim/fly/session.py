@@ -170,25 +170,13 @@ class FlightSession:
         look = direction
         if look is None:
             look = _level(self.world.state().rotation[:, 0])
-        yaw = yaw_for_direction(look)
         start = self.world.time_s
         deadline = start + profile.duration_s + timeout_extra
         end = profile.points[-1]
         while True:
             t = self.world.time_s - start
-            camera_target, velocity, acceleration = profile.at(t)
-            state = self.world.state()
-            gimbal_target = gimbal_angles(state.rotation, look, self.params)
-            body_target = body_position_for_camera(self.params, camera_target, state.rotation,
-                                                   gimbal_target)
-            self.rotors = self.controller.update(state, body_target, yaw,
-                                                 self.cruise_speed_mps, velocity, acceleration)
-            self._log_row(state, leg)
-            if self.on_step is not None and self.on_step(self.world.time_s, state):
+            if self._control_step(profile, t, look, leg):
                 return False
-            for _ in range(self.steps_per_control):
-                self.world.step(self.rotors, gimbal_target,
-                                self.wind.velocity(self.world.time_s, state.position[2]))
             if t >= profile.duration_s:
                 if not hold:
                     return True
@@ -196,6 +184,64 @@ class FlightSession:
                     return True
             if self.world.time_s > deadline:
                 return False
+
+    def fly_through(self, polyline: np.ndarray, stops: list[tuple[int, PlannedView]],
+                    leg: int, timeout_extra: float) -> list[Capture]:
+        """Fly the camera along ``polyline`` (K, 3) m without stopping at the ``stops``
+        (vertex index, view: the views to shoot, in order along it) and shoot each at its
+        closest approach (the camera's distance to it growing again once the setpoint has
+        passed it), the gimbal pointing along the view to shoot next; every other corner is
+        taken at rest. Returns the captures, in order (a view not passed by the end of the
+        leg plus ``timeout_extra`` s is shot where the camera is then)."""
+        through = np.zeros(len(polyline), bool)
+        through[[k for k, _ in stops]] = True
+        profile = PathProfile(polyline, self.cruise_speed_mps, ACCELERATION_MPS2, through)
+        arcs = [float(np.linalg.norm(np.diff(np.asarray(polyline)[:k + 1], axis=0),
+                                     axis=1).sum()) for k, _ in stops]
+        start = self.world.time_s
+        deadline = start + profile.duration_s + timeout_extra
+        captures: list[Capture] = []
+        nearest, look = np.inf, stops[0][1].direction if stops else None
+        while True:
+            t = self.world.time_s - start
+            pending = stops[len(captures)][1] if len(captures) < len(stops) else None
+            if pending is not None:
+                look = pending.direction
+            elif t >= profile.duration_s:
+                return captures
+            if look is None:
+                look = _level(self.world.state().rotation[:, 0])
+            if self._control_step(profile, t, look, leg):
+                return captures
+            if pending is None:
+                continue
+            distance = float(np.linalg.norm(self.camera_position() - pending.position))
+            passed = profile.arc_at(t) >= arcs[len(captures)] - 1e-9
+            if (passed and distance > nearest) or self.world.time_s > deadline:
+                captures.append(self.capture(pending))
+                nearest = np.inf
+            else:
+                nearest = min(nearest, distance)
+
+    def _control_step(self, profile: PathProfile, t: float, look: np.ndarray,
+                      leg: int) -> bool:
+        """One control step following ``profile`` at its time ``t`` (s), the camera turned to
+        look along ``look`` (3,): the controller's rotor speeds, a telemetry row, the physics
+        steps. True when ``on_step`` asked to end the leg."""
+        camera_target, velocity, acceleration = profile.at(t)
+        state = self.world.state()
+        gimbal_target = gimbal_angles(state.rotation, look, self.params)
+        body_target = body_position_for_camera(self.params, camera_target, state.rotation,
+                                               gimbal_target)
+        self.rotors = self.controller.update(state, body_target, yaw_for_direction(look),
+                                             self.cruise_speed_mps, velocity, acceleration)
+        self._log_row(state, leg)
+        if self.on_step is not None and self.on_step(self.world.time_s, state):
+            return True
+        for _ in range(self.steps_per_control):
+            self.world.step(self.rotors, gimbal_target,
+                            self.wind.velocity(self.world.time_s, state.position[2]))
+        return False
 
     def settled(self, camera_position: np.ndarray, direction: np.ndarray) -> bool:
         """Whether the camera is within the position threshold of ``camera_position`` (3,) m,
@@ -390,23 +436,31 @@ def settle_tolerance(distance_m: float, focal_px: float, settings: FlySettings
 
 
 class PathProfile:
-    """A setpoint moving along a polyline (K, 3): each straight segment is flown with a
-    trapezoidal speed profile (accelerate at ``accel``, cruise at ``speed``, decelerate to a
-    stop at its end), so corners are taken at rest and the path is followed exactly."""
+    """A setpoint moving along a polyline (K, 3): each run between stopping vertices is flown
+    with a trapezoidal speed profile (accelerate at ``accel``, cruise at ``speed``,
+    decelerate to a stop at its end), the run following the polyline exactly; ``through``
+    (K,) bool marks the vertices passed at speed (None: none, so every corner is taken at
+    rest). The ends always stop."""
 
-    def __init__(self, points: np.ndarray, speed: float, accel: float) -> None:
+    def __init__(self, points: np.ndarray, speed: float, accel: float,
+                 through: np.ndarray | None = None) -> None:
         points = np.asarray(points, dtype=float).reshape(-1, 3)
         keep = np.concatenate([[True], np.linalg.norm(np.diff(points, axis=0), axis=1) > 1e-9])
         self.points = points[keep]
+        passing = np.zeros(len(points), bool) if through is None else np.asarray(through, bool)
+        passing = passing[keep]
+        passing[[0, -1]] = False
         self.speed, self.accel = speed, accel
-        lengths = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
-        self.lengths = lengths
-        self.durations = np.array([segment_time_s(x, speed, accel) for x in lengths])
-        self.starts = np.concatenate([[0.0], np.cumsum(self.durations)])
+        self.lengths = np.linalg.norm(np.diff(self.points, axis=0), axis=1)
+        self.arc = np.concatenate([[0.0], np.cumsum(self.lengths)])  # at each vertex, m
+        stops = np.flatnonzero(~passing)
+        self.run_arc = self.arc[stops]  # where each run starts (and the last ends), m
+        durations = [segment_time_s(x, speed, accel) for x in np.diff(self.run_arc)]
+        self.starts = np.concatenate([[0.0], np.cumsum(durations)])
         self.duration_s = float(self.starts[-1])
 
     def _along(self, length: float, t: float) -> tuple[float, float, float]:
-        """Distance, speed and acceleration at time t of a segment of this length."""
+        """Distance, speed and acceleration at time t of a run of this length."""
         a = self.accel
         v = min(self.speed, np.sqrt(length * a))  # peak speed
         ramp = v / a
@@ -418,16 +472,30 @@ class PathProfile:
         r = max(0.0, total - t)
         return length - 0.5 * a * r * r, a * r, -a
 
+    def arc_at(self, t: float) -> float:
+        """The setpoint's distance along the polyline at time t (m)."""
+        if len(self.lengths) == 0 or t >= self.duration_s:
+            return float(self.arc[-1])
+        run = min(max(int(np.searchsorted(self.starts, t, side="right")) - 1, 0),
+                  len(self.run_arc) - 2)
+        distance, _, _ = self._along(self.run_arc[run + 1] - self.run_arc[run],
+                                     t - self.starts[run])
+        return float(self.run_arc[run] + distance)
+
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position (3,), velocity (3,) and acceleration (3,) of the setpoint at time t."""
         zero = np.zeros(3)
         if len(self.lengths) == 0 or t >= self.duration_s:
             return self.points[-1], zero, zero
-        i = int(np.searchsorted(self.starts, t, side="right")) - 1
-        i = min(max(i, 0), len(self.lengths) - 1)
+        run = min(max(int(np.searchsorted(self.starts, t, side="right")) - 1, 0),
+                  len(self.run_arc) - 2)
+        distance, speed, accel = self._along(self.run_arc[run + 1] - self.run_arc[run],
+                                             t - self.starts[run])
+        s = self.run_arc[run] + distance
+        i = min(max(int(np.searchsorted(self.arc, s, side="right")) - 1, 0),
+                len(self.lengths) - 1)
         unit = (self.points[i + 1] - self.points[i]) / self.lengths[i]
-        distance, speed, accel = self._along(self.lengths[i], t - self.starts[i])
-        return self.points[i] + distance * unit, speed * unit, accel * unit
+        return self.points[i] + (s - self.arc[i]) * unit, speed * unit, accel * unit
 
 
 def _level(forward: np.ndarray) -> np.ndarray:

@@ -20,12 +20,13 @@ import numpy as np
 
 from vpsim.core import artifacts
 from vpsim.core.progress import progress
-from vpsim.core.records import CapturesRecord
+from vpsim.core.records import Capture, CapturesRecord
 from vpsim.core.settings import FlySettings
 from vpsim.fly.control import QuadParams
+from vpsim.fly.route import Sortie
 from vpsim.fly.route_figure import route_figure
 from vpsim.fly.session import LANDING_HEIGHT_M, FlightOutcome, FlightSession, sortie_record
-from vpsim.fly.tour import Tour, load_plan
+from vpsim.fly.tour import PlannedView, Tour, load_plan
 
 log = logging.getLogger(__name__)
 
@@ -58,9 +59,10 @@ def run_flight(plan_path: Path, out_dir: Path, settings: FlySettings,
 
 def fly_tour(session: FlightSession, tour: Tour) -> FlightOutcome:
     """Write the tour's route.json and route.png, fly it sortie by sortie (a settled capture
-    at each flyable view, in the route's order, then back down over the take-off point,
-    landing and a battery swap before the next sortie) and write telemetry.csv. Closes the
-    session."""
+    at each flyable view, in the route's order, or with ``capture_mode = "fly-through"``
+    one shot at the closest approach to each, passing it at the cruise speed; then back down
+    over the take-off point, landing and a battery swap before the next sortie) and write
+    telemetry.csv. Closes the session."""
     s = session.settings
     flyable, route, skipped = tour
     artifacts.write_json(session.out_dir / "route.json", route.to_json())
@@ -80,23 +82,18 @@ def fly_tour(session: FlightSession, tour: Tour) -> FlightOutcome:
                 if number:
                     session.swap_battery(route.takeoff, leg_index)
                 takeoff_s, before = session.time_s, len(captures)
-                for leg, i in zip(sortie.legs[:-1], sortie.order, strict=True):
-                    view = flyable[int(i)]
-                    if session.fly_leg(leg, view.direction, leg_index, hold=True,
-                                       timeout_extra=s.capture_timeout_s):
-                        captures.append(session.capture(view))
-                    else:
-                        log.warning("viewpoint %d missed: did not settle within the timeout",
-                                    view.id)
-                        missed.append({"viewpoint_id": view.id, "reason":
-                                       f"did not settle within {s.capture_timeout_s} s"})
+                views = [flyable[int(i)] for i in sortie.order]
+                if s.conditions.capture_mode == "fly-through":
+                    path, at = sortie.path()
+                    path[-1, 2] = max(path[-1, 2], LANDING_HEIGHT_M)
+                    captures += session.fly_through(
+                        path, list(zip(at.tolist(), views, strict=True)), leg_index,
+                        s.capture_timeout_s)
                     leg_index += 1
-                    bar.update(1)
-                home = np.array(sortie.legs[-1], dtype=float)
-                home[-1, 2] = max(home[-1, 2], LANDING_HEIGHT_M)
-                session.fly_leg(home, None, leg_index, hold=False,
-                                timeout_extra=s.capture_timeout_s)
-                leg_index += 1
+                    bar.update(len(views))
+                else:
+                    leg_index = _stop_and_shoot(session, sortie, views, leg_index, captures,
+                                                missed, bar)
                 flown.append(sortie_record(len(sortie.order), len(captures) - before,
                                            sortie.length_m, sortie.est_time_s,
                                            session.time_s - takeoff_s, s))
@@ -107,3 +104,25 @@ def fly_tour(session: FlightSession, tour: Tour) -> FlightOutcome:
     session.write_telemetry()
     return FlightOutcome(captures, missed, skipped, route, len(session.plan.views), sim_time,
                          flight_wall_s, flown)
+
+
+def _stop_and_shoot(session: FlightSession, sortie: Sortie, views: list[PlannedView],
+                    leg_index: int, captures: list[Capture], missed: list[dict], bar) -> int:
+    """Fly one sortie stopping at each viewpoint: a settled capture there (or a missed one,
+    appended to ``captures`` / ``missed``), then the leg home down to the landing height.
+    Returns the next leg number."""
+    s = session.settings
+    for leg, view in zip(sortie.legs[:-1], views, strict=True):
+        if session.fly_leg(leg, view.direction, leg_index, hold=True,
+                           timeout_extra=s.capture_timeout_s):
+            captures.append(session.capture(view))
+        else:
+            log.warning("viewpoint %d missed: did not settle within the timeout", view.id)
+            missed.append({"viewpoint_id": view.id,
+                           "reason": f"did not settle within {s.capture_timeout_s} s"})
+        leg_index += 1
+        bar.update(1)
+    home = np.array(sortie.legs[-1], dtype=float)
+    home[-1, 2] = max(home[-1, 2], LANDING_HEIGHT_M)
+    session.fly_leg(home, None, leg_index, hold=False, timeout_extra=s.capture_timeout_s)
+    return leg_index + 1
