@@ -321,6 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--hold", type=float, default=2.0, metavar="S",
                         help="hold time at each viewpoint (s)")
     _add_endurance_option(export)
+    export.add_argument("--capture-mode", choices=CAPTURE_MODES, default="stop",
+                        help="stop: hold at each viewpoint (default); fly-through: no hold, "
+                             "the shot taken passing it")
     imp = mission_sub.add_parser("import", help="a mission from vpsim, QGroundControl or "
                                                 "Mission Planner as a plan.json")
     imp.add_argument("mission", type=Path, help=".plan or WPL (.waypoints, .txt) file")
@@ -581,9 +584,10 @@ def cmd_mission(args: argparse.Namespace) -> int:
         fmt = args.format or ("plan" if args.output.suffix.lower() == ".plan" else "wpl")
         endurance = {} if args.endurance_min is None else {
             "endurance_min": None if args.endurance_min == "off" else args.endurance_min}
+        hold = 0.0 if args.capture_mode == "fly-through" else args.hold
         paths = export_mission(args.plan, args.output, home, fmt,
-                               ExportOptions(gimbal=args.gimbal, hold_s=args.hold,
-                                             **endurance))
+                               ExportOptions(gimbal=args.gimbal, hold_s=hold,
+                                             capture_mode=args.capture_mode, **endurance))
         for path in paths:
             print(f"wrote {path}")
         if len(paths) > 1:

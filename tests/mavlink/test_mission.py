@@ -371,6 +371,23 @@ def test_one_mission_file_per_sortie_round_trips_through_import(box_plan, tmp_pa
     assert (tmp_path / "one.plan").is_file()
 
 
+def test_fly_through_missions_do_not_hold(box_plan, tmp_path):
+    """--capture-mode fly-through: the viewpoints' waypoints hold 0 s (the shot is taken
+    passing them), the same viewpoints in the same order as a stop-and-shoot mission."""
+    out = tmp_path / "through.plan"
+    assert main(["-q", "mission", "export", str(box_plan), "-o", str(out), "--home",
+                 "47.3977,8.5456,488", "--capture-mode", "fly-through"]) == 0
+    items = read_mission_file(out).items
+    views = [k - 1 for k, it in enumerate(items) if it.command == mc.CMD_IMAGE_START_CAPTURE]
+    assert views and all(items[k].command == mc.CMD_NAV_WAYPOINT and items[k].param1 == 0.0
+                         for k in views)
+    stop = plan_to_mission(box_plan, HOME)
+    held = [it for it in stop.items if it.command == mc.CMD_NAV_WAYPOINT and it.param1 > 0]
+    assert len(held) == len(views)
+    with pytest.raises(InputError, match="capture mode"):
+        plan_to_mission(box_plan, HOME, ExportOptions(capture_mode="drift"))
+
+
 def test_qgc_style_plan_with_complex_item_and_jump(box_plan, tmp_path):
     mission = read_mission_file(DATA / "qgc_survey.plan")
     assert mission.home == HOME and mission.format == "qgc-plan"

@@ -29,6 +29,8 @@ from vpsim.scene.stage import Scene, load_scene
 
 log = logging.getLogger(__name__)
 
+STOP_TIME_S = 3.0  # the route's time at a viewpoint: a mission's 2 s hold, settling, the shot
+
 
 @dataclass(frozen=True)
 class PlannedView:
@@ -179,6 +181,7 @@ def _tour(plan: LoadedPlan, settings: FlySettings, limits: FlightLimits) -> Tour
             skipped.append({"viewpoint_id": view.id, "reason": reason})
     flyable = [v for v, ok in zip(plan.views, space.free, strict=True) if ok]
     route = plan_route(np.array([v.position for v in flyable]).reshape(-1, 3), space.obstacle,
-                       space.takeoff(plan), settings.cruise_speed_mps, seed=settings.seed,
-                       budget_s=settings.battery_budget_s)
+                       space.takeoff(plan), settings.cruise_speed_mps,
+                       stop_time_s=STOP_TIME_S if settings.conditions.capture_mode == "stop"
+                       else 0.0, seed=settings.seed, budget_s=settings.battery_budget_s)
     return Tour(flyable, route, skipped)

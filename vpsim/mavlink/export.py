@@ -58,7 +58,7 @@ from pathlib import Path
 import numpy as np
 
 from vpsim.core.errors import InputError
-from vpsim.core.settings import FlySettings
+from vpsim.core.settings import CAPTURE_MODES, ConditionsSettings, FlySettings
 from vpsim.mavlink.constants import (
     CMD_CONDITION_YAW,
     CMD_DO_CHANGE_SPEED,
@@ -88,7 +88,8 @@ class ExportOptions:
     DO_CHANGE_SPEED; ``condition_yaw`` a CONDITION_YAW after each view's waypoint (None: only
     in WPL files, see :func:`export_mission`); ``finish`` "land" or "rtl";
     ``endurance_min`` one battery's flight time (None: one mission however long), the
-    reserve FlySettings'."""
+    reserve FlySettings'; ``capture_mode`` the route's timing, as ``vpsim fly`` flies it
+    ("fly-through": no stop time at the viewpoints; give ``hold_s`` 0 for it)."""
 
     gimbal: str = "manager"
     hold_s: float = 2.0
@@ -96,6 +97,7 @@ class ExportOptions:
     condition_yaw: bool | None = None
     finish: str = "land"
     endurance_min: float | None = FlySettings.endurance_min
+    capture_mode: str = "stop"
 
     def validate(self) -> ExportOptions:
         """These options, or InputError for an unknown gimbal or finish or a bad hold."""
@@ -103,6 +105,9 @@ class ExportOptions:
             raise InputError(f"gimbal must be 'manager' or 'mount', not {self.gimbal!r}")
         if self.finish not in ("land", "rtl"):
             raise InputError(f"finish must be 'land' or 'rtl', not {self.finish!r}")
+        if self.capture_mode not in CAPTURE_MODES:
+            raise InputError(f"capture mode must be one of {', '.join(CAPTURE_MODES)}, not "
+                             f"{self.capture_mode!r}")
         hold = self.hold_s
         if not (isinstance(hold, (int, float)) and math.isfinite(hold) and hold >= 0):
             raise InputError(f"hold time must be a non-negative number of seconds, not {hold}")
@@ -158,7 +163,8 @@ def plan_to_mission(plan_path: Path, home: Home, options: ExportOptions | None =
 
     options = (options or ExportOptions()).validate()
     home = home.check()
-    fly_settings = FlySettings(endurance_min=options.endurance_min)
+    fly_settings = FlySettings(endurance_min=options.endurance_min,
+                               conditions=ConditionsSettings(capture_mode=options.capture_mode))
     if options.cruise_speed_mps is not None:
         fly_settings = dataclasses.replace(fly_settings,
                                            cruise_speed_mps=float(options.cruise_speed_mps))
