@@ -169,3 +169,26 @@ def test_urdf_chain(tmp_path):
         assert mass == pytest.approx(PARAMS.mass_kg)
     finally:
         p.disconnect(physicsClientId=cid)
+
+
+def test_camera_twist_is_the_camera_motion_in_its_own_frame(world):
+    """The camera's velocity and angular velocity (its optical frame) agree with the finite
+    differences of its pose in flight."""
+    ctrl = CascadedController(PARAMS, 1.0 / CONTROL_HZ)
+    speeds = None
+    for k in range(PHYSICS_HZ):  # a second of accelerating towards a far target, turning
+        if k % 5 == 0:
+            speeds = ctrl.update(world.state(), (20.0, 5.0, 4.0), 0.8)
+        world.step(speeds, np.zeros(3), np.zeros(3))
+    r0, t0 = world.camera_pose()
+    velocity, angular = world.camera_twist()
+    world.step(speeds, np.zeros(3), np.zeros(3))
+    r1, t1 = world.camera_pose()
+    dt = 1.0 / PHYSICS_HZ
+    moved = ((-r1.T @ t1) - (-r0.T @ t0)) / dt  # world frame
+    np.testing.assert_allclose(velocity, r0 @ moved, atol=0.02 * np.linalg.norm(moved) + 1e-3)
+    delta = r1 @ r0.T  # rotation over the step, in the camera frame: R1 = delta R0
+    turned = np.array([delta[2, 1] - delta[1, 2], delta[0, 2] - delta[2, 0],
+                       delta[1, 0] - delta[0, 1]]) / (2 * dt)
+    assert np.linalg.norm(moved) > 0.5 and np.linalg.norm(turned) > 0.05
+    np.testing.assert_allclose(-angular, turned, atol=0.05 * np.linalg.norm(turned) + 1e-3)

@@ -182,6 +182,14 @@ class SimWorld:
         r = world_from_cam.T
         return r, -r @ np.array(link[4])
 
+    def camera_twist(self) -> tuple[np.ndarray, np.ndarray]:
+        """The camera's linear velocity (3,) m/s and angular velocity (3,) rad/s in its own
+        optical frame, read from the simulation's link state (what blurs an exposure)."""
+        link = p.getLinkState(self.body_id, CAMERA_LINK, computeLinkVelocity=1,
+                              computeForwardKinematics=True, physicsClientId=self.client)
+        cam_from_world = np.array(p.getMatrixFromQuaternion(link[5])).reshape(3, 3).T
+        return cam_from_world @ np.array(link[6]), cam_from_world @ np.array(link[7])
+
     def close(self) -> None:
         """Disconnect the client (idempotent)."""
         if self.client is not None and self.client >= 0:
