@@ -1,10 +1,12 @@
 """Render mesh with UVs and a texture: the mesh's own, or a per-face atlas with 3D procedural noise.
 
-Pure functions over numpy arrays. The procedural texture is *solid* noise: each texel takes the
-colour of a multi-octave 3D value noise at the world position that the texel maps to on its face
-(through barycentric coordinates), so colours are continuous across faces and seams, and the
-octave wavelengths (diagonal/400 ... diagonal/15) scale with the object. High contrast and
-colour give SIFT many features at 1-5 m viewing distance; a plain texture makes SfM fail.
+Pure functions over numpy arrays. The procedural texture is a *solid* material
+(vpsim.scene.materials): each texel takes the colour of the material's multi-octave 3D value
+noise at the world position that the texel maps to on its face (through barycentric
+coordinates), so colours are continuous across faces and seams, and the wavelengths scale with
+the object. The default material, ``noise`` (octaves diagonal/400 ... diagonal/15), has high
+contrast and colour, which give SIFT many features at 1-5 m viewing distance; a plain texture
+makes SfM fail.
 
 Atlas layout (texel coordinates x right, y down, in [0, size)): a grid of ``g x g`` square cells
 of ``c`` texels; cell k holds faces 2k and 2k+1: face 2k is the lower-left triangle and face 2k+1
@@ -24,8 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 from PIL import Image
-from scipy import ndimage
 
+from vpsim.scene.materials import NOISE, Material, material_texture
+from vpsim.scene.materials import octave_wavelengths as octave_wavelengths
 from vpsim.scene.remesh import subdivide_within
 
 log = logging.getLogger(__name__)
@@ -34,10 +37,6 @@ GUTTER = 2  # texels between a face's triangle and anything else
 MIN_CELL = 16  # smallest cell (texels per side) of the atlas
 #: offset of each triangle's hypotenuse from the cell diagonal: sqrt(2) * 3 / 2 > GUTTER texels
 _DIAG = 3
-#: octave wavelengths of the procedural texture, as fractions of the bounding diagonal
-WAVELENGTH_MIN = 1.0 / 400.0
-WAVELENGTH_MAX = 1.0 / 15.0
-LATTICE = 64  # period (lattice cells per side) of each octave's random lattice
 
 
 @dataclass(frozen=True)
@@ -114,74 +113,13 @@ def _corner_order(triangles: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------
-# procedural noise
-
-
-def lattice_noise(coords: np.ndarray, lattice: np.ndarray) -> np.ndarray:
-    """Value noise (N,) float32 at points given as coordinates (3, N) in lattice units:
-    trilinear interpolation of a periodic lattice (n, n, n) of random values (scipy's
-    map_coordinates, wrapping)."""
-    return ndimage.map_coordinates(
-        lattice, coords, order=1, mode="grid-wrap", prefilter=False, output=np.float32
-    )
-
-
-def _rotation(rng: np.random.Generator) -> np.ndarray:
-    """A random rotation matrix (3, 3)."""
-    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-    q = q * np.sign(np.diag(r))
-    if np.linalg.det(q) < 0:
-        q[:, 0] = -q[:, 0]
-    return q
-
-
-def octave_wavelengths(diagonal: float) -> np.ndarray:
-    """Octave wavelengths (m), a factor 2-2.5 apart, from diagonal/400 to diagonal/15."""
-    lo, hi = diagonal * WAVELENGTH_MIN, diagonal * WAVELENGTH_MAX
-    n = max(2, math.ceil(math.log2(hi / lo)))
-    return np.geomspace(lo, hi, n)
+# procedural texture
 
 
 def solid_texture(points: np.ndarray, diagonal: float, seed: int) -> np.ndarray:
-    """Colours (N, 3) uint8 of the procedural solid texture at world points (N, 3) in metres.
-
-    Luminance: all octaves (diagonal/400 ... diagonal/15) of rotated, shifted value noise with
-    equal weights, so the fine octaves count as much as the coarse ones at close range; two
-    chroma channels from the two coarsest octaves. A tanh gives high contrast. The colour
-    of a point depends only on its position and the seed (not on the other points).
-    """
-    rng = np.random.default_rng(seed)
-    wavelengths = octave_wavelengths(diagonal)
-    n_chroma = min(2, len(wavelengths))
-    p = np.asarray(points, dtype=np.float64)
-    cols = [np.ascontiguousarray(p[:, d]) for d in range(3)]
-    q = np.empty((3, len(p)), dtype=np.float64)
-    luminance = np.zeros(len(p), dtype=np.float32)
-    chroma = np.zeros((2, len(p)), dtype=np.float32)
-    for k, wavelength in enumerate(wavelengths):
-        rot = _rotation(rng)
-        shift = rng.uniform(0, LATTICE, size=3)
-        # lattice coordinates (3, N): rotated, scaled, shifted (no (N,3)@(3,3): slow in BLAS)
-        for d in range(3):
-            row = q[d]
-            np.multiply(cols[0], rot[0, d] / wavelength, out=row)
-            row += cols[1] * (rot[1, d] / wavelength)
-            row += cols[2] * (rot[2, d] / wavelength)
-            row += shift[d]
-        channels = 3 if k >= len(wavelengths) - n_chroma else 1
-        lattices = rng.random((channels, LATTICE, LATTICE, LATTICE), dtype=np.float32) - 0.5
-        luminance += lattice_noise(q, lattices[0])
-        for ch in range(1, channels):
-            chroma[ch - 1] += lattice_noise(q, lattices[ch])
-    # a lattice of uniform values in [-0.5, 0.5] interpolated trilinearly has std ~ 0.19
-    y = np.tanh(luminance / np.float32(0.19 * math.sqrt(len(wavelengths))) * 1.4)
-    ab = np.tanh(chroma.T / np.float32(0.19 * math.sqrt(n_chroma)) * 1.2)
-    y = 0.5 + 0.42 * y
-    r = y + 0.20 * ab[:, 0]
-    g = y - 0.10 * ab[:, 0] + 0.17 * ab[:, 1]
-    b = y - 0.10 * ab[:, 0] - 0.17 * ab[:, 1]
-    colour = np.stack([r, g, b], axis=1)
-    return np.clip(colour * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    """Colours (N, 3) uint8 of the ``noise`` material (vpsim.scene.materials) at world points
+    (N, 3) m: value noise of octaves diagonal/400 ... diagonal/15, high contrast and colour."""
+    return material_texture(points, diagonal, seed, NOISE)
 
 
 def bake_atlas(
@@ -191,8 +129,10 @@ def bake_atlas(
     diagonal: float,
     seed: int,
     chunk: int = 1 << 20,
+    material: Material = NOISE,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-face atlas UVs and its procedural texture.
+    """Per-face atlas UVs and its procedural texture, the material's wavelengths scaled by
+    ``diagonal`` (m).
 
     vertices (V, 3) m, faces (F, 3). Returns (uv_triangles (F, 3, 2) matching the corners of
     ``faces`` in order, image (size, size, 3) uint8). Texels outside every cell stay grey.
@@ -226,7 +166,8 @@ def bake_atlas(
         face_c = np.minimum(face, n - 1)
         corners = tri_rot[face_c]  # (k, c*c, 3, 3)
         points = np.einsum("pj,kpjd->kpd", bary, corners)
-        colours = solid_texture(points.reshape(-1, 3), diagonal, seed).reshape(len(cells), -1, 3)
+        colours = material_texture(points.reshape(-1, 3), diagonal, seed, material)
+        colours = colours.reshape(len(cells), -1, 3)
         colours[~valid] = 128
         for k, cell in enumerate(cells):
             x0, y0 = (cell % g) * c, (cell // g) * c
@@ -266,9 +207,11 @@ def procedural_render_mesh(
     size: int,
     diagonal: float,
     seed: int,
+    material: Material = NOISE,
 ) -> RenderMesh:
     """Subdivide (exactly: new vertices on the old faces) until no edge is longer than
-    ``max_edge`` (m) or the atlas would run out of room, then bake the per-face atlas.
+    ``max_edge`` (m) or the atlas would run out of room, then bake the per-face atlas of the
+    material.
 
     vertices (V, 3) m, faces (F, 3). Render vertices are unshared (3 per face) so every corner
     has its own UV.
@@ -287,7 +230,7 @@ def procedural_render_mesh(
             cap,
         )
     tri = v[f]
-    uv_tri, image = bake_atlas(v, f, size, diagonal, seed)
+    uv_tri, image = bake_atlas(v, f, size, diagonal, seed, material=material)
     n = len(f)
     return RenderMesh(
         vertices=tri.reshape(-1, 3),
