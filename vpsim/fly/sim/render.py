@@ -41,10 +41,43 @@ Background. TinyRenderer's background is white; pixels where nothing was drawn (
 (pale at the horizon, blue at the zenith), and a hazy ground colour below the horizon beyond the
 ground's edge. Depth there is inf and the mask False.
 
-Lighting. A fixed sun (direction ``LIGHT_DIRECTION`` towards the light, world frame), ambient
-0.6, diffuse 0.4, no specular (a view-dependent highlight would change a surface's appearance
-between views) and no shadow map (TinyRenderer's shadow map depends on the view; the
-appearance of a point should not).
+Lighting. A :class:`Light`: a sun direction (unit vector towards the sun, world frame ENU;
+``vpsim.fly.sim.sun`` makes it from an azimuth and elevation or from a place and a UTC time
+through pvlib), an ambient and a diffuse coefficient, a specular one and whether the target casts
+shadows. TinyRenderer shades each fragment ``c (ambient + diffuse max(0, n.s) + specular
+max(0, r_z)^2)`` (texel colour c, the face's normal n: the render meshes carry no normals, so
+pybullet gives every triangle its winding normal; r = 2 (n.s) n - s, whose world z stands in
+for the view direction, so even this term is the same from every view), truncated to an
+integer. The default ``Light()`` is the fixed sun of before, bit for bit: ``LIGHT_DIRECTION``,
+ambient 0.6, diffuse 0.4, no specular, no shadows. A sun at or below the horizon
+(``direction[2] <= 0``, or ``Light.from_sun`` of a sun below it) lights the scene by the sky
+alone: ambient only, no direct light, no shadows.
+
+Shadows (``Light.shadows``). TinyRenderer's own shadow map (``shadow=1``) runs headless in
+DIRECT mode (at about +40 % frame time) but is not usable here: it renders depth from a *point*
+light at ``lightDirection x lightDistance`` (pybullet's default 2 m) looking at the world
+origin, through the camera's own projection matrix and image size (field of view, principal
+point, resolution: the same ground point is shadowed or not depending on the camera's K; for
+one K it does not depend on the pose), clamps points outside that frustum to its edge, tests
+depth with a fixed 0.05 bias, and a shadowed fragment keeps 80 % of its direct light (``0.8 +
+0.2 lit``: a 2 m box's shadow darkens the ground by 6 %). Measured with that box: at 2 m the
+shadow covers a third of a top-down view, at 10 m it is a perspective-widened outline (views
+with one K agree to 0.1 % of the ground cells, another K changes 5 to 10 % of the shadow's),
+from 30 m on acne stripes cover the whole ground.
+
+So the renderer casts its own shadows, per pixel: the world point each lit target or ground
+pixel shows (ground: where its viewing ray meets z = 0; target: the first hit of its viewing
+ray on the render mesh, Embree, whose face gives the normal) casts a ray towards the sun
+against the render mesh, from ``SHADOW_OFFSET`` x diagonal off the surface along the face
+normal (no self-shadowing acne); only the ground inside the shadow of the target's bounding
+box is tested. A pixel whose ray hits is set to the ambient level, ``floor(ambient c)``, c
+recovered from the lit pixel and its normal's shading factor (within one level of an
+ambient-only render; a channel TinyRenderer clipped at 255 comes out darker). The target
+shadows itself and the ground; the ground shadows nothing (the sun is above it); other bodies
+in the client neither cast nor receive shadows. Whether a world point is in shadow depends on
+the point alone, not on the view or the camera. With distortion the ideal image is shadowed,
+then resampled. Cost: about 50 to 150 ms per 1000 x 667 frame (a sun low enough for the
+shadow to fill the view: the most), on top of TinyRenderer's 200 ms.
 
 Distortion. With (k1, k2), the image follows OpenCV's radial model
 ``x_d = x (1 + k1 r^2 + k2 r^4)`` (normalised coordinates): an ideal image is rendered large
@@ -65,8 +98,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pybullet
+import trimesh
 
 from vpsim.core.camera import Intrinsics
+from vpsim.core.raycast import RayCaster
+from vpsim.fly.sim.sun import Sun
 from vpsim.scene.stage import Scene
 
 log = logging.getLogger(__name__)
@@ -80,10 +116,53 @@ GROUND_TEXTURE_SIZE = (4096, 2048)  # texels per side: level 0, other levels
 LIGHT_DIRECTION = (0.35, -0.45, 0.82)  # towards the sun, world frame
 LIGHT_AMBIENT = 0.6
 LIGHT_DIFFUSE = 0.4
+SHADOW_OFFSET = 1e-4  # a shadow ray starts this x diagonal off the surface, along its normal
 SKY_ZENITH = np.array([95.0, 140.0, 205.0], dtype=np.float32)
 SKY_HORIZON = np.array([205.0, 218.0, 232.0], dtype=np.float32)
 HAZE = np.array([150.0, 152.0, 146.0], dtype=np.float32)
 MAX_IDEAL_SCALE = 3.0  # the undistorted render is at most this many times the output per side
+
+
+@dataclass(frozen=True)
+class Light:
+    """The light of a render (module docstring, Lighting): ``direction`` towards the sun (world
+    frame, normalised here), TinyRenderer's ambient, diffuse and specular coefficients, and
+    whether the target casts shadows (on itself and on the ground). ``Light()`` is the fixed sun
+    of before, bit for bit."""
+
+    direction: tuple[float, float, float] = LIGHT_DIRECTION
+    ambient: float = LIGHT_AMBIENT
+    diffuse: float = LIGHT_DIFFUSE
+    specular: float = 0.0
+    shadows: bool = False
+
+    def __post_init__(self) -> None:
+        d = np.asarray(self.direction, dtype=np.float64).reshape(-1)
+        norm = float(np.linalg.norm(d)) if d.shape == (3,) else 0.0
+        if not (math.isfinite(norm) and norm > 0):
+            raise ValueError(f"the light direction must be a non-zero 3-vector, not "
+                             f"{self.direction}")
+        object.__setattr__(self, "direction", tuple(float(x) for x in d / np.linalg.norm(d)))
+        for name in ("ambient", "diffuse", "specular"):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"the light's {name} coefficient must be >= 0, not {value}")
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "shadows", bool(self.shadows))
+
+    @classmethod
+    def from_sun(cls, sun: Sun, ambient: float = LIGHT_AMBIENT, diffuse: float = LIGHT_DIFFUSE,
+                 shadows: bool = True) -> Light:
+        """The light of this sun; below the horizon, the sky's alone (ambient, no direct light,
+        no shadows)."""
+        if sun.below_horizon:
+            return cls(tuple(sun.direction), ambient, 0.0, 0.0, False)
+        return cls(tuple(sun.direction), ambient, diffuse, 0.0, shadows)
+
+    @property
+    def direct(self) -> bool:
+        """Whether the sun lights the scene directly: above the horizon, with a direct term."""
+        return self.direction[2] > 0 and (self.diffuse > 0 or self.specular > 0)
 
 
 @dataclass
@@ -305,10 +384,13 @@ def _level_obj(side: float, hole: float, centre: np.ndarray) -> str:
 
 
 class Renderer:
-    """Renders a scene in one pybullet client; everything it loads goes with ``close()``."""
+    """Renders a scene in one pybullet client; everything it loads goes with ``close()``.
+
+    ``light``: the :class:`Light` of its renders (default ``Light()``, the fixed sun of
+    before); :attr:`light` may be replaced between renders."""
 
     def __init__(self, client: int, scene: Scene, seed: int = 0,
-                 ground_size_m: float | None = None) -> None:
+                 ground_size_m: float | None = None, light: Light | None = None) -> None:
         self.client = int(client)
         self.scene = scene
         bounds = np.asarray(scene.record.bounds or scene.target.bounds, dtype=np.float64)
@@ -321,8 +403,8 @@ class Renderer:
                                  else GROUND_DIAGONALS * self.diagonal)
         self.near = NEAR_FRACTION * self.diagonal
         self.far = 2.0 * self.ground_size + float(bounds[1][2])
-        self.light_direction = [float(x) for x in
-                                np.asarray(LIGHT_DIRECTION) / np.linalg.norm(LIGHT_DIRECTION)]
+        self.light = light if light is not None else Light()
+        self._caster: tuple[RayCaster, np.ndarray, np.ndarray] | None = None  # on first use
         self._bodies: list[int] = []
         cid = self.client
         try:
@@ -335,6 +417,25 @@ class Renderer:
             raise
         log.debug("renderer in client %d: target %d, ground %s, near %.3g m, far %.3g m",
                   cid, self.target_uid, self.ground_uids, self.near, self.far)
+
+    @property
+    def light(self) -> Light:
+        """The light of the next renders; it may be replaced between renders."""
+        return self._light
+
+    @light.setter
+    def light(self, light: Light) -> None:
+        if not isinstance(light, Light):
+            raise TypeError(f"the renderer's light must be a Light, not {type(light).__name__}")
+        if light.direction[2] <= 0 and (light.diffuse > 0 or light.specular > 0):
+            log.warning("the light comes from below the horizon (direction %s): the scene is lit "
+                        "by the sky alone (ambient only)", light.direction)
+        self._light = light
+
+    @property
+    def light_direction(self) -> list[float]:
+        """The unit direction towards the sun (world frame) given to TinyRenderer."""
+        return list(self._light.direction)
 
     # -- loading
 
@@ -415,16 +516,18 @@ class Renderer:
     def _render_ideal(self, intrinsics: Intrinsics, rotation: np.ndarray,
                       translation: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         w, h = int(intrinsics.width), int(intrinsics.height)
+        light = self.light
+        direct = light.direct  # else: the sky's light alone
         _, _, rgba, depth_buffer, seg = pybullet.getCameraImage(
             w, h,
             viewMatrix=view_matrix(rotation, translation),
             projectionMatrix=projection_matrix(intrinsics, self.near, self.far),
             lightDirection=self.light_direction,
             lightColor=[1.0, 1.0, 1.0],
-            lightAmbientCoeff=LIGHT_AMBIENT,
-            lightDiffuseCoeff=LIGHT_DIFFUSE,
-            lightSpecularCoeff=0.0,
-            shadow=0,
+            lightAmbientCoeff=light.ambient,
+            lightDiffuseCoeff=light.diffuse if direct else 0.0,
+            lightSpecularCoeff=light.specular if direct else 0.0,
+            shadow=0,  # TinyRenderer's shadow map is not used (module docstring, Shadows)
             renderer=pybullet.ER_TINY_RENDERER,
             physicsClientId=self.client,
         )
@@ -433,9 +536,89 @@ class Renderer:
         depth = depth_to_metric(np.asarray(depth_buffer).reshape(h, w), self.near, self.far)
         background = seg < 0
         depth[background] = np.inf
+        if direct and light.shadows:
+            self._cast_shadows(rgb, seg, intrinsics, rotation, translation)
         if background.any():
             rgb[background] = self._sky(intrinsics, rotation, np.nonzero(background))
         return rgb, seg, depth
+
+    # -- shadows
+
+    def _shadow_caster(self) -> tuple[RayCaster, np.ndarray, np.ndarray]:
+        """The render mesh as Embree sees it, its triangles' unit winding normals (F, 3) (the
+        normals TinyRenderer shades them with: the render OBJ has no ``vn``) and its bounds
+        (2, 3)."""
+        if self._caster is None:
+            obj = self.scene.directory / self.scene.record.render.get("mesh", "render.obj")
+            mesh = trimesh.load(obj, process=False, force="mesh", skip_materials=True)
+            triangles = np.asarray(mesh.triangles, dtype=np.float64)
+            normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+            length = np.linalg.norm(normals, axis=1, keepdims=True)
+            normals = np.where(length > 0, normals / np.where(length > 0, length, 1.0), 0.0)
+            bounds = np.array([triangles.min(axis=(0, 1)), triangles.max(axis=(0, 1))])
+            self._caster = (RayCaster(triangles), normals, bounds)
+        return self._caster
+
+    def _cast_shadows(self, rgb: np.ndarray, seg: np.ndarray, intrinsics: Intrinsics,
+                      rotation: np.ndarray, translation: np.ndarray) -> None:
+        """Set the target and ground pixels the target hides from the sun to the ambient level,
+        in place (module docstring, Shadows)."""
+        caster, face_normals, bounds = self._shadow_caster()
+        sun = np.asarray(self.light.direction, dtype=np.float64)
+        centre = -rotation.T @ translation
+        rays = pixel_rays(intrinsics, None).reshape(-1, 3)
+        flat_rgb = rgb.reshape(-1, 3)
+        seg = seg.reshape(-1)
+        # the ground: where each viewing ray meets z = 0 (exact; the ground casts no shadow),
+        # within the shadow of the target's bounds (conservative); it faces the sun (s_z > 0)
+        lo, hi = _shadow_extent(bounds, sun)
+        r0, r1, c0, c1 = _image_window(intrinsics, rotation, translation, lo, hi, self.near)
+        window = seg.reshape(rgb.shape[:2])[r0:r1, c0:c1]
+        rr, cc = np.nonzero(np.isin(window, self.ground_uids))
+        pixels = (rr + r0) * rgb.shape[1] + (cc + c0)
+        d = _to_world(rotation, rays[pixels])
+        down = d[:, 2] < 0
+        pixels, d = pixels[down], d[down]
+        points = centre + d * (-centre[2] / d[:, 2])[:, None]
+        near = ((points[:, 0] >= lo[0]) & (points[:, 0] <= hi[0]) & (points[:, 1] >= lo[1])
+                & (points[:, 1] <= hi[1]))
+        pixels, points = pixels[near], points[near]
+        up = np.broadcast_to(np.array([0.0, 0.0, 1.0]), points.shape)
+        hidden = self._sun_hidden(caster, points, up, sun)
+        self._to_ambient(flat_rgb, pixels[hidden], up[hidden], sun)
+        # the target: the first hit of each viewing ray on the render mesh, and its face
+        pixels = np.flatnonzero(seg == self.target_uid)
+        d = _to_world(rotation, rays[pixels])
+        distance, face = caster.first_hit(np.broadcast_to(centre, d.shape), d)
+        hit = face >= 0
+        pixels, d, distance, face = pixels[hit], d[hit], distance[hit], face[hit]
+        points = centre + d * distance[:, None].astype(np.float64)  # d is not unit: t, not m
+        normals = face_normals[face]
+        hidden = self._sun_hidden(caster, points, normals, sun)
+        self._to_ambient(flat_rgb, pixels[hidden], normals[hidden], sun)
+
+    def _sun_hidden(self, caster: RayCaster, points: np.ndarray, normals: np.ndarray,
+                    sun: np.ndarray) -> np.ndarray:
+        """(N,) bool: the surface point (N, 3) with this normal (N, 3) is lit by the sun (faces
+        it) and the render mesh hides the sun from it."""
+        facing = normals @ sun > 0
+        origins = points[facing] + (SHADOW_OFFSET * self.diagonal) * normals[facing]
+        distance, _ = caster.first_hit(origins, np.broadcast_to(sun, origins.shape))
+        hidden = np.zeros(len(points), dtype=bool)
+        hidden[np.flatnonzero(facing)[np.isfinite(distance)]] = True
+        return hidden
+
+    def _to_ambient(self, flat_rgb: np.ndarray, pixels: np.ndarray, normals: np.ndarray,
+                    sun: np.ndarray) -> None:
+        """Pixels (flat indices) of surfaces with these normals lit by the sun, in place: from
+        TinyRenderer's ``floor(c f)`` (f its shading factor) to ``floor(ambient c)``."""
+        light = self.light
+        ns = normals @ sun
+        reflected_z = 2.0 * ns * normals[:, 2] - sun[2]
+        factor = (light.ambient + light.diffuse * np.maximum(ns, 0.0)
+                  + light.specular * np.maximum(reflected_z, 0.0) ** 2)
+        texel = (flat_rgb[pixels] + np.float64(0.5)) / factor[:, None]  # mid of floor(c f)'s c
+        flat_rgb[pixels] = np.clip(np.floor(light.ambient * texel), 0, 255).astype(np.uint8)
 
     def _sky(self, intrinsics: Intrinsics, rotation: np.ndarray,
              pixels: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
@@ -459,6 +642,39 @@ class Renderer:
             except pybullet.error:  # the client is gone already
                 pass
         self._bodies = []
+
+
+def _shadow_extent(bounds: np.ndarray, sun: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (x, y) rectangle (lo, hi) on the ground holding the shadow of a box ``bounds``
+    (2, 3) lit from ``sun`` (s_z > 0), and the box's own footprint."""
+    corners = np.array([[x, y, z] for x in bounds[:, 0] for y in bounds[:, 1]
+                        for z in bounds[:, 2]])
+    shadow = corners[:, :2] - (corners[:, 2] / sun[2])[:, None] * sun[:2]
+    return (np.minimum(shadow.min(axis=0), bounds[0, :2]),
+            np.maximum(shadow.max(axis=0), bounds[1, :2]))
+
+
+def _image_window(intrinsics: Intrinsics, rotation: np.ndarray, translation: np.ndarray,
+                  lo: np.ndarray, hi: np.ndarray, near: float) -> tuple[int, int, int, int]:
+    """Rows r0:r1 and columns c0:c1 of the image holding the ground rectangle (lo, hi) at
+    z = 0: the bounding box of its corners' projections (with a pixel's margin), or the whole
+    image when a corner is not in front of the camera."""
+    w, h = int(intrinsics.width), int(intrinsics.height)
+    corners = np.array([[x, y, 0.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
+    cam = (rotation @ corners.T).T + translation
+    if not (cam[:, 2] > near).all():
+        return 0, h, 0, w
+    u = intrinsics.fx * cam[:, 0] / cam[:, 2] + intrinsics.cx
+    v = intrinsics.fy * cam[:, 1] / cam[:, 2] + intrinsics.cy
+    c0, c1 = max(0, math.floor(u.min()) - 1), min(w, math.ceil(u.max()) + 2)
+    r0, r1 = max(0, math.floor(v.min()) - 1), min(h, math.ceil(v.max()) + 2)
+    return r0, max(r0, r1), c0, max(c0, c1)
+
+
+def _to_world(rotation: np.ndarray, camera_vectors: np.ndarray) -> np.ndarray:
+    """World-frame vectors (N, 3) float64 ``R^T v`` of camera-frame ones (N, 3) (as R @ v.T:
+    an (N, 3) @ (3, 3) product is several times slower)."""
+    return (rotation.T @ np.asarray(camera_vectors, dtype=np.float64).T).T
 
 
 @functools.lru_cache(maxsize=4)
