@@ -77,7 +77,8 @@ def kill_during(scene: Path, out: Path, stage: str, delay_s: float,
                 sig: int = signal.SIGKILL, extra: tuple[str, ...] = (),
                 timeout_s: float = 600.0) -> tuple[str | None, int]:
     """Start `vpsim run`, send ``sig`` ``delay_s`` seconds after its log says ``stage``
-    started; (the stage running at that instant or None when the run ended first, exit code)."""
+    started; (the stage running at that instant or None when the run ended first, or ended
+    well however late the signal came, exit code)."""
     log_path = out / "vpsim.log"
     offset = log_path.stat().st_size if log_path.is_file() else 0
     proc = vpsim_run(scene, out, extra)
@@ -104,6 +105,8 @@ def kill_during(scene: Path, out: Path, stage: str, delay_s: float,
             raise TimeoutError(f"vpsim run never reached stage {stage}")
         running = None
     proc.communicate(timeout=120)
+    if running is not None and proc.returncode == 0:
+        running = None  # the signal came as the run ended: it interrupted nothing
     return running, proc.returncode
 
 

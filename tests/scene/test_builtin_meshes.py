@@ -220,5 +220,10 @@ def test_generator_is_deterministic(tmp_path):
                    capture_output=True, timeout=120)
     if time.monotonic() - t0 > 20.0:
         pytest.skip("generator took longer than 20 s")
-    for name in SPECS:
-        assert (tmp_path / f"{name}.ply").read_bytes() == (SCENES / f"{name}.ply").read_bytes()
+    for name in SPECS:  # the same mesh: faces exact, vertices to the last bit or two (the
+        # math library's rounding differs between numpy builds: 16 of the statue's 12 162
+        # coordinates by one ulp with numpy 2.4.6)
+        made = trimesh.load(tmp_path / f"{name}.ply", process=False)
+        shipped = trimesh.load(SCENES / f"{name}.ply", process=False)
+        np.testing.assert_array_equal(made.faces, shipped.faces)
+        np.testing.assert_allclose(made.vertices, shipped.vertices, rtol=0, atol=1e-12)
