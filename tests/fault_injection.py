@@ -140,9 +140,9 @@ def _check_whole(path: Path, cv2, trimesh) -> None:
     suffix = path.suffix.lower()
     if suffix == ".json":
         json.loads(path.read_text())
-    elif suffix == ".png":
+    elif suffix in (".png", ".jpg"):
         if cv2.imread(str(path), cv2.IMREAD_UNCHANGED) is None:
-            raise ValueError("not a decodable PNG")
+            raise ValueError(f"not a decodable {suffix[1:].upper()}")
     elif suffix == ".npz":
         with np.load(path) as data:
             for key in data.files:
@@ -175,7 +175,7 @@ def _record(folder: Path, stage: str) -> dict:
 
 def _image_digests(flight: Path) -> dict[str, str]:
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted((flight / "images").glob("*.png"))}
+            for p in sorted((flight / "images").glob("vp_*"))}
 
 
 def compare_runs(reference: Path, folder: Path) -> dict[str, bool]:

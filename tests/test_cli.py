@@ -272,7 +272,7 @@ def test_a_damaged_image_is_flown_again_by_fly_and_named_by_reconstruct(tmp_path
     """The owner of an artifact makes it again; a command that only reads it names it."""
     flight = tmp_path / "flight"
     assert main(["-q", "fly", str(box_plan), "-o", str(flight), "--image-scale", "0.1"]) == 0
-    image = sorted((flight / "images").glob("*.png"))[0]
+    image = sorted((flight / "images").glob("vp_*"))[0]
     good = image.read_bytes()
     image.write_bytes(good[: len(good) // 2])  # truncated
     line = expect_bad_input(capsys, ["-q", "reconstruct", str(flight), "-o",

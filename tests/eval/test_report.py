@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from vpsim.core.settings import SceneSettings
+from vpsim.core.settings import ConditionsSettings, SceneSettings
 from vpsim.eval.report import pct, pct_pair
 from vpsim.eval.stage import run_evaluation
 from vpsim.scene.stage import build_scene, load_scene
@@ -63,6 +63,8 @@ def evaluation(tmp_path_factory) -> dict[str, Path]:
         cv2.imwrite(str(flight / "images" / f"vp_{i:04d}.png"), image)
         position = np.array(viewpoints[i]["position"])
         captures.append({"viewpoint_id": i, "image": f"images/vp_{i:04d}.png",
+                         "camera": {"gain": 1.2, "blur_px": 0.5 + 2.0 * i,
+                                    "clipped_high": 0.02 * i},
                          "actual": {"position": position.tolist(),
                                     "cam_from_world": {"R": np.eye(3).tolist(),
                                                        "t": (-position).tolist()}}})
@@ -71,6 +73,7 @@ def evaluation(tmp_path_factory) -> dict[str, Path]:
         "missed": [{"viewpoint_id": 4, "reason": "did not settle within the timeout"}],
         "skipped": [{"viewpoint_id": 5, "reason": "inside an obstacle"}],
         "settings": {"endurance_min": 28.0, "battery_reserve": 0.2},
+        "conditions": {**ConditionsSettings(preset="harsh").resolved()},
         "summary": {"n_sorties": 2, "flight_time_s": 1500.0, "sorties": [
             {"n_viewpoints": 2, "n_captured": 2, "length_m": 7.5, "est_time_s": 800.0,
              "flight_time_s": 840.0, "battery_used": 0.5},
@@ -126,7 +129,7 @@ def test_report_renders_in_a_browser(evaluation: dict[str, Path], tmp_path: Path
     assert all(cv2.imdecode(np.frombuffer(d, np.uint8), cv2.IMREAD_COLOR) is not None
                for d in pngs)
     jpegs = [data for mime, data in images if mime == "image/jpeg"]
-    assert len(jpegs) == 1  # the one unregistered image's thumbnail
+    assert len(jpegs) == 3  # the unregistered image's thumbnail, two condition samples
     assert "vp_0001.png" in dom
     for alt in ("claimed views per patch", "realised share per patch",
                 "claimed but not realised", "viewpoints and route",
@@ -203,3 +206,25 @@ def test_report_lists_the_sorties(evaluation: dict[str, Path]) -> None:
     cells = [re.findall(r"<td>(.*?)</td>", row) for row in rows]
     assert cells == [["1", "2", "2", "7.5 m", "13.3 min", "14.0 min", "50 %"],
                      ["2", "1", "0", "4.8 m", "10.0 min", "11.0 min", "39 %"]]
+
+
+def test_report_states_the_conditions_with_two_sample_images(evaluation: dict[str, Path]) -> None:
+    html = evaluation["ok"].read_text()
+    note = html[html.index('id="conditions"'):].split("</p>")[0]
+    assert "Conditions: harsh, capture mode stop: sun at azimuth 250°, elevation 12°" in note
+    assert "shadows on" in note and "JPEG quality 85" in note and "ISO 800" in note
+    assert "Motion blur median 1.50 px, max 2.50 px" in note
+    assert "highlights clipped in 50 % of the images" in note
+    samples = html[html.index('id="conditions"'):].split("</div>")[0]
+    assert 'alt="sample vp_0000.png"' in samples and 'alt="sample vp_0001.png"' in samples
+    assert "most motion blur" in samples
+
+
+def test_an_unregistered_image_says_what_it_shows_and_the_likely_cause(
+        evaluation: dict[str, Path]) -> None:
+    """vp_0001 (2.5 px of motion blur recorded, 2 % clipped) is listed with its blur,
+    clipped share and SIFT density and blamed on the blur."""
+    html = evaluation["ok"].read_text()
+    caption = html[html.index('alt="unregistered vp_0001.png"'):].split("</figcaption>")[0]
+    assert "vp_0001.png: blur 2.5 px, clipped 2 %" in caption
+    assert caption.endswith("SIFT keypoints/MP; likely motion blur")

@@ -238,11 +238,11 @@ def test_a_flight_killed_halfway_leaves_no_captures_json(tmp_path, plan_dir):
            str(out), *SMALL, "--calm"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 60
-    while time.time() < deadline and not list((out / "images").glob("*.png")):
+    while time.time() < deadline and not list((out / "images").glob("vp_*")):
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert list((out / "images").glob("*.png")), "the flight never started capturing"
+    assert list((out / "images").glob("vp_*")), "the flight never started capturing"
     assert not (out / "captures.json").exists()
     assert not [p for p in out.rglob("*") if p.is_file() and not p.name.startswith(".")
                 and p.suffix == ".part"]

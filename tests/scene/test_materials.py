@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -167,3 +169,28 @@ def test_contrast_stats_takes_rgb_uint8_only(image: np.ndarray) -> None:
 def test_patch_needs_a_size() -> None:
     with pytest.raises(ValueError, match="16 texels"):
         materials.material_patch(Material(), 0, 8)
+
+
+def test_the_settings_name_the_materials_and_a_scene_bakes_the_one_asked(tmp_path):
+    """SceneSettings.texture_material takes exactly the known materials; a scene built with
+    one bakes it (lower contrast than the rich noise) and records it in scene.json."""
+    from vpsim.core.errors import InputError
+    from vpsim.core.settings import MATERIAL_NAMES, SceneSettings
+    from vpsim.scene.materials import MATERIALS, contrast_stats
+    from vpsim.scene.stage import build_scene
+
+    assert MATERIAL_NAMES == MATERIALS
+    with pytest.raises(InputError, match="texture_material must be one of"):
+        SceneSettings(texture_material="marble").validate()
+    box = trimesh.creation.box((1.0, 1.0, 1.0))
+    (tmp_path / "box.obj").write_text(box.export(file_type="obj"))
+    stats = {}
+    for name in ("noise", "painted"):
+        scene_json = build_scene(tmp_path / "box.obj", tmp_path / name,
+                                 SceneSettings(patches=50, texture_size=256,
+                                               texture_material=name), "box")
+        record = json.loads(scene_json.read_text())
+        assert json.dumps(record).count(f'"name": "{name}"') >= 1
+        image = cv2.imread(str(scene_json.parent / record["render"]["texture"]))[:, :, ::-1]
+        stats[name] = contrast_stats(np.ascontiguousarray(image))["rms_contrast"]
+    assert stats["painted"] < 0.2 * stats["noise"]

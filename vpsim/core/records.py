@@ -246,7 +246,8 @@ class Capture(Block):
     """One image taken: its files (relative to captures.json), the planned view, the true
     camera ("actual") and what the telemetry said ("telemetry"), each with ``position`` (3,)
     m and ``cam_from_world``; the simulated ``time_s`` and the pose ``error``. ``patches``:
-    the patches the image shows and their pixels (vpsim.fly.patch_pixels), when recorded."""
+    the patches the image shows and their pixels (vpsim.fly.patch_pixels), when recorded;
+    ``camera``: what the camera did (exposure gain, motion blur), when recorded."""
 
     viewpoint_id: int
     image: str
@@ -257,6 +258,8 @@ class Capture(Block):
     telemetry: dict[str, Any] | None = None
     time_s: float | None = None
     error: dict[str, float | None] | None = None
+    #: what the camera did (vpsim.fly.sim.sensor.apply_camera's info: gain, blur_px, ...)
+    camera: dict[str, float] | None = field(default=None, metadata=OPTIONAL)
 
 
 @dataclass(kw_only=True)
@@ -280,6 +283,8 @@ class CapturesRecord(Record):
     summary: dict[str, Any] = field(default_factory=dict)
     settings: dict[str, Any] | None = None
     vehicle: dict[str, Any] | None = None
+    #: the photometric conditions flown in, resolved (ConditionsSettings.resolved)
+    conditions: dict[str, Any] | None = field(default=None, metadata=OPTIONAL)
     #: the mission file a SITL vehicle flew, and its link's record (``vpsim sitl`` only)
     mission: str | None = field(default=None, metadata=OPTIONAL)
     sitl: dict[str, Any] | None = field(default=None, metadata=OPTIONAL)

@@ -57,6 +57,7 @@ else:  # pragma: no cover
 from vpsim.core.errors import InputError
 
 UP_AXES = ("x", "y", "z")
+MATERIAL_NAMES = ("noise", "stone", "concrete", "painted")  # vpsim.scene.materials.MATERIALS
 METHODS = ("sampling", "offset", "sphere")
 CONFIG_SCHEMA = "vpsim.config/1"
 STAGE_SECTIONS = ("scene", "camera", "plan", "fly", "reconstruct", "evaluate")  # config tables
@@ -74,6 +75,12 @@ class SceneSettings:
     texture_seed: int = 0
     texture_size: int = 2048  # pixels per side of a generated texture atlas
     keep_position: bool = False  # True: keep the file's coordinates (after units/up) as they are
+    # the procedural surface of a mesh without its own texture (vpsim.scene.materials):
+    # "noise" (rich, many-coloured), "stone", "concrete" or "painted" (least contrast), its
+    # contrast and feature-size multipliers
+    texture_material: str = "noise"
+    texture_contrast: float = 1.0
+    texture_feature_scale: float = 1.0
 
     def validate(self, source: Path | None = None) -> None:
         if self.up not in UP_AXES:
@@ -90,6 +97,15 @@ class SceneSettings:
         if not 64 <= self.texture_size <= 16384:
             raise InputError(f"texture size must be within [64, 16384], not {self.texture_size}",
                              source)
+        if self.texture_material not in MATERIAL_NAMES:
+            raise InputError(f"texture_material must be one of {', '.join(MATERIAL_NAMES)}, "
+                             f"not {self.texture_material!r}", source)
+        if not (_finite(self.texture_contrast) and self.texture_contrast >= 0):
+            raise InputError(f"texture_contrast must be a non-negative number, not "
+                             f"{self.texture_contrast}", source)
+        if not (_finite(self.texture_feature_scale) and self.texture_feature_scale > 0):
+            raise InputError(f"texture_feature_scale must be a positive number, not "
+                             f"{self.texture_feature_scale}", source)
 
 
 @dataclass(frozen=True)

@@ -519,19 +519,22 @@ def _failures(data: ReportData) -> str:
     unregistered = [im for im in m.images if not im["registered"]]
     parts.append(f"<p>{len(unregistered)} of {m.n_images} image(s) not registered.</p>")
     thumbs = []
+    cameras = {Path(c.image).name: c.camera for c in data.captures.captures
+               if c.camera} if data.captures is not None else {}
     for im in unregistered[:60]:
-        b64 = None
+        b64, why = None, ""
         if data.flight_dir is not None and im.get("image"):
             path = Path(data.flight_dir) / im["image"]
             if not path.is_file():
                 path = Path(data.flight_dir) / "images" / Path(im["image"]).name
             if path.is_file():
                 b64 = thumbnail(path)
+                why = _why_unregistered(path, cameras.get(path.name))
         label = _e(Path(str(im["image"])).name)
         if b64:
             thumbs.append(f'<figure><img alt="unregistered {label}" '
                           f'src="data:image/jpeg;base64,{b64}"><figcaption>{label}'
-                          "</figcaption></figure>")
+                          f"{_e(why)}</figcaption></figure>")
         else:
             thumbs.append(f"<figure><figcaption>{label} (image not found)</figcaption></figure>")
     if thumbs:
@@ -565,6 +568,70 @@ def _sorties_table(data: ReportData) -> str:
     return (f'<p class=note id="sorties">{_e(text)}</p><table><tr><th>sortie</th>'
             "<th>viewpoints</th><th>captured</th><th>path</th><th>estimated</th>"
             f"<th>flown</th><th>battery used</th></tr>{rows}</table>")
+
+
+def _conditions_section(data: ReportData) -> str:
+    """The photometric conditions flown in (captures.json's "conditions"), what the camera
+    made of them (exposure gain, motion blur, clipped highlights per capture) and two sample
+    images (the first capture and the one with the most blur). Empty without a record."""
+    if data.captures is None or not data.captures.conditions:
+        return ""
+    c = data.captures.conditions
+    sun = ("the renderer's fixed sun" if c.get("sun_azimuth_deg") is None else
+           f"sun at azimuth {c['sun_azimuth_deg']:.0f}°, elevation {c['sun_elevation_deg']:.0f}°")
+    image = ("PNG" if c.get("image_format") == "png" else f"JPEG quality {c.get('jpeg_quality')}")
+    text = (f"Conditions: {c.get('preset')}, capture mode {c.get('capture_mode')}: {sun}, "
+            f"ambient {c.get('ambient')}, diffuse {c.get('diffuse')}, shadows "
+            f"{'on' if c.get('shadows') else 'off'}; surface contrast × "
+            f"{c.get('surface_contrast')}; {c.get('exposure')} exposure at {c.get('ev')} EV, "
+            f"shutter {c.get('shutter_s'):g} s, rolling shutter {c.get('rolling_row_time_s'):g} "
+            f"s a row, ISO {c.get('iso'):g}, vignetting {c.get('vignetting')}; {image}.")
+    captures = [x for x in data.captures.captures if x.camera]
+    if captures:
+        blur = np.array([x.camera.get("blur_px", 0.0) for x in captures])
+        clipped = np.array([x.camera.get("clipped_high", 0.0) for x in captures])
+        text += (f" Motion blur median {np.median(blur):.2f} px, max {blur.max():.2f} px; "
+                 f"highlights clipped in {pct(float(np.mean(clipped > 0.01)), 0)} of the images "
+                 f"(over 1 % of their pixels).")
+    figures = []
+    if captures and data.flight_dir is not None:
+        picks = {0: "first capture", int(np.argmax(blur)): "most motion blur"}
+        for k, label in picks.items():
+            b64 = thumbnail(Path(data.flight_dir) / captures[k].image)
+            if b64:
+                name = _e(Path(captures[k].image).name)
+                figures.append(f'<figure><img alt="sample {name}" src="data:image/jpeg;'
+                               f'base64,{b64}"><figcaption>{name}: {label}</figcaption>'
+                               "</figure>")
+    return (f'<h3>Conditions</h3><p class=note id="conditions">{_e(text)}</p>'
+            + ('<div class="thumbs">' + "".join(figures) + "</div>" if figures else ""))
+
+
+BLURRED_PX = 2.0  # motion blur that costs SIFT its fine scales
+CLIPPED_SHARE = 0.2  # a fifth of the pixels blown out or black: exposure
+FEW_KEYPOINTS_PER_MP = 500  # SIFT at OpenCV's defaults (a painted wall's texture: ~200)
+
+
+def _why_unregistered(path: Path, camera: dict | None) -> str:
+    """What an unregistered image shows (its motion blur and clipped share, from the
+    flight's record, and its SIFT keypoints per megapixel) and the likely cause: motion
+    blur, exposure or texture (thresholds BLURRED_PX, CLIPPED_SHARE, FEW_KEYPOINTS_PER_MP)."""
+    import cv2
+
+    from vpsim.scene.materials import contrast_stats
+
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        return ""
+    keypoints = contrast_stats(np.ascontiguousarray(image[:, :, ::-1]))["sift_per_mp"]
+    camera = camera or {}
+    blur = float(camera.get("blur_px", 0.0))
+    clipped = max(float(camera.get("clipped_high", 0.0)), float(camera.get("clipped_low", 0.0)))
+    causes = [cause for cause, hit in (("motion blur", blur >= BLURRED_PX),
+                                       ("exposure", clipped >= CLIPPED_SHARE),
+                                       ("texture", keypoints < FEW_KEYPOINTS_PER_MP)) if hit]
+    return (f": blur {blur:.1f} px, clipped {pct(clipped, 0)}, {keypoints:.0f} SIFT "
+            f"keypoints/MP; likely {' and '.join(causes) if causes else 'the view itself'}")
 
 
 def _minutes(seconds: float | None) -> str:
@@ -667,6 +734,7 @@ def render_html(data: ReportData) -> str:
     route = route_figure(data)
     body.append(_img(route, "viewpoints and route") if route else "<p>No viewpoints.</p>")
     body.append(_sorties_table(data))
+    body.append(_conditions_section(data))
     graph_fig = view_graph_figure(data)
     if graph_fig:
         body.append("<h3>View graph</h3><p class=note>Views joined when they share enough "

@@ -28,6 +28,7 @@ from vpsim.core import artifacts
 from vpsim.core.camera import camera_centre
 from vpsim.core.records import Capture, CapturesRecord
 from vpsim.core.settings import FlySettings
+from vpsim.fly.conditions import Photometry
 from vpsim.fly.control import (
     CascadedController,
     QuadParams,
@@ -39,6 +40,7 @@ from vpsim.fly.control import (
 )
 from vpsim.fly.patch_pixels import PatchPixels, write_patch_pixels
 from vpsim.fly.route import ACCELERATION_MPS2, Route, segment_time_s
+from vpsim.fly.sim.sensor import CameraMotion
 from vpsim.fly.tour import LoadedPlan, PlannedView, Tour, flight_limits, plan_tour
 from vpsim.fly.wind import Wind
 
@@ -94,6 +96,8 @@ class FlightSession:
         self._settle = (0.0, 0.0)  # its settle_tolerance (m, m/s)
         self.cruise_speed_mps = settings.cruise_speed_mps
         self.rng = np.random.default_rng(settings.seed)
+        self.sensor_rng = np.random.default_rng([settings.seed, 15])  # the sensor's noise
+        self.photometry = Photometry.of(settings.conditions)
         self.telemetry: list[list[float]] = []
         self.render_wall_s = 0.0
         self.world = self.renderer = None
@@ -114,7 +118,9 @@ class FlightSession:
         world = SimWorld(self.params, s.physics_hz,
                          start_position=takeoff + [0, 0, REST_HEIGHT_M])
         try:
-            renderer = Renderer(world.client, self.plan.scene, seed=s.seed)
+            renderer = Renderer(world.client, self.plan.scene, seed=s.seed,
+                                light=self.photometry.light,
+                                surface_contrast=self.photometry.surface_contrast)
         except BaseException:
             world.close()
             raise
@@ -276,16 +282,21 @@ class FlightSession:
         entry: planned, actual and noisy telemetry poses."""
         s = self.settings
         rotation, translation = self.world.camera_pose()
+        velocity, angular = self.world.camera_twist()
         start = time.perf_counter()
         frame = self.renderer.render(self.plan.intrinsics, rotation, translation,
                                      self._distortion())
         seen = self.patch_pixels.count(frame.depth_m, frame.mask, self.pixel_rays, rotation,
                                        translation)
+        image, camera = self.photometry.develop(frame.rgb, frame.depth_m,
+                                                self.plan.intrinsics.matrix,
+                                                CameraMotion(velocity, angular), self.sensor_rng)
         self.render_wall_s += time.perf_counter() - start
-        name = f"vp_{view.id:04d}.png"
-        patches = f"patches/vp_{view.id:04d}.npy"
-        artifacts.write_bytes(self.out_dir / "images" / name, _png(frame.rgb[:, :, ::-1]))
-        artifacts.write_bytes(self.out_dir / "masks" / name,
+        stem = f"vp_{view.id:04d}"
+        name = stem + self.photometry.suffix
+        patches = f"patches/{stem}.npy"
+        artifacts.write_bytes(self.out_dir / "images" / name, image)
+        artifacts.write_bytes(self.out_dir / "masks" / f"{stem}.png",
                               _png(frame.mask.astype(np.uint8) * 255))
         write_patch_pixels(self.out_dir / patches, seen)
         position = camera_centre(rotation, translation)
@@ -296,7 +307,7 @@ class FlightSession:
         return Capture(
             viewpoint_id=view.id,
             image=f"images/{name}",
-            mask=f"masks/{name}",
+            mask=f"masks/{stem}.png",
             patches=patches,
             planned={"position": view.position, "direction": view.direction},
             actual={"position": position, "cam_from_world": {"R": rotation, "t": translation}},
@@ -305,6 +316,7 @@ class FlightSession:
             time_s=self.world.time_s,
             error={"position_m": float(np.linalg.norm(position - view.position)),
                    "direction_deg": float(axis_error)},
+            camera={key: float(value) for key, value in camera.items()},
         )
 
     def _distortion(self) -> tuple[float, float] | None:
@@ -377,6 +389,7 @@ class FlightSession:
             },
             settings=dataclasses.asdict(s),
             vehicle=dataclasses.asdict(self.params),
+            conditions=self.photometry.settings,
             mission=mission,
             sitl=sitl,
             input_hash=input_hash,

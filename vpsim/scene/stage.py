@@ -33,6 +33,7 @@ from vpsim.core.records import SceneRecord
 from vpsim.core.settings import SceneSettings
 from vpsim.scene import exterior, remesh, texture
 from vpsim.scene.loading import load_mesh, normalise, one_line, referenced_files
+from vpsim.scene.materials import Material
 from vpsim.scene.patches import make_patches
 from vpsim.scene.repair import Repaired, repair
 
@@ -354,9 +355,12 @@ def _render_mesh(
             len(faces),
             size,
         )
+    material = Material(settings.texture_material, settings.texture_contrast,
+                        settings.texture_feature_scale)
     render = texture.procedural_render_mesh(
-        vertices, faces, edge_length, size, diagonal, settings.texture_seed
+        vertices, faces, edge_length, size, diagonal, settings.texture_seed, material=material
     )
+    note["material"] = dataclasses.asdict(material)
     return render, note
 
 

@@ -102,6 +102,7 @@ import trimesh
 
 from vpsim.core.camera import Intrinsics
 from vpsim.core.raycast import RayCaster
+from vpsim.fly.sim.sensor import linear_to_srgb8, srgb_to_linear
 from vpsim.fly.sim.sun import Sun
 from vpsim.scene.stage import Scene
 
@@ -383,14 +384,26 @@ def _level_obj(side: float, hole: float, centre: np.ndarray) -> str:
 # the renderer
 
 
+def contrast_scaled(image: np.ndarray, contrast: float) -> np.ndarray:
+    """``image`` (H, W, 3) uint8 with every texel's deviation from the image's mean colour
+    multiplied by ``contrast`` (in linear light, so that the luminance contrast scales by
+    it before clipping): a weathered, low-contrast version of a surface."""
+    linear = srgb_to_linear(image)
+    mean = linear.reshape(-1, 3).mean(axis=0)
+    return linear_to_srgb8(mean + contrast * (linear - mean))
+
+
 class Renderer:
     """Renders a scene in one pybullet client; everything it loads goes with ``close()``.
 
     ``light``: the :class:`Light` of its renders (default ``Light()``, the fixed sun of
-    before); :attr:`light` may be replaced between renders."""
+    before); :attr:`light` may be replaced between renders. ``surface_contrast`` multiplies
+    the target texture's deviation from its mean colour (1: the scene's texture as it is;
+    :func:`contrast_scaled`)."""
 
     def __init__(self, client: int, scene: Scene, seed: int = 0,
-                 ground_size_m: float | None = None, light: Light | None = None) -> None:
+                 ground_size_m: float | None = None, light: Light | None = None,
+                 surface_contrast: float = 1.0) -> None:
         self.client = int(client)
         self.scene = scene
         bounds = np.asarray(scene.record.bounds or scene.target.bounds, dtype=np.float64)
@@ -404,6 +417,7 @@ class Renderer:
         self.near = NEAR_FRACTION * self.diagonal
         self.far = 2.0 * self.ground_size + float(bounds[1][2])
         self.light = light if light is not None else Light()
+        self.surface_contrast = float(surface_contrast)
         self._caster: tuple[RayCaster, np.ndarray, np.ndarray] | None = None  # on first use
         self._bodies: list[int] = []
         cid = self.client
@@ -453,7 +467,14 @@ class Renderer:
                                        basePosition=[0, 0, 0], physicsClientId=cid)
         self._bodies.append(uid)
         if tex.is_file():
-            texture_id = pybullet.loadTexture(str(tex), physicsClientId=cid)
+            with tempfile.TemporaryDirectory(prefix="vpsim-texture-") as tmp:
+                if self.surface_contrast != 1.0:
+                    image = cv2.imread(str(tex), cv2.IMREAD_COLOR)
+                    if image is None:
+                        raise RuntimeError(f"cannot read the texture {tex}")
+                    tex = Path(tmp) / "texture.png"
+                    cv2.imwrite(str(tex), contrast_scaled(image, self.surface_contrast))
+                texture_id = pybullet.loadTexture(str(tex), physicsClientId=cid)
             if texture_id < 0:
                 raise RuntimeError(f"pybullet could not load the texture {tex}")
             pybullet.changeVisualShape(uid, -1, textureUniqueId=texture_id,
