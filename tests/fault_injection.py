@@ -58,9 +58,13 @@ class Trial:
 
 
 def vpsim_run(scene: Path, out: Path, extra: tuple[str, ...] = ()) -> subprocess.Popen:
+    """`vpsim run` in a subprocess that takes Ctrl-C as a user's shell would: SIGINT at its
+    default (a test run started in the background, ``cmd &``, inherits it ignored, and
+    Python then installs no KeyboardInterrupt handler)."""
     return subprocess.Popen([sys.executable, "-m", "vpsim.cli", "run", str(scene), "-o",
                              str(out), *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def stage_seconds(run_dir: Path) -> dict[str, float]:
@@ -250,7 +254,7 @@ ARTIFACTS = {
     "plan/visibility.npz": "plan",
     "flight/captures.json": "fly",
     "flight/telemetry.csv": "fly",
-    "flight/images/*.png": "fly",
+    "flight/images/vp_*": "fly",
     "flight/masks/*.png": "fly",
     "recon/database.db": "reconstruct",
     "recon/sparse": "reconstruct",
