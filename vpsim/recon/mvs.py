@@ -9,8 +9,9 @@ pycolmap has CUDA), so the CPU path (:func:`dense_cpu`) is pairwise rectified st
 2. pairwise stereo: rectify the pair (``cv2.initUndistortRectifyMap`` + ``cv2.remap``, with the
    camera's distortion where it has some), semi-global matching (``cv2.StereoSGBM``) over the
    disparity range that the sparse points imply, a left-right consistency check, then
-   disparity -> depth along the reference camera's rays; the check matches both ways, so a
-   pair that both views chose is matched once and gives both their depths;
+   disparity -> depth along the reference camera's rays (matching a pair once for both of
+   its views, from the check's right disparity, measured 0.8 points less realised coverage
+   on the statue: each view matches its own partners);
 3. masks: only depths inside the (slightly dilated) target mask of the reference view;
 4. fusion: per reference view the median of the neighbours' consistent depths; a pixel survives
    only if its 3D point re-projects into >= 1 other view whose depth map agrees within 1 %;
@@ -296,45 +297,31 @@ class _Rectification:
     B: float  # m, the baseline
 
 
-def _pair_depths(ref: _View, other: _View, xyz: np.ndarray, want_other: bool
-                 ) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Depth maps (H, W) float32 of ``ref`` and (with ``want_other``) of ``other`` from one
-    semi-global matching of the pair (the left-right check computes both disparities); NaN
-    where unknown; None for a view the pair gives nothing (no rectification, disparity
-    range or region)."""
+def _pair_depth(ref: _View, other: _View, xyz: np.ndarray) -> np.ndarray | None:
+    """Depth map (H, W) float32 of ``ref`` from stereo with ``other``; NaN where unknown.
+    None when the pair cannot be rectified or gives no disparity range or region."""
     rect = _rectification(ref, other)
     if rect is None:
-        return None, None
-    disparities = _disparity_range(ref, other if want_other else None, xyz, rect)
+        return None
+    disparities = _disparity_range(ref, xyz, rect)
     if disparities is None:
-        return None, None
+        return None
     d0, num_disp = disparities
-    extents = [_rectified_extent(ref, rect.R_ref, rect.f)]
-    if want_other:
-        extent = _rectified_extent(other, rect.R_oth, rect.f)
-        # the other's pixels sit d0 columns right of the left frame's (principal cx_l + d0)
-        extents.append(None if extent is None else
-                       (extent[0] + d0, extent[1], extent[2] + d0, extent[3]))
-    present = [e for e in extents if e is not None]
-    if not present:
-        return None, None
-    u_lo, v_lo = min(e[0] for e in present), min(e[1] for e in present)
-    u_hi, v_hi = max(e[2] for e in present), max(e[3] for e in present)
+    extent = _rectified_extent(ref, rect.R_ref, rect.f)
+    if extent is None:
+        return None
+    u_lo, v_lo, u_hi, v_hi = extent
     width, height = int(np.ceil(u_hi - u_lo)) + 2, int(np.ceil(v_hi - v_lo)) + 2
     w, h = ref.size
-    if width * height > 6 * (1 + want_other) * w * h:
+    if width * height > 6 * w * h:
         log.debug("dense: pair %s-%s rectifies too obliquely, skipped", ref.name, other.name)
-        return None, None
+        return None
     cx_l = -u_lo + num_disp + 1
     cy = -v_lo + 1
     canvas = (width + 2 * num_disp, height)
     left, right = _rectify(ref, other, rect, (cx_l, cy, d0), canvas)
-    (disp_l, valid_l), (disp_r, valid_r) = _disparity(left, right, num_disp, d0, canvas)
-    depth_ref = None if extents[0] is None else _reference_depth(
-        ref, rect.R_ref, rect, disp_l, valid_l, cx_l, cy)
-    depth_other = None if not want_other or extents[1] is None else _reference_depth(
-        other, rect.R_oth, rect, disp_r, valid_r, cx_l + d0, cy)
-    return depth_ref, depth_other
+    disp_l, valid = _disparity(left, right, num_disp, d0, canvas)
+    return _reference_depth(ref, rect.R_ref, rect, disp_l, valid, cx_l, cy)
 
 
 def _rectification(ref: _View, other: _View) -> _Rectification | None:
@@ -355,18 +342,15 @@ def _rectification(ref: _View, other: _View) -> _Rectification | None:
     return _Rectification(R_rect, R_rect @ ref.R.T, R_rect @ other.R.T, f, B)
 
 
-def _disparity_range(ref: _View, other: _View | None, xyz: np.ndarray,
+def _disparity_range(ref: _View, xyz: np.ndarray,
                      rect: _Rectification) -> tuple[int, int] | None:
     """(d0, number of disparities): the range (px, widened by DISPARITY_MARGIN, a multiple of
-    16 up to MAX_DISPARITIES) that the sparse points (K, 3) ``ref`` (and ``other``, when
-    given) observe imply, those in front of both rectified cameras; None when there are
-    none."""
+    16 up to MAX_DISPARITIES) that the sparse points (K, 3) in front of both rectified cameras
+    imply; None when there are none."""
     depths = _scene_depths(ref, xyz)
     if len(depths) == 0:
         return None
     ids = ref.point_ids if len(ref.point_ids) >= 10 else np.arange(len(xyz))
-    if other is not None and len(other.point_ids) >= 10 and len(ref.point_ids) >= 10:
-        ids = np.union1d(ids, other.point_ids)
     P = (xyz[ids] - ref.centre) @ rect.R_rect.T
     P = P[P[:, 2] > 0]
     if len(P) == 0:
@@ -425,30 +409,22 @@ def _rectify(ref: _View, other: _View, rect: _Rectification,
 
 
 def _disparity(left: np.ndarray, right: np.ndarray, num_disp: int, d0: int,
-               canvas: tuple[int, int]
-               ) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
-    """Semi-global matching of a rectified pair both ways with a left-right check: for the
-    left and for the right image its disparity (H', W') float32 px (d0 added; 0 where
-    invalid) and where it is valid (bool)."""
+               canvas: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Semi-global matching of a rectified pair with a left-right check: the left image's
+    disparity (H', W') float32 px (d0 added; 0 where invalid) and where it is valid (bool)."""
     matcher = _sgbm(num_disp)
     disp_l = matcher.compute(left, right).astype(np.float32) / 16.0
     disp_r = matcher.compute(right[:, ::-1].copy(), left[:, ::-1].copy())
-    disp_r = np.ascontiguousarray((disp_r.astype(np.float32) / 16.0)[:, ::-1])
+    disp_r = (disp_r.astype(np.float32) / 16.0)[:, ::-1]
+    valid = disp_l >= 0
+    # left-right check: the right view's disparity at the matched pixel must agree
+    cols = np.arange(canvas[0], dtype=np.float32)[None, :] - disp_l
     rows = np.broadcast_to(np.arange(canvas[1], dtype=np.float32)[:, None], disp_l.shape)
-    columns = np.arange(canvas[0], dtype=np.float32)[None, :]
-    rows = np.ascontiguousarray(rows)
-
-    def checked(disp: np.ndarray, against: np.ndarray, sign: float) -> np.ndarray:
-        # the other image's disparity at the matched pixel (left x - d, right x + d) agrees
-        back = cv2.remap(against, np.ascontiguousarray(columns - sign * disp), rows,
-                         cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
-        return (disp >= 0) & (back >= 0) & (np.abs(back - disp) <= LR_MAX_DIFF)
-
-    valid_l, valid_r = checked(disp_l, disp_r, 1.0), checked(disp_r, disp_l, -1.0)
-    valid_l[:, :num_disp] = False  # the search would run off the right image's left edge
-    valid_r[:, canvas[0] - num_disp:] = False  # ... off the left image's right edge
-    return ((np.where(valid_l, disp_l + d0, 0.0).astype(np.float32), valid_l),
-            (np.where(valid_r, disp_r + d0, 0.0).astype(np.float32), valid_r))
+    back = cv2.remap(disp_r, np.ascontiguousarray(cols), np.ascontiguousarray(rows),
+                     cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+    valid &= (back >= 0) & (np.abs(back - disp_l) <= LR_MAX_DIFF)
+    valid[:, :num_disp] = False
+    return np.where(valid, disp_l + d0, 0.0).astype(np.float32), valid
 
 
 def _reference_depth(ref: _View, R_view: np.ndarray, rect: _Rectification,
@@ -550,28 +526,15 @@ def dense_cpu(reconstruction: pycolmap.Reconstruction, image_dir: Path,
     depth_dir = Path(out_dir) / "depth"
     depth_dir.mkdir(parents=True, exist_ok=True)
 
-    wanted = {(i, j) for i, partners in enumerate(neighbours) for j in partners}
-    pending: dict[int, list[np.ndarray]] = {}  # depths of later views from earlier pairs
-
     def work(i: int) -> np.ndarray | None:
-        stack = pending.pop(i, [])
-        for j in neighbours[i]:
-            if j < i and (j, i) in wanted:
-                continue  # matched as view j's pair: its depth for view i is in ``pending``
-            back = j > i and (j, i) in wanted
-            depth, other = _pair_depths(views[i], views[j], xyz, back)
-            if depth is not None:
-                stack.append(depth)
-            if other is not None:
-                pending.setdefault(j, []).append(other)
+        pairs = (_pair_depth(views[i], views[j], xyz) for j in neighbours[i])
+        stack = [d for d in pairs if d is not None]
         if not stack:
             return None
         merged = _merge(stack)
         _save_depth(depth_dir / (Path(views[i].name).stem + ".npy"), merged)
         return merged
 
-    log.info("dense: %d stereo pairs for %d views (%d partners each at most)",
-             len({(min(i, j), max(i, j)) for i, j in wanted}), len(views), MAX_NEIGHBOURS)
     depths = [work(i) for i in _ticking(range(len(views)), "dense stereo")]
     grid = _VoxelGrid(voxel)
     _fuse(views, depths, grid)
