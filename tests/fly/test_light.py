@@ -52,20 +52,6 @@ def scene(tmp_path_factory):
     return load_scene(build_scene(out / "box.obj", out / "scene", settings))
 
 
-@pytest.fixture(scope="module")
-def client():
-    cid = pybullet.connect(pybullet.DIRECT)
-    yield cid
-    pybullet.disconnect(cid)
-
-
-@pytest.fixture(scope="module")
-def renderer(client, scene):
-    r = Renderer(client, scene, seed=0)
-    yield r
-    r.close()
-
-
 @pytest.fixture
 def lit(renderer):
     """The module's renderer; its light is back to the default afterwards."""

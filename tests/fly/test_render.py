@@ -57,20 +57,6 @@ def scene(tmp_path_factory):
     return load_scene(build_scene(STATUE, out, SceneSettings(patches=300, texture_size=1024)))
 
 
-@pytest.fixture(scope="module")
-def client():
-    cid = pybullet.connect(pybullet.DIRECT)
-    yield cid
-    pybullet.disconnect(cid)
-
-
-@pytest.fixture(scope="module")
-def renderer(client, scene):
-    r = Renderer(client, scene, seed=0)
-    yield r
-    r.close()
-
-
 # --------------------------------------------------------------------------------------------
 # helpers
 
