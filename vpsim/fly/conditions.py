@@ -81,7 +81,12 @@ class Photometry:
         image, info = apply_camera(rgb, depth, K, motion, self.effects, rng)
         if self.suffix == ".jpg":
             return jpeg_bytes(image, self.quality), info
-        ok, data = cv2.imencode(".png", image[:, :, ::-1])
-        if not ok:
-            raise RuntimeError("PNG encoding failed")
-        return data.tobytes(), info
+        return png_bytes(image[:, :, ::-1]), info
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    """PNG file contents of an image (H, W) or (H, W, 3) uint8 in OpenCV's channel order."""
+    ok, data = cv2.imencode(".png", image)
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return data.tobytes()

@@ -28,7 +28,7 @@ from vpsim.core import artifacts
 from vpsim.core.camera import camera_centre
 from vpsim.core.records import Capture, CapturesRecord
 from vpsim.core.settings import FlySettings
-from vpsim.fly.conditions import Photometry
+from vpsim.fly.conditions import Photometry, png_bytes
 from vpsim.fly.control import (
     CascadedController,
     QuadParams,
@@ -297,7 +297,7 @@ class FlightSession:
         patches = f"patches/{stem}.npy"
         artifacts.write_bytes(self.out_dir / "images" / name, image)
         artifacts.write_bytes(self.out_dir / "masks" / f"{stem}.png",
-                              _png(frame.mask.astype(np.uint8) * 255))
+                              png_bytes(frame.mask.astype(np.uint8) * 255))
         write_patch_pixels(self.out_dir / patches, seen)
         position = camera_centre(rotation, translation)
         tel_position = position + self.rng.normal(
@@ -526,10 +526,3 @@ def _perturb(rotation: np.ndarray, std_rad: float, rng: np.random.Generator) -> 
         return rotation.copy()
     noise, _ = cv2.Rodrigues(w)
     return noise @ rotation
-
-
-def _png(image: np.ndarray) -> bytes:
-    ok, data = cv2.imencode(".png", image)
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    return data.tobytes()
