@@ -3,7 +3,8 @@ under each preset and capture mode, and under each effect switched on alone from
 
     python scripts/bench_conditions.py [--work DIR] [--scenes statue statue-field]
                                        [--presets ideal overcast sunny harsh]
-                                       [--modes stop fly-through] [--effects] [--dense cpu]
+                                       [--modes stop fly-through] [--plans default paper]
+                                       [--effects] [--dense cpu]
 
 Each stage runs as its own `vpsim` process. Prints one markdown row per run: registered
 images, mean reprojection error, dense completeness, realised vs claimed coverage, median
@@ -26,6 +27,12 @@ from bench_common import vpsim_measured
 from vpsim.core.records import CapturesRecord, MetricsRecord, ReconSummary
 from vpsim.scene.materials import MATERIALS, Material, material_contrast
 
+#: the plans flown: the default planner, and the paper's algorithm (greedy alone, plain count)
+PLANS = {
+    "default": [],
+    "paper": ["--no-improve", "--triangulation-angle", "off", "--view-graph-k", "off"],
+}
+
 #: each effect of the harsh preset alone, on top of `ideal` (command-line options)
 EFFECTS = {
     "sun and shadows (250°, 12°)": ["--sun", "250,12", "--shadows"],
@@ -40,7 +47,8 @@ EFFECTS = {
 
 def run(work: Path, plan: Path, name: str, conditions: list[str], dense: str) -> str:
     """Fly ``plan`` under ``conditions`` into work/name, reconstruct, evaluate; the row."""
-    flight, recon, out = work / name / "flight", work / name / "recon", work / name / "eval"
+    folder = work / "".join(c if c.isalnum() else "-" for c in name)
+    flight, recon, out = folder / "flight", folder / "recon", folder / "eval"
     fly = vpsim_measured("fly", str(plan), "-o", str(flight), *conditions)
     vpsim_measured("reconstruct", str(flight), "-o", str(recon), "--dense", dense, check=False)
     vpsim_measured("evaluate", str(plan), str(recon), "-o", str(out))
@@ -64,8 +72,9 @@ def main() -> int:
     parser.add_argument("--scenes", nargs="+", default=["statue", "statue-field"])
     parser.add_argument("--presets", nargs="+", default=["ideal", "overcast", "sunny", "harsh"])
     parser.add_argument("--modes", nargs="+", default=["stop", "fly-through"])
+    parser.add_argument("--plans", nargs="+", default=list(PLANS), choices=list(PLANS))
     parser.add_argument("--effects", action="store_true",
-                        help="also each effect of harsh alone from ideal (stop mode)")
+                        help="also each effect of harsh alone from ideal (default plan, stop)")
     parser.add_argument("--dense", default="cpu")
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="vpsim-bench-conditions-"))
@@ -74,17 +83,22 @@ def main() -> int:
         stats = material_contrast(Material(name))
         print(f"| {name} | {stats['rms_contrast']:.3f} | {stats['sift_per_mp']:.0f} |")
     for scene in args.scenes:
-        plan = work / scene / "plan"
-        vpsim_measured("plan", scene, "-o", str(plan))
         print(f"\n{scene}\n\n| run | registered | reprojection | completeness | realised / "
               "claimed | accuracy (median) | flight (simulated) | blur (median) | fly wall |"
               "\n|---|---|---|---|---|---|---|---|---|")
-        for preset in args.presets:
-            for mode in args.modes:
-                print(run(work / scene, plan, f"{preset}, {mode}",
-                          ["--conditions", preset, "--capture-mode", mode], args.dense),
-                      flush=True)
+        for plan_name in args.plans:
+            plan = work / scene / f"plan-{plan_name}"
+            vpsim_measured("plan", scene, "-o", str(plan), *PLANS[plan_name])
+            for preset in args.presets:
+                for mode in args.modes:
+                    name = f"{plan_name}, {preset}, {mode}"
+                    print(run(work / scene, plan, name,
+                              ["--conditions", preset, "--capture-mode", mode], args.dense),
+                          flush=True)
         if args.effects:
+            plan = work / scene / "plan-default"
+            if not plan.exists():
+                vpsim_measured("plan", scene, "-o", str(plan))
             for effect, options in EFFECTS.items():
                 print(run(work / scene, plan, f"ideal + {effect}",
                           ["--conditions", "ideal", *options], args.dense), flush=True)

@@ -284,3 +284,30 @@ def test_a_flight_that_cannot_write_its_images_stops_cleanly(tmp_path, capsys, b
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1, err
     assert f"cannot use {out / 'images'}: File exists" in err
+
+
+def test_a_sun_below_the_horizon_warns_and_the_flight_is_lit_by_the_sky(tmp_path, capsys,
+                                                                          plan_dir):
+    """--sun-time at midnight (Greenwich, midwinter): one warning, the flight goes on, the
+    sun's position is recorded as the solar-position library gives it, and the images are
+    lit by the sky alone: not black, and darker than the same flight under a sun 40 deg up
+    (at the same fixed exposure)."""
+    night, day = tmp_path / "night", tmp_path / "day"
+    code, err = fly(capsys, plan_dir / "plan.json", night, "--calm", "--conditions", "sunny",
+                    "--sun-time", "51.48,0.0,2026-12-22T00:00:00", "--png",
+                    "--exposure", "fixed")
+    assert code == 0, err
+    assert err.count("below the horizon") == 1
+    conditions = json.loads((night / "captures.json").read_text())["conditions"]
+    assert conditions["sun_elevation_deg"] < -50  # 90 - 51.5 - 23.4 below, at midnight
+    assert fly(capsys, plan_dir / "plan.json", day, "--calm", "--conditions", "sunny",
+               "--sun", "180,40", "--png", "--exposure", "fixed")[0] == 0
+    lit = {}
+    for name, folder in (("night", night), ("day", day)):
+        masks = sorted((folder / "masks").glob("*.png"))
+        target = [cv2.imread(str(m), cv2.IMREAD_GRAYSCALE) > 0 for m in masks]
+        grey = [cv2.imread(str(folder / "images" / (m.stem + ".png")), cv2.IMREAD_GRAYSCALE)
+                for m in masks]
+        lit[name] = np.mean([g[t].mean() for g, t in zip(grey, target, strict=True)
+                             if t.any()])
+    assert 20 < lit["night"] < lit["day"]
