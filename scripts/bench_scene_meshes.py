@@ -129,7 +129,7 @@ def main() -> int:
               f"{r['patches']:5d}/{r['requested']:<5d} {r['area_cv']:5.2f} "
               f"{r['mean_min_angle_deg']:5.1f} {100 * r['sliver_share']:5.2f} "
               f"{d['median'] / edge:8.2f}/{d['p90'] / edge:.2f}/{d['max'] / edge:.2f}      "
-              f"{t['hidden_s']:8.1f} {t['remesh_s']:7.1f} {r['wall_s']:7.1f} "
+              f"{t['hidden']:8.1f} {t['remesh']:7.1f} {r['wall_s']:7.1f} "
               f"{r['peak_mb']:6.0f}")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))

@@ -2,13 +2,15 @@
 exiting 2 with one line that names the file and the problem."""
 
 import json
+import os
 import shutil
+import signal
 
 import numpy as np
 import pytest
 import trimesh
 
-from vpsim.cli import main
+from vpsim.cli import _interrupts_held, main
 
 FAST = ["--patches", "300", "--candidates", "150", "--iterations", "2"]
 
@@ -281,3 +283,21 @@ def test_a_damaged_image_is_flown_again_by_fly_and_named_by_reconstruct(tmp_path
     # vpsim fly flies again and the image is whole (the same bytes: the flight is seeded)
     assert main(["-q", "fly", str(box_plan), "-o", str(flight), "--image-scale", "0.1"]) == 0
     assert image.read_bytes() == good
+
+
+def test_ctrl_c_during_the_guarded_imports_waits_for_them_then_interrupts():
+    """A SIGINT inside cli._interrupts_held (the imports that swallow KeyboardInterrupt) is
+    held until the block has run to its end, then raised; an ignored SIGINT stays ignored."""
+    finished = False
+    with pytest.raises(KeyboardInterrupt):
+        with _interrupts_held():
+            os.kill(os.getpid(), signal.SIGINT)
+            finished = True
+    assert finished
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with _interrupts_held():
+            os.kill(os.getpid(), signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert signal.getsignal(signal.SIGINT) is previous

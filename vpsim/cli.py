@@ -8,7 +8,9 @@ import contextlib
 import dataclasses
 import functools
 import logging
+import signal
 import sys
+import threading
 from importlib import resources
 from pathlib import Path
 
@@ -243,7 +245,10 @@ def _add_recon_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("reconstruction")
     group.add_argument("--mode", choices=("sfm", "known-poses"))
     group.add_argument("--dense", choices=("auto", "cpu", "cuda", "off"))
-    group.add_argument("--matching", choices=("auto", "exhaustive", "spatial"))
+    group.add_argument("--matching", choices=("auto", "overlap", "exhaustive", "spatial"))
+    group.add_argument("--sift-upsampling", action=argparse.BooleanOptionalAction,
+                       help="extract SIFT features from each image upsampled 2x first (more, "
+                            "finer features; slower)")
     group.add_argument("--no-masks", action="store_true",
                        help="dense stereo over whole images, not only the target's masks")
 
@@ -374,7 +379,8 @@ def _add_sitl_parser(sub) -> None:
 def recon_settings_from_args(args: argparse.Namespace,
                              base: ReconSettings | None = None) -> ReconSettings:
     settings = _override(base or ReconSettings(), {"mode": args.mode, "dense": args.dense,
-                                                   "matching": args.matching})
+                                                   "matching": args.matching,
+                                                   "sift_upsampling": args.sift_upsampling})
     if args.no_masks:
         settings = dataclasses.replace(settings, use_masks=False)
     settings.validate()
@@ -687,6 +693,27 @@ COMMANDS = {"run": cmd_run, "plan": cmd_plan, "fly": cmd_fly, "reconstruct": cmd
             "scenes": cmd_scenes}
 
 
+@contextlib.contextmanager
+def _interrupts_held():
+    """Hold Ctrl-C (SIGINT) until the block ends, then raise KeyboardInterrupt. trimesh
+    imports its optional dependencies under ``except BaseException``: an interrupt landing in
+    one was swallowed, the run went on with half-imported modules (SciPy) and could crash
+    later (SIGSEGV). Off the main thread (no signal handlers there), or where Ctrl-C is
+    ignored (a background job of a shell script), the block runs as is."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is signal.SIG_IGN):
+        yield
+        return
+    held: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if held:
+        raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -704,6 +731,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("vpsim.core.progress").setLevel(logging.WARNING if args.quiet
                                                  else logging.NOTSET)
     try:
+        if args.command != "scenes":
+            with _interrupts_held():
+                import trimesh  # noqa: F401  (see _interrupts_held)
         return COMMANDS[args.command](args)
     except InputError as exc:
         print(f"vpsim: error: {exc}", file=sys.stderr)

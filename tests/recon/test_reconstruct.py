@@ -83,10 +83,14 @@ def target(flight, captures):
     return mesh, float(plan["scene"]["diagonal_m"])
 
 
+#: sparse only, every pair matched (the chunked matching is checked against pycolmap's own)
+SFM_SETTINGS = ReconSettings(mode="sfm", dense="off", matching="exhaustive")
+
+
 @pytest.fixture(scope="module")
 def sfm(flight, tmp_path_factory):
     out = tmp_path_factory.mktemp("sfm") / "recon"
-    return run_reconstruction(flight, out, ReconSettings(mode="sfm", dense="off"))
+    return run_reconstruction(flight, out, SFM_SETTINGS)
 
 
 def load_reconstruction(recon_dir):
@@ -125,8 +129,9 @@ def test_sfm_registers_and_aligns_to_the_true_poses(sfm, captures):
     errors = [np.linalg.norm(image.projection_center() - actual[image.name])
               for image in rec.images.values() if image.has_pose]
     assert len(errors) == summary["registered"] and max(errors) < 0.05
-    timings = summary["timings_s"]
+    timings, cpu = summary["timings_s"], summary["cpu_s"]
     assert timings["total"] >= timings["extraction"] + timings["matching"] > 0
+    assert set(cpu) == set(timings) and cpu["total"] >= cpu["extraction"] > 0
     assert summary["dense"] == {"method": "off", "n_points": 0}
 
 
@@ -150,7 +155,7 @@ def test_sfm_points_lie_on_the_target_and_the_ground(sfm, target):
 
 def test_a_current_reconstruction_is_skipped(sfm, flight):
     before = sfm.stat().st_mtime_ns
-    assert run_reconstruction(flight, sfm.parent, ReconSettings(mode="sfm", dense="off")) == sfm
+    assert run_reconstruction(flight, sfm.parent, SFM_SETTINGS) == sfm
     assert sfm.stat().st_mtime_ns == before
 
 
@@ -225,7 +230,7 @@ def known_poses(flight, tmp_path_factory):
     gone.unlink()
     calls = []
 
-    def dense(rec, image_dir, mask_paths, out_dir, settings):
+    def dense(rec, image_dir, mask_paths, out_dir, settings, times=None):
         calls.append((rec.num_reg_images(), Path(image_dir), dict(mask_paths), Path(out_dir)))
         xyz = np.array([p.xyz for p in rec.points3D.values()]) + [0.0, 0.0, 10.0]
         return xyz, np.full((len(xyz), 3), 7, np.uint8)
@@ -397,7 +402,7 @@ def test_a_failed_dense_step_is_tried_again(flight, tmp_path):
     folder does not take the record as current: it reconstructs again and the step succeeds."""
     calls = []
 
-    def flaky_dense(rec, image_dir, masks, out, settings):
+    def flaky_dense(rec, image_dir, masks, out, settings, times=None):
         calls.append(len(calls))
         if len(calls) == 1:
             raise RuntimeError("the GPU ran out of memory")

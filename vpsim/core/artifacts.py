@@ -106,9 +106,9 @@ def settings_hash(*parts: Any) -> str:
 
 #: keys of stage records that say how long something took on this machine, not what it made
 #: (a capture's simulated "time_s" goes too: no stage downstream reads it)
-WALL_CLOCK_KEYS = frozenset({"timings_s", "times_s", "time_s", "wall_time_s", "realtime_factor",
-                             "simulation_realtime_factor", "simulation_wall_s", "render_wall_s",
-                             "visibility_pairs_per_s"})
+WALL_CLOCK_KEYS = frozenset({"timings_s", "cpu_s", "times_s", "time_s", "wall_time_s",
+                             "realtime_factor", "simulation_realtime_factor",
+                             "simulation_wall_s", "render_wall_s", "visibility_pairs_per_s"})
 
 
 def without_wall_clock(obj: Any) -> Any:

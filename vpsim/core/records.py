@@ -165,6 +165,7 @@ class SceneRecord(Record):
     render: dict[str, Any] = field(default_factory=dict)
     preview: str | None = None
     timings_s: dict[str, float | None] | None = None
+    cpu_s: dict[str, float | None] | None = field(default=None, metadata=OPTIONAL)
     outputs: dict[str, str] = field(default_factory=dict)
 
 
@@ -225,6 +226,7 @@ class PlanRecord(Record):
     details: dict[str, Any] | None = None
     view_graph: dict[str, Any] | None = None
     timings_s: dict[str, float | None] | None = None
+    cpu_s: dict[str, float | None] | None = field(default=None, metadata=OPTIONAL)
     visibility_pairs: int | None = None
     visibility_pairs_per_s: float | None = None
     warnings: list[str] = field(default_factory=list)
@@ -326,6 +328,8 @@ class ReconSummary(Record):
     alignment: dict[str, Any] | None = None
     dense: dict[str, Any] | None = None
     timings_s: dict[str, float | None] | None = None
+    #: CPU seconds of the same steps (all threads and waited-for children; vpsim.core.timing)
+    cpu_s: dict[str, float | None] | None = field(default=None, metadata=OPTIONAL)
     failure: str | None = None
     settings: dict[str, Any] | None = None
     input_hash: str | None = None
@@ -386,6 +390,7 @@ class MetricsRecord(Record):
     reconstruction: dict[str, Any] | None = None
     flight_summary: dict[str, Any] | None = None
     timings_s: dict[str, float | None] | None = None
+    cpu_s: dict[str, float | None] | None = field(default=None, metadata=OPTIONAL)
     outputs: dict[str, str] = field(default_factory=dict)
 
 

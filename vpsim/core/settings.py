@@ -468,10 +468,13 @@ class ReconSettings:
 
     mode: str = "sfm"  # "sfm": incremental SfM; "known-poses": triangulate telemetry poses
     dense: str = "auto"  # "auto" (CUDA if available, else CPU), "cpu", "cuda", "off"
-    matching: str = "auto"  # "auto" (exhaustive up to exhaustive_max images), "exhaustive",
+    matching: str = "auto"  # "auto" (up to exhaustive_max images "overlap" where the target
+    #                         is known, else "exhaustive"; beyond, "spatial"), "overlap" (the
+    #                         pairs that can overlap, vpsim.recon.overlap), "exhaustive",
     #                         "spatial" (pairs from telemetry positions)
     exhaustive_max: int = 60
     max_features: int = 4096  # SIFT features per image (8192 doubles matching for ~no gain)
+    sift_upsampling: bool = True  # SIFT from an image upsampled 2x first (COLMAP's default)
     min_registered: int = 3  # fewer registered images is a failure
     dense_max_image_size: int = 1000  # CPU MVS works on images at most this wide
     use_masks: bool = True  # dense stereo only where the flight's masks say the target is
@@ -479,7 +482,7 @@ class ReconSettings:
 
     def validate(self, source: Path | None = None) -> None:
         choices = {"mode": ("sfm", "known-poses"), "dense": ("auto", "cpu", "cuda", "off"),
-                   "matching": ("auto", "exhaustive", "spatial")}
+                   "matching": ("auto", "overlap", "exhaustive", "spatial")}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise InputError(f"{name} must be one of {', '.join(allowed)}, not "

@@ -36,14 +36,11 @@ metrics.json, last).
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import dataclasses
 import io
 import json
 import logging
-import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -55,6 +52,7 @@ from vpsim.core import artifacts
 from vpsim.core.camera import Intrinsics, camera_centre
 from vpsim.core.errors import InputError
 from vpsim.core.records import CapturesRecord, MetricsRecord, PlanRecord, ReconSummary, SceneRecord
+from vpsim.core.timing import StepTimes
 from vpsim.eval.metrics import (
     DENSE_SAMPLES,
     SurfaceIndex,
@@ -230,50 +228,43 @@ def run_evaluation(plan_path: Path, recon_dir: Path, out_dir: Path, tau_m: float
     ``tau_m`` defaults to 0.5 % of the target's bounding-box diagonal. Skipped when metrics.json
     exists for the same inputs and settings.
     """
-    start = time.perf_counter()
+    times = StepTimes()
     inputs = read_inputs(plan_path, recon_dir, out_dir)
     input_hash = input_hash_of(inputs, {"tau_m": tau_m, "samples": samples, "seed": seed})
     if MetricsRecord.current(inputs.metrics_path, input_hash, "evaluation") is not None:
         return inputs.metrics_path
-    timings: dict[str, float] = {}
-    with _timed(timings, "load"):
+    with times.step("load"):
         data = _load(inputs, tau_m)
-    with _timed(timings, "samples"):
+    with times.step("samples"):
         surface = _sample_surface(data, samples, seed)
-    with _timed(timings, "points"):
+    with times.step("points"):
         points = _point_metrics(data, surface, seed)
     failure = _failure(data, points)
     if failure:
         points = dataclasses.replace(
             points, accuracy=np.zeros(0), completeness=np.full(len(surface.points), np.inf),
             kept_points=np.zeros((0, 3)))
-    patches = _patch_metrics(inputs, data, surface, points)
-    with _timed(timings, "sparse"):
+    with times.step("patches"):
+        patches = _patch_metrics(inputs, data, surface, points)
+    with times.step("sparse"):
         cameras = _camera_metrics(inputs, data, surface, failure)
-    with _timed(timings, "inspection"):
+    with times.step("inspection"):
         inspection = _inspection(inputs, data, patches)
     results = _Results(inputs, data, surface, points, patches, cameras, inspection, failure)
-    metrics = _metrics_record(results, input_hash, timings)
+    metrics = _metrics_record(results, input_hash)
     if surface.spacing > data.tau / 2:
         log.warning("surface samples %.3g m apart on average, coarse for tau = %.3g m",
                     surface.spacing, data.tau)
-    with _timed(timings, "report"):
+    with times.step("report"):
         _write_patches_and_report(results, metrics)
-    timings["total"] = time.perf_counter() - start
-    metrics.timings_s = {k: round(v, 3) for k, v in timings.items()}
+    times.total()
+    metrics.timings_s = {k: round(v, 3) for k, v in times.wall_s.items()}
+    metrics.cpu_s = {k: round(v, 3) for k, v in times.cpu_s.items()}
     write_metrics(inputs, metrics)
     log.info("evaluation: claimed %.1f %%, realised %.1f %%, completeness %.1f %%; %.1f s",
              100 * metrics.claimed_coverage, 100 * metrics.realised_coverage,
-             100 * metrics.completeness, timings["total"])
+             100 * metrics.completeness, times.wall_s["total"])
     return inputs.metrics_path
-
-
-@contextlib.contextmanager
-def _timed(timings: dict[str, float], step: str) -> Iterator[None]:
-    """Record the seconds the block takes as ``timings[step]``."""
-    t0 = time.perf_counter()
-    yield
-    timings[step] = time.perf_counter() - t0
 
 
 # -- inputs -----------------------------------------------------------------------------------
@@ -619,7 +610,7 @@ def _image_inspection(inputs: EvalInputs, data: _Data, captures: CapturesRecord,
 
 # -- the record and the files -----------------------------------------------------------------
 
-def _metrics_record(r: _Results, input_hash: str, timings: dict[str, float]) -> MetricsRecord:
+def _metrics_record(r: _Results, input_hash: str) -> MetricsRecord:
     """metrics.json (without its "outputs")."""
     inputs, data, points, patches, cameras = r.inputs, r.data, r.points, r.patches, r.cameras
     plan, summary, captures = inputs.plan, inputs.summary, data.captures
@@ -677,7 +668,6 @@ def _metrics_record(r: _Results, input_hash: str, timings: dict[str, float]) -> 
             "n_points", "mean_reprojection_error_px", "alignment", "dense", "timings_s")},
         flight_summary={"missed": captures.missed if captures is not None else [],
                         "skipped": captures.skipped if captures is not None else []},
-        timings_s=timings,
     )
 
 

@@ -16,7 +16,6 @@ import csv
 import dataclasses
 import io
 import logging
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ from vpsim.core import artifacts
 from vpsim.core.camera import camera_centre
 from vpsim.core.records import Capture, CapturesRecord
 from vpsim.core.settings import FlySettings
+from vpsim.core.timing import StepTimes
 from vpsim.fly.conditions import Photometry, png_bytes
 from vpsim.fly.control import (
     CascadedController,
@@ -49,6 +49,8 @@ log = logging.getLogger(__name__)
 LANDING_HEIGHT_M = 0.15  # a flight ends hovering this low over the take-off point
 REST_HEIGHT_M = 0.05  # the body's centre over the ground, resting on its feet
 
+#: the steps timed in captures.json's summary "timings_s" and "cpu_s" (with "total")
+CAPTURE_STEPS = ("tour", "render", "patches", "camera", "write")
 TELEMETRY_COLUMNS = ["time_s", "x", "y", "z", "roll_deg", "pitch_deg", "yaw_deg", "vx", "vy",
                      "vz", "gimbal_yaw_deg", "gimbal_roll_deg", "gimbal_pitch_deg",
                      "rotor1_rad_s", "rotor2_rad_s", "rotor3_rad_s", "rotor4_rad_s", "leg"]
@@ -99,14 +101,16 @@ class FlightSession:
         self.sensor_rng = np.random.default_rng([settings.seed, 15])  # the sensor's noise
         self.photometry = Photometry.of(settings.conditions)
         self.telemetry: list[list[float]] = []
-        self.render_wall_s = 0.0
+        #: the captures' steps (wall and CPU s); "total": since the session began
+        self.times = StepTimes(CAPTURE_STEPS)
         self.world = self.renderer = None
         self.rotors = np.zeros(4)
 
     def plan_tour(self) -> Tour:
         """The tour ``vpsim fly`` flies over this session's plan
         (:func:`vpsim.fly.tour.plan_tour`)."""
-        return plan_tour(self.plan, self.settings, self.params)
+        with self.times.step("tour"):
+            return plan_tour(self.plan, self.settings, self.params)
 
     def start(self, takeoff: np.ndarray) -> None:
         """Start the PyBullet world with the drone at rest over ``takeoff`` (3,) m, the
@@ -283,22 +287,24 @@ class FlightSession:
         s = self.settings
         rotation, translation = self.world.camera_pose()
         velocity, angular = self.world.camera_twist()
-        start = time.perf_counter()
-        frame = self.renderer.render(self.plan.intrinsics, rotation, translation,
-                                     self._distortion())
-        seen = self.patch_pixels.count(frame.depth_m, frame.mask, self.pixel_rays, rotation,
-                                       translation)
-        image, camera = self.photometry.develop(frame.rgb, frame.depth_m,
-                                                self.plan.intrinsics.matrix,
-                                                CameraMotion(velocity, angular), self.sensor_rng)
-        self.render_wall_s += time.perf_counter() - start
+        with self.times.step("render"):
+            frame = self.renderer.render(self.plan.intrinsics, rotation, translation,
+                                         self._distortion())
+        with self.times.step("patches"):
+            seen = self.patch_pixels.count(frame.depth_m, frame.mask, self.pixel_rays,
+                                           rotation, translation)
+        with self.times.step("camera"):
+            image, camera = self.photometry.develop(
+                frame.rgb, frame.depth_m, self.plan.intrinsics.matrix,
+                CameraMotion(velocity, angular), self.sensor_rng)
         stem = f"vp_{view.id:04d}"
         name = stem + self.photometry.suffix
         patches = f"patches/{stem}.npy"
-        artifacts.write_bytes(self.out_dir / "images" / name, image)
-        artifacts.write_bytes(self.out_dir / "masks" / f"{stem}.png",
-                              png_bytes(frame.mask.astype(np.uint8) * 255))
-        write_patch_pixels(self.out_dir / patches, seen)
+        with self.times.step("write"):
+            artifacts.write_bytes(self.out_dir / "images" / name, image)
+            artifacts.write_bytes(self.out_dir / "masks" / f"{stem}.png",
+                                  png_bytes(frame.mask.astype(np.uint8) * 255))
+            write_patch_pixels(self.out_dir / patches, seen)
         position = camera_centre(rotation, translation)
         tel_position = position + self.rng.normal(
             0.0, [s.gnss_noise_m, s.gnss_noise_m, s.gnss_vertical_noise_m])
@@ -354,7 +360,9 @@ class FlightSession:
         s = self.settings
         pos_err = [c.error["position_m"] for c in outcome.captures]
         dir_err = [c.error["direction_deg"] for c in outcome.captures]
-        loop_wall_s = outcome.flight_wall_s - self.render_wall_s
+        self.times.total()
+        render_wall_s = sum(self.times.wall_s[k] for k in ("render", "patches", "camera"))
+        loop_wall_s = outcome.flight_wall_s - render_wall_s - self.times.wall_s["write"]
         record = CapturesRecord(
             plan=artifacts.relative_path(self.plan.path, self.out_dir),
             camera=self.plan.intrinsics.to_json(),
@@ -378,14 +386,16 @@ class FlightSession:
                 "n_sorties": len(outcome.sorties),
                 "sorties": outcome.sorties,
                 "flight_time_s": float(sum(x["flight_time_s"] for x in outcome.sorties)),
-                # the flight loop's wall time without rendering, and the rendering's
+                # the flight loop's wall time without the captures, and the rendering's
                 "simulation_wall_s": loop_wall_s,
-                "render_wall_s": self.render_wall_s,
+                "render_wall_s": render_wall_s,
                 "simulation_realtime_factor": outcome.sim_time_s / max(1e-9, loop_wall_s),
                 "position_error_m": artifacts.summary_stats(pos_err),
                 "direction_error_deg": artifacts.summary_stats(dir_err),
                 "wall_time_s": wall_time_s,
                 "realtime_factor": outcome.sim_time_s / wall_time_s,
+                "timings_s": self.times.wall_s,
+                "cpu_s": self.times.cpu_s,
             },
             settings=dataclasses.asdict(s),
             vehicle=dataclasses.asdict(self.params),

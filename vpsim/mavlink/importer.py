@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -109,21 +108,21 @@ def _scored_plan(replayed: _Replayed, scene, camera: CameraSettings, settings: P
     """(plan.stage.PlanResult, core.camera.Intrinsics): the replayed shots as the selected
     viewpoints, scored with the planner's visibility model on ``scene``."""
     from vpsim.core.camera import Intrinsics
+    from vpsim.core.timing import StepTimes
     from vpsim.plan.cover import CoverResult, patch_counts
     from vpsim.plan.flyable import FlightSpace
     from vpsim.plan.stage import Candidates, PlanResult, plan_constraints
     from vpsim.plan.visibility import PatchArrays, VisibilityModel
 
     captures = replayed.captures
-    start = time.perf_counter()
+    times = StepTimes(("candidates", "visibility", "cover"))
     positions = np.array([c.position for c in captures], dtype=np.float64)
     directions = np.array([c.direction for c in captures], dtype=np.float64)
     intrinsics = Intrinsics.from_settings(camera)
     patches = PatchArrays.from_corners(scene.patch_corners)
     model = VisibilityModel(scene.target, patches, intrinsics, plan_constraints(settings))
-    scored = time.perf_counter()
-    matrix = model.matrix(positions, directions)
-    timings = {"candidates": 0.0, "visibility": time.perf_counter() - scored, "cover": 0.0}
+    with times.step("visibility"):
+        matrix = model.matrix(positions, directions)
     counts = patch_counts(matrix)
     cover = CoverResult(selected=np.arange(len(captures)), counts=counts,
                         coverable=counts >= settings.gamma, gamma=settings.gamma)
@@ -131,11 +130,11 @@ def _scored_plan(replayed: _Replayed, scene, camera: CameraSettings, settings: P
     candidates.extend(positions, directions, 0)
     unflyable = FlightSpace.around(scene.target, positions, settings).unflyable(positions)
     warnings = _import_warnings(replayed, settings, cover, len(patches), unflyable)
-    timings["total"] = time.perf_counter() - start
+    times.total()
     history = [{"iteration": 1, "n_candidates": len(captures), "n_selected": len(captures),
                 "coverable": float(cover.coverable.mean()) if len(counts) else 0.0,
                 "coverage": cover.coverage}]
-    result = PlanResult(candidates, matrix, cover, timings, history, warnings,
+    result = PlanResult(candidates, matrix, cover, times, history, warnings,
                         _details(replayed, out_dir))
     return result, intrinsics
 

@@ -30,6 +30,7 @@ from vpsim.core import artifacts
 from vpsim.core.camera import Intrinsics, poses
 from vpsim.core.records import PlanRecord, PlanScene, Viewpoint
 from vpsim.core.settings import CameraSettings, PlanSettings
+from vpsim.core.timing import StepTimes
 from vpsim.plan import viewgraph
 from vpsim.plan.cover import (
     COVERABLE_DEFINITION,
@@ -92,7 +93,7 @@ class PlanResult:
     candidates: Candidates
     visibility: sp.csr_matrix
     cover: CoverResult
-    timings_s: dict[str, float]
+    times: StepTimes  # the planner's steps (wall and CPU s; "total" set by plan())
     history: list[dict] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     details: dict = field(default_factory=dict)
@@ -127,7 +128,7 @@ class Planner:
         self.settings = settings
         self.constraints = plan_constraints(settings)
         self.model = VisibilityModel(target, patches, intrinsics, self.constraints)
-        self.timings = {"candidates": 0.0, "flyability": 0.0, "visibility": 0.0, "cover": 0.0}
+        self.times = StepTimes(("candidates", "flyability", "visibility", "cover"))
         self._space: SamplingSpace | None = None
         self._flight: FlightSpace | None = None
         self._problem: tuple[sp.csr_matrix, np.ndarray | None, CoverProblem] | None = None
@@ -143,10 +144,8 @@ class Planner:
 
     # -- shared steps -------------------------------------------------------------------
     def visibility(self, positions: np.ndarray, directions: np.ndarray) -> sp.csr_matrix:
-        start = time.perf_counter()
-        matrix = self.model.matrix(positions, directions)
-        self.timings["visibility"] += time.perf_counter() - start
-        return matrix
+        with self.times.step("visibility"):
+            return self.model.matrix(positions, directions)
 
     def problem(self, matrix: sp.csr_matrix, positions: np.ndarray | None) -> CoverProblem:
         """The cover problem of ``matrix`` (M, N) for candidates at ``positions`` (M, 3), with
@@ -166,10 +165,8 @@ class Planner:
     def cover(self, matrix: sp.csr_matrix, positions: np.ndarray | None = None) -> CoverResult:
         """The greedy cover (Algorithm 3; with the triangulation rule when ``positions`` (M, 3)
         are given and the settings have one)."""
-        start = time.perf_counter()
-        result = greedy_cover(self.problem(matrix, positions))
-        self.timings["cover"] += time.perf_counter() - start
-        return result
+        with self.times.step("cover"):
+            return greedy_cover(self.problem(matrix, positions))
 
     def final_cover(self, matrix: sp.csr_matrix, positions: np.ndarray,
                     greedy: CoverResult | None = None
@@ -183,71 +180,70 @@ class Planner:
         ``iterations`` the iterations' greedy covers with their problems, then each step
         here), its "view_graph" block and warnings.
         """
+        with self.times.step("cover"):
+            return self._final_selection(matrix, positions, greedy)
+
+    def _final_selection(self, matrix: sp.csr_matrix, positions: np.ndarray,
+                         greedy: CoverResult | None
+                         ) -> tuple[CoverResult, dict, dict | None, list[str]]:
         s = self.settings
-        start = time.perf_counter()
-        times: dict[str, float] = {"iterations": self.timings["cover"]}
-        problem = self.problem(matrix, positions)
-        times["problem"] = time.perf_counter() - start
+        iterations = self.times.wall_s["cover"]
+        steps = StepTimes()
+        with steps.step("problem"):
+            problem = self.problem(matrix, positions)
         if greedy is None:
-            t = time.perf_counter()
-            greedy = greedy_cover(problem)
-            times["greedy"] = time.perf_counter() - t
+            with steps.step("greedy"):
+                greedy = greedy_cover(problem)
         rows = greedy.selected
         improve = None
         if s.improve and len(rows):
-            t = time.perf_counter()
-            rows, improve = improve_cover(problem, rows, s.improve_rounds,
-                                          s.improve_time_limit_s, s.seed)
-            times["improve"] = time.perf_counter() - t
+            with steps.step("improve"):
+                rows, improve = improve_cover(problem, rows, s.improve_rounds,
+                                              s.improve_time_limit_s, s.seed)
             log.info("improvement: %d -> %d viewpoints (%s)", improve.before, improve.after,
                      improve.stopped)
         ilp = None
         if s.solver == "ilp":
-            t = time.perf_counter()
-            ilp = ilp_multicover(problem, rows, s.ilp_time_limit_s, s.seed, s.ilp_pool_size,
-                                 prefer=improve.visited if improve is not None else None)
-            times["ilp"] = time.perf_counter() - t
+            with steps.step("ilp"):
+                ilp = ilp_multicover(problem, rows, s.ilp_time_limit_s, s.seed,
+                                     s.ilp_pool_size,
+                                     prefer=improve.visited if improve is not None else None)
             log.info("ILP: %d viewpoints (%s, gap %s, LP bound %s)", ilp.count, ilp.status,
                      ilp.mip_gap, ilp.lp_bound)
             rows = ilp.selected
         record = cover_record(s.solver, problem, len(greedy.selected), rows, improve, ilp,
-                              s.triangulation_angle_deg, times)
+                              s.triangulation_angle_deg, {"iterations": iterations,
+                                                          **steps.wall_s})
         warnings: list[str] = []
         graph_record = None
         if s.view_graph_min_shared is not None:
-            t = time.perf_counter()
             repair = s.gamma >= 2
-            graph = (viewgraph.connect_views(problem, rows, s.view_graph_min_shared) if repair
-                     else viewgraph.view_graph(problem, rows, s.view_graph_min_shared))
+            with steps.step("view_graph"):
+                graph = (viewgraph.connect_views(problem, rows, s.view_graph_min_shared)
+                         if repair else
+                         viewgraph.view_graph(problem, rows, s.view_graph_min_shared))
             if not repair:
                 graph.note = "not repaired: gamma = 1 (inspection, no reconstruction)"
             rows = graph.rows
             graph_record = graph.to_json(s.triangulation_angle_deg, repair,
-                                         time.perf_counter() - t)
+                                         steps.wall_s["view_graph"])
             if graph.added:
                 log.info("view graph: added %d viewpoints to connect it", len(graph.added))
             if repair and not graph.connected:
                 warnings.append(f"the view graph is not connected: {graph.note}")
-            record["times_s"]["view_graph"] = round(time.perf_counter() - t, 4)
+            record["times_s"]["view_graph"] = round(steps.wall_s["view_graph"], 4)
         record["count_final"] = int(len(rows))
-        result = problem.result(rows)
-        self.timings["cover"] += time.perf_counter() - start
-        return result, record, graph_record, warnings
-
-    def _timed(self, key: str, start: float) -> None:
-        self.timings[key] += time.perf_counter() - start
+        return problem.result(rows), record, graph_record, warnings
 
     def flyable(self, positions: np.ndarray, directions: np.ndarray, extent: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:
         """The candidates (M, 3) a flight reaches, moved or dropped
         (:meth:`vpsim.plan.flyable.FlightSpace.keep`); the airspace is made at the first call,
         over the box of ``extent`` (K, 3) m, which must hold every candidate of the plan."""
-        start = time.perf_counter()
-        if self._flight is None:
-            self._flight = FlightSpace.around(self.target, extent, self.settings)
-        kept = self._flight.keep(positions, directions)
-        self._timed("flyability", start)
-        return kept
+        with self.times.step("flyability"):
+            if self._flight is None:
+                self._flight = FlightSpace.around(self.target, extent, self.settings)
+            return self._flight.keep(positions, directions)
 
     # -- methods --------------------------------------------------------------------------
     def run(self) -> PlanResult:
@@ -258,9 +254,8 @@ class Planner:
         """The paper's iterative two-step method (Fig. 2, Algorithms 1-3, Section III-D)."""
         s = self.settings
         rng = np.random.default_rng(s.seed)
-        start = time.perf_counter()
-        space = self.space
-        self._timed("candidates", start)
+        with self.times.step("candidates"):
+            space = self.space
         extent = space.origin + space.pitch * np.array([space.voxels.min(axis=0),
                                                         space.voxels.max(axis=0) + 1])
         radius = s.attraction_radius_m or s.fod_max_m
@@ -278,11 +273,10 @@ class Planner:
                     log.info("iteration %d: every patch is seen by >= %d candidates; stopping",
                              iteration + 1, threshold)
                     break
-            start = time.perf_counter()
-            positions = self._positions(space, attract if iteration else None, rng)
-            directions = potential_directions(positions, self.patches.centroids[attract],
-                                              radius, s.direction_noise, rng)
-            self._timed("candidates", start)
+            with self.times.step("candidates"):
+                positions = self._positions(space, attract if iteration else None, rng)
+                directions = potential_directions(positions, self.patches.centroids[attract],
+                                                  radius, s.direction_noise, rng)
             positions, directions = self.flyable(positions, directions, extent)
             candidates.extend(positions, directions, iteration)
             matrix = sp.vstack([matrix, self.visibility(positions, directions)], format="csr")
@@ -318,13 +312,12 @@ class Planner:
     def offset(self) -> PlanResult:
         """Offset baseline: a viewpoint along each patch normal at the offset distance."""
         s = self.settings
-        start = time.perf_counter()
-        distance = s.offset_distance_m or 0.5 * (s.fod_min_m + s.fod_max_m)
-        positions = self.patches.centroids + distance * self.patches.normals
-        directions = -self.patches.normals
-        keep = feasible(self.solid, positions, s.fod_min_m, s.fod_max_m, s.min_altitude_m,
-                        self.space)
-        self._timed("candidates", start)
+        with self.times.step("candidates"):
+            distance = s.offset_distance_m or 0.5 * (s.fod_min_m + s.fod_max_m)
+            positions = self.patches.centroids + distance * self.patches.normals
+            directions = -self.patches.normals
+            keep = feasible(self.solid, positions, s.fod_min_m, s.fod_max_m,
+                            s.min_altitude_m, self.space)
         return self._single_round(positions[keep], directions[keep],
                                   {"offset_distance_m": distance,
                                    "infeasible_dropped": int((~keep).sum())})
@@ -337,17 +330,16 @@ class Planner:
         tightest sphere from which no part of the target is too close to see.
         """
         s = self.settings
-        start = time.perf_counter()
-        centre = self.target.bounds.mean(axis=0)
-        enclosing = float(np.linalg.norm(self.target.vertices - centre, axis=1).max())
-        radius = s.sphere_radius_m or enclosing + s.fod_min_m
-        count = s.sphere_count or len(self.patches)
-        positions = centre + radius * fibonacci_sphere(count)
-        keep = (positions[:, 2] >= s.min_altitude_m) & (positions[:, 2] > 0)
-        positions = positions[keep]
-        directions = centre - positions
-        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-        self._timed("candidates", start)
+        with self.times.step("candidates"):
+            centre = self.target.bounds.mean(axis=0)
+            enclosing = float(np.linalg.norm(self.target.vertices - centre, axis=1).max())
+            radius = s.sphere_radius_m or enclosing + s.fod_min_m
+            count = s.sphere_count or len(self.patches)
+            positions = centre + radius * fibonacci_sphere(count)
+            keep = (positions[:, 2] >= s.min_altitude_m) & (positions[:, 2] > 0)
+            positions = positions[keep]
+            directions = centre - positions
+            directions /= np.linalg.norm(directions, axis=1, keepdims=True)
         return self._single_round(positions, directions,
                                   {"sphere_radius_m": radius, "sphere_centre": centre,
                                    "below_min_altitude_dropped": int((~keep).sum())})
@@ -382,8 +374,8 @@ class Planner:
                                f"{paired}")
         for text in warnings:
             log.warning(text)
-        return PlanResult(candidates, matrix, result, dict(self.timings), history, warnings,
-                          extra, graph)
+        return PlanResult(candidates, matrix, result, self.times, history, warnings, extra,
+                          graph)
 
 
 def fibonacci_sphere(count: int) -> np.ndarray:
@@ -417,10 +409,9 @@ def run_plan(scene_dir: Path, out_dir: Path, camera: CameraSettings,
         return plan_path
     intrinsics = Intrinsics.from_settings(camera)
     patches = PatchArrays.from_corners(scene.patch_corners)
-    start = time.perf_counter()
     planner = Planner(scene.target, patches, intrinsics, settings)
     result = planner.run()
-    result.timings_s["total"] = time.perf_counter() - start
+    result.times.total()
     write_plan(out_dir, scene, intrinsics, settings, result, input_hash)
     return plan_path
 
@@ -454,7 +445,7 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
     def rel(path: Path) -> str:
         return artifacts.relative_path(path, out_dir)
 
-    timings = {k: round(v, 4) for k, v in result.timings_s.items()}
+    timings = {k: round(v, 4) for k, v in result.times.wall_s.items()}
     plan = {
         "method": settings.method,
         "gamma": settings.gamma,
@@ -497,9 +488,10 @@ def write_plan(out_dir: Path, scene, intrinsics: Intrinsics, settings: PlanSetti
         "details": result.details,
         "view_graph": graph,
         "timings_s": timings,
+        "cpu_s": {k: round(v, 4) for k, v in result.times.cpu_s.items()},
         "visibility_pairs": pairs,
-        "visibility_pairs_per_s": pairs / result.timings_s["visibility"]
-        if result.timings_s["visibility"] > 0 else None,
+        "visibility_pairs_per_s": pairs / result.times.wall_s["visibility"]
+        if result.times.wall_s["visibility"] > 0 else None,
         "warnings": result.warnings,
         "settings": dataclasses.asdict(asked),
         "viewpoints": viewpoints,

@@ -7,7 +7,6 @@ SfM's own (its reprojection error at the scene's depth, :func:`inlier_threshold`
 from __future__ import annotations
 
 import logging
-import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,30 +38,28 @@ def align(run: Run, rec: Any) -> bool:
     there is none."""
     import pycolmap
 
-    t = time.perf_counter()
-    images = [rec.image(i) for i in sorted(rec.reg_image_ids())]
-    names = [image.name for image in images]
-    centres = _Centres(names, np.array([image.projection_center() for image in images]),
-                       np.array([run.by_name[n].position for n in names]))
-    focal = float(np.mean([rec.camera(i).mean_focal_length() for i in rec.cameras]))
-    max_error = inlier_threshold(
-        run.flight.gnss_noise_m, float(rec.compute_mean_reprojection_error()),
-        median_depth(rec) * robust_scale(centres.model, centres.telemetry), focal)
-    fit, method = _robust_fit(run, rec, centres, max_error)
-    if fit is None:
-        run.timings["alignment"] = time.perf_counter() - t
-        run.summary.alignment = {"method": method, "target": "telemetry",
-                                    "max_error_m": max_error, "failed": True}
-        return False
-    inliers = _residuals(fit, centres) <= max_error
-    if np.isfinite(run.flight.attitude_noise_deg) and inliers.sum() >= 3:
-        method += " refined with the telemetry attitudes"
-        model_rotations = np.array([image.cam_from_world().rotation.matrix() for image, ok
-                                    in zip(images, inliers, strict=True) if ok])
-        fit = _refined(run, fit, centres, inliers, model_rotations)
-    scale, rotation, translation = fit
-    rec.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(rotation), translation[:, None]))
-    run.timings["alignment"] = time.perf_counter() - t
+    with run.times.step("alignment"):
+        images = [rec.image(i) for i in sorted(rec.reg_image_ids())]
+        names = [image.name for image in images]
+        centres = _Centres(names, np.array([image.projection_center() for image in images]),
+                           np.array([run.by_name[n].position for n in names]))
+        focal = float(np.mean([rec.camera(i).mean_focal_length() for i in rec.cameras]))
+        max_error = inlier_threshold(
+            run.flight.gnss_noise_m, float(rec.compute_mean_reprojection_error()),
+            median_depth(rec) * robust_scale(centres.model, centres.telemetry), focal)
+        fit, method = _robust_fit(run, rec, centres, max_error)
+        if fit is None:
+            run.summary.alignment = {"method": method, "target": "telemetry",
+                                        "max_error_m": max_error, "failed": True}
+            return False
+        inliers = _residuals(fit, centres) <= max_error
+        if np.isfinite(run.flight.attitude_noise_deg) and inliers.sum() >= 3:
+            method += " refined with the telemetry attitudes"
+            model_rotations = np.array([image.cam_from_world().rotation.matrix() for image, ok
+                                        in zip(images, inliers, strict=True) if ok])
+            fit = _refined(run, fit, centres, inliers, model_rotations)
+        scale, rotation, translation = fit
+        rec.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(rotation), translation[:, None]))
     run.summary.alignment = _alignment_record(run, fit, method, centres, max_error)
     return True
 

@@ -20,7 +20,9 @@ pycolmap has CUDA), so the CPU path (:func:`dense_cpu`) is pairwise rectified st
 The images are matched at a working scale no finer than the fused cloud keeps (a pixel at the
 scene's median depth a quarter of the fusion voxel, :func:`footprint_focal`), at most
 ``dense_max_image_size`` wide: a small target's images stay whole, a building's seen from tens
-of metres shrink, and the matching time with them.
+of metres shrink, and the matching time with them. Steps 2 and 4 run a view per worker thread
+on every usable core (OpenCV and numpy release the GIL), the results taken in the views' order,
+so the cloud is the same however many threads there are.
 
 Conventions: OpenCV pixels (centre of the top-left pixel at (0, 0)) inside this module; COLMAP's
 principal point is 0.5 px larger and is converted on the way in. Poses are COLMAP's
@@ -31,7 +33,8 @@ from __future__ import annotations
 
 import logging
 import os
-import warnings
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,6 +45,7 @@ import pycolmap
 from vpsim.core.camera import camera_centre
 from vpsim.core.progress import progress
 from vpsim.core.settings import ReconSettings
+from vpsim.core.timing import StepTimes
 from vpsim.recon.model import median_depth
 
 log = logging.getLogger(__name__)
@@ -459,15 +463,25 @@ def _reference_depth(ref: _View, R_view: np.ndarray, rect: _Rectification,
 def _merge(stack: list[np.ndarray]) -> np.ndarray:
     """Median of the consistent pairwise depths of one reference view."""
     D = np.stack(stack)
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels
-        med = np.nanmedian(D, axis=0)
+    med = _nan_median(D)
+    with np.errstate(invalid="ignore"):  # NaN compares False: not agreeing
         agree = np.abs(D - med) <= MERGE_TOLERANCE * med
-        n_valid = np.sum(np.isfinite(D), axis=0)
-        n_agree = np.sum(agree, axis=0)
-        out = np.where(agree, D, 0.0).sum(0) / np.maximum(n_agree, 1)
+    n_valid = np.sum(np.isfinite(D), axis=0)
+    n_agree = np.sum(agree, axis=0)
+    out = np.where(agree, D, 0.0).sum(0) / np.maximum(n_agree, 1)
     keep = (n_agree >= 1) & ((n_valid == 1) | (n_agree >= 2))
     return np.where(keep, out, np.nan).astype(np.float32)
+
+
+def _nan_median(D: np.ndarray) -> np.ndarray:
+    """The median over axis 0 of ``D`` (K, H, W) ignoring NaN (NaN where all are): numpy's
+    nanmedian without its warnings (which are not thread-safe to silence) and its masked
+    arrays."""
+    n = np.sum(np.isfinite(D), axis=0)
+    ordered = np.sort(D, axis=0)  # NaN last
+    lo = np.take_along_axis(ordered, np.maximum(n - 1, 0)[None] // 2, axis=0)[0]
+    hi = np.take_along_axis(ordered, (n // 2)[None], axis=0)[0] if len(D) > 1 else lo
+    return np.where(n > 0, 0.5 * (lo + hi), np.nan).astype(D.dtype)
 
 
 def _sample(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -493,8 +507,8 @@ def _save_depth(path: Path, depth: np.ndarray) -> None:
 
 
 def dense_cpu(reconstruction: pycolmap.Reconstruction, image_dir: Path,
-              mask_paths: dict[str, Path] | None, out_dir: Path,
-              settings: ReconSettings) -> tuple[np.ndarray, np.ndarray] | None:
+              mask_paths: dict[str, Path] | None, out_dir: Path, settings: ReconSettings,
+              times: StepTimes | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """Multi-view stereo on the CPU.
 
     Returns (points (N, 3) float64 world metres, colours (N, 3) uint8 RGB), or None when nothing
@@ -502,8 +516,10 @@ def dense_cpu(reconstruction: pycolmap.Reconstruction, image_dir: Path,
     ``image_dir / image.name`` is each registered image's file; ``mask_paths`` maps image names
     to mask PNGs (non-zero = target) or is None. The fused depth map of every reference view
     is written to ``out_dir/depth/<image stem>.npy`` (float32 metres along the camera's z axis at
-    the working resolution, 0 = unknown); the folder may be deleted afterwards.
+    the working resolution, 0 = unknown); the folder may be deleted afterwards. ``times``
+    gets the sub-steps "dense.views", "dense.depth_maps" and "dense.fusion".
     """
+    times = times or StepTimes()
     rec = reconstruction
     if rec.num_reg_images() < 2:
         log.warning("dense: %d registered image(s), nothing to densify", rec.num_reg_images())
@@ -517,12 +533,13 @@ def dense_cpu(reconstruction: pycolmap.Reconstruction, image_dir: Path,
         return None
     lo, hi = np.percentile(xyz, [1, 99], axis=0)
     voxel = VOXEL_FRACTION * float(np.linalg.norm(hi - lo))
-    views = _load_views(rec, Path(image_dir), mask_paths, settings, point_index,
-                        footprint_focal(rec, voxel))
-    if len(views) < 2:
-        return None
-    log.info("dense: %d views at %d x %d px", len(views), *views[0].size)
-    neighbours = _select_neighbours(views, xyz)
+    with times.step("dense.views"):
+        views = _load_views(rec, Path(image_dir), mask_paths, settings, point_index,
+                            footprint_focal(rec, voxel))
+        if len(views) < 2:
+            return None
+        log.info("dense: %d views at %d x %d px", len(views), *views[0].size)
+        neighbours = _select_neighbours(views, xyz)
     depth_dir = Path(out_dir) / "depth"
     depth_dir.mkdir(parents=True, exist_ok=True)
 
@@ -535,10 +552,13 @@ def dense_cpu(reconstruction: pycolmap.Reconstruction, image_dir: Path,
         _save_depth(depth_dir / (Path(views[i].name).stem + ".npy"), merged)
         return merged
 
-    depths = [work(i) for i in _ticking(range(len(views)), "dense stereo")]
-    grid = _VoxelGrid(voxel)
-    _fuse(views, depths, grid)
-    fused = grid.points()
+    with times.step("dense.depth_maps"), ThreadPoolExecutor(worker_count()) as pool:
+        depths = list(_ticking(pool.map(work, range(len(views))), len(views),
+                               "dense stereo"))
+    with times.step("dense.fusion"):
+        grid = _VoxelGrid(voxel)
+        _fuse(views, depths, grid)
+        fused = grid.points()
     if fused is None:
         log.warning("dense: no depth survived the consistency checks")
         return None
@@ -550,7 +570,8 @@ def dense_cpu(reconstruction: pycolmap.Reconstruction, image_dir: Path,
 def _fuse(views: list[_View], depths: list[np.ndarray | None], grid: _VoxelGrid,
           min_consistent: int = MIN_CONSISTENT) -> None:
     """Multi-view geometric consistency: the world points and RGB colours each reference
-    view keeps, added to ``grid`` view by view (its ray grid released once fused)."""
+    view keeps, added to ``grid`` view by view, in the views' order (the views checked on
+    worker threads; a view's ray grid released once fused)."""
     n = len(views)
     overlap = np.zeros((n, n))
     sets = [set(v.point_ids.tolist()) for v in views]
@@ -558,51 +579,74 @@ def _fuse(views: list[_View], depths: list[np.ndarray | None], grid: _VoxelGrid,
         for j in range(n):
             if i != j:
                 overlap[i, j] = len(sets[i] & sets[j])
-    for i, ref in enumerate(_ticking(views, "dense fusion")):
-        D = depths[i]
-        if D is None:
-            continue
-        rows, cols = np.nonzero(np.isfinite(D))
-        if len(rows) == 0:
-            continue
-        z = D[rows, cols].astype(np.float64)
-        ray = ref.ray_grid()[rows, cols].astype(np.float64)
-        Xc = np.concatenate([ray * z[:, None], z[:, None]], axis=1)
-        X = (Xc - ref.t) @ ref.R  # world
-        order = np.argsort(-overlap[i])
-        others = [j for j in order[:MAX_CHECK_VIEWS]
-                  if j != i and depths[j] is not None and overlap[i, j] >= MIN_SHARED]
-        if len(others) < min_consistent:
-            others = [j for j in order if j != i and depths[j] is not None][:MAX_CHECK_VIEWS]
-        count = np.zeros(len(X), np.int32)
-        acc = X.copy()
-        for j in others:
-            vj = views[j]
-            Xj = vj.to_cam(X)
-            front = Xj[:, 2] > 1e-6
-            uv = np.full((len(X), 2), -1.0)
-            uv[front] = vj.project(Xj[front])
-            dj = _sample(depths[j], uv)
-            agree = np.abs(dj - Xj[:, 2]) <= CHECK_TOLERANCE * Xj[:, 2]
-            if not agree.any():
-                continue
-            # the agreeing view's own point: its depth along its ray through the projection
-            scale = (dj[agree] / Xj[agree, 2])[:, None]
-            acc[agree] += (Xj[agree] * scale - vj.t) @ vj.R
-            count[agree] += 1
-        keep = count >= min_consistent
-        ref.rays = None  # (H, W, 2) float32 a view: not needed again
-        if keep.any():
-            grid.add(acc[keep] / (count[keep] + 1)[:, None],
-                     ref.image[rows[keep], cols[keep], ::-1])
+
+    def fuse_view(i: int) -> tuple[np.ndarray, np.ndarray] | None:
+        kept = _consistent_points(i, views, depths, overlap[i], min_consistent)
+        views[i].rays = None  # (H, W, 2) float32 a view: not needed again
+        return kept
+
+    with ThreadPoolExecutor(max_workers=worker_count()) as pool:
+        for kept in _ticking(pool.map(fuse_view, range(n)), n, "dense fusion"):
+            if kept is not None:
+                grid.add(*kept)
 
 
-def _ticking(items, desc: str):
-    """``items`` (a sized iterable of views), ticking a progress bar."""
-    with progress(len(items), desc, "view") as bar:
+def _consistent_points(i: int, views: list[_View], depths: list[np.ndarray | None],
+                       overlap: np.ndarray, min_consistent: int
+                       ) -> tuple[np.ndarray, np.ndarray] | None:
+    """View ``i``'s depth pixels that at least ``min_consistent`` other views' depths agree
+    with (``overlap`` (V,): the sparse points it shares with each view, which picks them): the
+    world points (K, 3) m, each averaged with the agreeing views' own, and their RGB colours
+    (K, 3) uint8; None when there are none."""
+    ref, D = views[i], depths[i]
+    if D is None:
+        return None
+    rows, cols = np.nonzero(np.isfinite(D))
+    if len(rows) == 0:
+        return None
+    z = D[rows, cols].astype(np.float64)
+    ray = ref.ray_grid()[rows, cols].astype(np.float64)
+    Xc = np.concatenate([ray * z[:, None], z[:, None]], axis=1)
+    X = (Xc - ref.t) @ ref.R  # world
+    order = np.argsort(-overlap)
+    others = [j for j in order[:MAX_CHECK_VIEWS]
+              if j != i and depths[j] is not None and overlap[j] >= MIN_SHARED]
+    if len(others) < min_consistent:
+        others = [j for j in order if j != i and depths[j] is not None][:MAX_CHECK_VIEWS]
+    count = np.zeros(len(X), np.int32)
+    acc = X.copy()
+    for j in others:
+        vj = views[j]
+        Xj = vj.to_cam(X)
+        front = Xj[:, 2] > 1e-6
+        uv = np.full((len(X), 2), -1.0)
+        uv[front] = vj.project(Xj[front])
+        dj = _sample(depths[j], uv)
+        agree = np.abs(dj - Xj[:, 2]) <= CHECK_TOLERANCE * Xj[:, 2]
+        if not agree.any():
+            continue
+        # the agreeing view's own point: its depth along its ray through the projection
+        scale = (dj[agree] / Xj[agree, 2])[:, None]
+        acc[agree] += (Xj[agree] * scale - vj.t) @ vj.R
+        count[agree] += 1
+    keep = count >= min_consistent
+    if not keep.any():
+        return None
+    return acc[keep] / (count[keep] + 1)[:, None], ref.image[rows[keep], cols[keep], ::-1]
+
+
+def _ticking(items: Iterable, total: int, desc: str) -> Iterator:
+    """``items`` (``total`` of them, one per view), ticking a progress bar."""
+    with progress(total, desc, "view") as bar:
         for item in items:
             yield item
             bar.update(1)
+
+
+def worker_count() -> int:
+    """Threads for the per-view work: the cores this process may use."""
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+               else os.cpu_count() or 1)
 
 
 class _VoxelGrid:
@@ -643,9 +687,9 @@ def _reduce(keys: np.ndarray, xyz: np.ndarray, col: np.ndarray, count: np.ndarra
     """Sums of ``xyz`` (N, 3), ``col`` (N, 3) and ``count`` (N,) per distinct key (N,)."""
     unique, inverse = np.unique(keys, return_inverse=True)
     inverse = inverse.ravel()
-    out_xyz = np.zeros((len(unique), 3))
-    out_col = np.zeros((len(unique), 3))
-    np.add.at(out_xyz, inverse, xyz)
-    np.add.at(out_col, inverse, col)
-    return unique, out_xyz, out_col, np.bincount(inverse, weights=count,
-                                                 minlength=len(unique))
+
+    def sums(values: np.ndarray) -> np.ndarray:  # (N,) -> per key (K,)
+        return np.bincount(inverse, weights=values, minlength=len(unique))
+
+    return (unique, np.stack([sums(xyz[:, k]) for k in range(3)], axis=1),
+            np.stack([sums(col[:, k]) for k in range(3)], axis=1), sums(count))

@@ -13,6 +13,7 @@ import numpy as np
 import pycolmap
 
 from vpsim.core.settings import ReconSettings
+from vpsim.core.timing import StepTimes
 from vpsim.recon.model import model_points
 from vpsim.recon.mvs import camera_intrinsics
 
@@ -21,7 +22,8 @@ log = logging.getLogger(__name__)
 
 def dense_cuda(reconstruction: pycolmap.Reconstruction, image_dir: Path,
                mask_paths: dict[str, Path] | None, out_dir: Path,
-               settings: ReconSettings) -> tuple[np.ndarray, np.ndarray] | None:
+               settings: ReconSettings, times: StepTimes | None = None
+               ) -> tuple[np.ndarray, np.ndarray] | None:
     """COLMAP's own multi-view stereo (pycolmap built with CUDA): undistortion, PatchMatch
     stereo with the geometric consistency pass, then stereo fusion; fused points outside every
     view's target mask are dropped when masks are given.
@@ -30,8 +32,10 @@ def dense_cuda(reconstruction: pycolmap.Reconstruction, image_dir: Path,
     ValueError ("requires CUDA or HIP"); the reconstruct stage records that under summary.json's
     dense error and keeps the sparse points. The undistorted images, depth and normal maps live
     in a temporary folder ``out_dir/.mvs.XXXX.part``, removed however this ends (a killed run's
-    by the next ``vpsim run``).
+    by the next ``vpsim run``). ``times`` gets the sub-steps "dense.views" (undistortion),
+    "dense.depth_maps" (PatchMatch) and "dense.fusion".
     """
+    times = times or StepTimes()
     rec = reconstruction
     if rec.num_reg_images() < 2:
         return None
@@ -42,16 +46,20 @@ def dense_cuda(reconstruction: pycolmap.Reconstruction, image_dir: Path,
         rec.write(str(sparse))
         dense_dir = work / "dense"
         names = [rec.image(i).name for i in sorted(rec.reg_image_ids())]
-        pycolmap.undistort_images(dense_dir, sparse, Path(image_dir), image_names=names)
+        with times.step("dense.views"):
+            pycolmap.undistort_images(dense_dir, sparse, Path(image_dir), image_names=names)
         log.debug("dense (CUDA): %d views undistorted", len(list((dense_dir / "images")
                                                                 .glob("*"))))
         options = pycolmap.PatchMatchOptions()
         options.max_image_size = settings.dense_max_image_size
         options.geom_consistency = True
-        pycolmap.patch_match_stereo(dense_dir, options=options)
+        with times.step("dense.depth_maps"):
+            pycolmap.patch_match_stereo(dense_dir, options=options)
         fusion = pycolmap.StereoFusionOptions()
         fusion.max_image_size = settings.dense_max_image_size
-        fused = pycolmap.stereo_fusion(dense_dir / "fused.ply", dense_dir, options=fusion)
+        with times.step("dense.fusion"):
+            fused = pycolmap.stereo_fusion(dense_dir / "fused.ply", dense_dir,
+                                           options=fusion)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     xyz, rgb = model_points(fused)

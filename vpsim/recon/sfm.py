@@ -16,7 +16,6 @@ import os
 import re
 import shutil
 import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, BinaryIO
@@ -25,6 +24,7 @@ import numpy as np
 
 from vpsim.core import artifacts
 from vpsim.core.progress import progress
+from vpsim.recon.overlap import predicted_pairs
 from vpsim.recon.run import Run
 
 if TYPE_CHECKING:
@@ -48,25 +48,25 @@ def extract(run: Run) -> None:
     flight = run.flight
     log.info("extraction: SIFT features of %d images (up to %d each)",
              len(flight.images), run.settings.max_features)
-    t = time.perf_counter()
-    options = pycolmap.FeatureExtractionOptions()
-    options.sift.max_num_features = run.settings.max_features
-    with (run.colmap_log(), progress(len(flight.images), "extraction", "image") as bar,
-          _log_progress(run.log_path, EXTRACTED_LINE, bar)):
-        pycolmap.extract_features(run.db_path, flight.image_dir,
-                                  image_names=[im.name for im in flight.images],
-                                  camera_mode=pycolmap.CameraMode.SINGLE,
-                                  reader_options=_camera_options(run),
-                                  extraction_options=options)
-    with pycolmap.Database.open(run.db_path) as db:
-        n_keypoints = db.num_keypoints()
-        n_db = db.num_images()
-    if n_db != len(flight.images):
-        log.warning("COLMAP read %d of %d images (see %s)", n_db, len(flight.images),
-                    run.log_path)
-    run.timings["extraction"] = time.perf_counter() - t
+    with run.times.step("extraction"):
+        options = pycolmap.FeatureExtractionOptions()
+        options.sift.max_num_features = run.settings.max_features
+        options.sift.first_octave = -1 if run.settings.sift_upsampling else 0
+        with (run.colmap_log(), progress(len(flight.images), "extraction", "image") as bar,
+              _log_progress(run.log_path, EXTRACTED_LINE, bar)):
+            pycolmap.extract_features(run.db_path, flight.image_dir,
+                                      image_names=[im.name for im in flight.images],
+                                      camera_mode=pycolmap.CameraMode.SINGLE,
+                                      reader_options=_camera_options(run),
+                                      extraction_options=options)
+        with pycolmap.Database.open(run.db_path) as db:
+            n_keypoints = db.num_keypoints()
+            n_db = db.num_images()
+        if n_db != len(flight.images):
+            log.warning("COLMAP read %d of %d images (see %s)", n_db, len(flight.images),
+                        run.log_path)
     run.summary.n_keypoints = n_keypoints
-    log.info("extraction: %d keypoints in %.1f s", n_keypoints, run.timings["extraction"])
+    log.info("extraction: %d keypoints in %.1f s", n_keypoints, run.times.wall_s["extraction"])
 
 
 def _camera_options(run: Run) -> Any:
@@ -100,26 +100,35 @@ def match(run: Run) -> None:
     names = [im.name for im in run.flight.images]
     lines = [f"{names[i]} {names[j]}\n" for i, j in pairs]
     artifacts.write_bytes(run.out / "pairs.txt", "".join(lines).encode("utf-8"))
-    t = time.perf_counter()
-    _match_in_chunks(run, lines)
-    with pycolmap.Database.open(run.db_path) as db:
-        # pairs with a geometrically verified relation (num_verified_image_pairs also
-        # counts the pairs COLMAP recorded as degenerate, with no inliers)
-        verified = int(np.count_nonzero(db.read_two_view_geometry_num_inliers()[1]))
-    run.timings["matching"] = time.perf_counter() - t
+    with run.times.step("matching"):
+        _match_in_chunks(run, lines)
+        with pycolmap.Database.open(run.db_path) as db:
+            # pairs with a geometrically verified relation (num_verified_image_pairs also
+            # counts the pairs COLMAP recorded as degenerate, with no inliers)
+            verified = int(np.count_nonzero(db.read_two_view_geometry_num_inliers()[1]))
     run.summary.matching = {"method": method, "n_pairs": len(pairs),
                                "n_verified_pairs": verified}
     log.info("matching: %d of %d pairs verified in %.1f s", verified, len(pairs),
-             run.timings["matching"])
+             run.times.wall_s["matching"])
 
 
 def _image_pairs(run: Run) -> tuple[str, list[tuple[int, int]]]:
-    """The matching method ("exhaustive" or "spatial", resolving "auto") and its image pairs
-    (i < j, indices into the flight's images)."""
+    """The matching method ("overlap", "exhaustive" or "spatial", resolving "auto") and its
+    image pairs (i < j, indices into the flight's images). "auto": up to exhaustive_max
+    images the pairs that can overlap (vpsim.recon.overlap) where the flight's target is
+    known, else all of them; beyond, the spatial pairs."""
     s, n = run.settings, len(run.flight.images)
     method = s.matching
     if method == "auto":
-        method = "exhaustive" if n <= s.exhaustive_max else "spatial"
+        method = "overlap" if n <= s.exhaustive_max else "spatial"
+    if method == "overlap":
+        pairs = predicted_pairs(run.flight)
+        if pairs is not None:
+            log.info("matching: the %d of %d pairs that can overlap (the target seen from "
+                     "the telemetry poses)", len(pairs), n * (n - 1) // 2)
+            return method, pairs
+        log.info("matching: the flight's target is not known; all pairs instead")
+        method = "exhaustive"
     if method == "exhaustive":
         pairs = list(itertools.combinations(range(n), 2))
         log.info("matching: exhaustive, %d pairs", len(pairs))
@@ -174,31 +183,30 @@ def map_images(run: Run) -> Any:
     import pycolmap
 
     log.info("mapping: incremental SfM")
-    t = time.perf_counter()
-    work = run.out / ".mapping"
-    shutil.rmtree(work, ignore_errors=True)
-    work.mkdir()
-    n = len(run.flight.images)
-    try:
-        with run.colmap_log(), progress(n, "mapping", "image") as bar:
-            def registered(k: int) -> None:  # within n, should a later model start again
-                bar.update(max(0, min(k, n - bar.n)))
-
-            models = pycolmap.incremental_mapping(
-                run.db_path, run.flight.image_dir, work, options=_mapping_options(run),
-                initial_image_pair_callback=lambda: registered(2),
-                next_image_callback=lambda: registered(1))
-    finally:
+    with run.times.step("mapping"):
+        work = run.out / ".mapping"
         shutil.rmtree(work, ignore_errors=True)
-    run.timings["mapping"] = time.perf_counter() - t
+        work.mkdir()
+        n = len(run.flight.images)
+        try:
+            with run.colmap_log(), progress(n, "mapping", "image") as bar:
+                def registered(k: int) -> None:  # within n, should a later model start again
+                    bar.update(max(0, min(k, n - bar.n)))
+
+                models = pycolmap.incremental_mapping(
+                    run.db_path, run.flight.image_dir, work, options=_mapping_options(run),
+                    initial_image_pair_callback=lambda: registered(2),
+                    next_image_callback=lambda: registered(1))
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
     sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
     run.summary.models = sizes
     if not models:
-        log.warning("mapping: no model in %.1f s", run.timings["mapping"])
+        log.warning("mapping: no model in %.1f s", run.times.wall_s["mapping"])
         return None
     rec = max(models.values(), key=lambda m: (m.num_reg_images(), m.num_points3D()))
     log.info("mapping: %d model(s) %s, the largest with %d of %d images, in %.1f s",
-             len(sizes), sizes, rec.num_reg_images(), n, run.timings["mapping"])
+             len(sizes), sizes, rec.num_reg_images(), n, run.times.wall_s["mapping"])
     return rec
 
 
@@ -226,25 +234,24 @@ def triangulate(run: Run) -> Any:
     import pycolmap
 
     log.info("mapping: triangulation from the telemetry poses (no pose refinement)")
-    t = time.perf_counter()
-    rec = _model_at_telemetry_poses(run)
-    work = run.out / ".triangulation"
-    shutil.rmtree(work, ignore_errors=True)
-    work.mkdir()
-    try:
-        with run.colmap_log():
-            rec = pycolmap.triangulate_points(rec, run.db_path, run.flight.image_dir,
-                                              work, clear_points=True,
-                                              options=_mapping_options(run),
-                                              refine_intrinsics=False)
-    finally:
+    with run.times.step("mapping"):
+        rec = _model_at_telemetry_poses(run)
+        work = run.out / ".triangulation"
         shutil.rmtree(work, ignore_errors=True)
-    run.timings["mapping"] = time.perf_counter() - t
+        work.mkdir()
+        try:
+            with run.colmap_log():
+                rec = pycolmap.triangulate_points(rec, run.db_path, run.flight.image_dir,
+                                                  work, clear_points=True,
+                                                  options=_mapping_options(run),
+                                                  refine_intrinsics=False)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
     run.summary.models = [rec.num_reg_images()]
     run.summary.alignment = {"method": "none: the model is built at the telemetry "
                                           "poses (world frame)", "target": "telemetry"}
     log.info("mapping: %d points triangulated in %.1f s", rec.num_points3D(),
-             run.timings["mapping"])
+             run.times.wall_s["mapping"])
     return rec
 
 

@@ -21,7 +21,6 @@ import dataclasses
 import logging
 import os
 import shutil
-import time
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -39,7 +38,7 @@ from vpsim.recon.run import DenseFn, Run
 
 log = logging.getLogger(__name__)
 
-RECON_ALGORITHM_VERSION = 2
+RECON_ALGORITHM_VERSION = 3
 OUTPUTS = ("database.db", "pairs.txt", "sparse", "sparse.ply", "points.ply")  # in "outputs"
 #: removed before a run: what a run writes, bar the model and points
 STALE = ("database.db", "database.db-wal", "database.db-shm", "summary.json", "pairs.txt",
@@ -118,8 +117,8 @@ def dense_backend(settings: ReconSettings) -> tuple[ReconSettings, DenseFn | Non
 
 # -- the run ------------------------------------------------------------------------------
 def _new_summary(run: Run, input_hash: str) -> ReconSummary:
-    """summary.json before the steps fill it: nothing registered yet (its "timings_s" is the
-    run's timings, filled as the steps go)."""
+    """summary.json before the steps fill it: nothing registered yet (its "timings_s" and
+    "cpu_s" are the run's step times, filled as the steps go)."""
     s, flight = run.settings, run.flight
     return ReconSummary(
         flight=artifacts.relative_path(flight.path.parent, run.out), mode=s.mode,
@@ -127,7 +126,8 @@ def _new_summary(run: Run, input_hash: str) -> ReconSummary:
         registered_names=[], unregistered_names=[im.name for im in flight.images],
         missing_images=list(flight.missing), n_points=0, models=[],
         dense={"method": "off" if s.dense == "off" else "none", "n_points": 0},
-        timings_s=run.timings, settings=dataclasses.asdict(s), input_hash=input_hash,
+        timings_s=run.times.wall_s, cpu_s=run.times.cpu_s,
+        settings=dataclasses.asdict(s), input_hash=input_hash,
         colmap_log=run.log_path.name)
 
 
@@ -147,13 +147,13 @@ def _reconstruct(run: Run) -> Path:
     sfm.match(run)
     rec = _sfm_model(run) if s.mode == "sfm" else _known_poses_model(run)
     _write_outputs(run, rec)
-    run.timings["total"] = time.perf_counter() - run.start
+    run.times.total()
     run.summary.outputs = artifacts.output_digests(
         run.out, [run.out / name for name in OUTPUTS if (run.out / name).exists()])
     path = run.summary.write(run.out / ReconSummary.FILE)
     log.info("reconstruction: %d of %d images registered, %d points, %.2f px; %.1f s",
              run.summary.registered, len(flight.images), run.summary.n_points,
-             run.summary.mean_reprojection_error_px or 0.0, run.timings["total"])
+             run.summary.mean_reprojection_error_px or 0.0, run.times.wall_s["total"])
     return path
 
 
@@ -184,7 +184,7 @@ def _fail(run: Run, reason: str) -> NoReturn:
     """Record ``reason`` in summary.json (the model and points removed) and raise
     ReconstructionFailed."""
     run.summary.failure = reason
-    run.timings["total"] = time.perf_counter() - run.start
+    run.times.total()
     for stale in ("sparse", "sparse.ply", "points.ply"):
         target = run.out / stale
         if target.is_dir():
@@ -231,15 +231,15 @@ def _densify(run: Run, rec: Any) -> tuple[np.ndarray, np.ndarray] | None:
     record = run.summary.dense
     record["method"] = _dense_method(run.dense, run.settings)
     log.info("dense: %s multi-view stereo", record["method"])
-    t = time.perf_counter()
-    masks = {im.name: im.mask for im in run.flight.images if im.mask is not None}
-    try:
-        result = run.dense(rec, run.flight.image_dir, masks, run.out, run.settings)
-    except Exception as exc:  # the sparse model stays usable
-        log.exception("dense stereo failed; points.ply holds the sparse points")
-        record["error"] = f"{type(exc).__name__}: {exc}"
-        result = None
-    run.timings["dense"] = time.perf_counter() - t
+    with run.times.step("dense"):
+        masks = {im.name: im.mask for im in run.flight.images if im.mask is not None}
+        try:
+            result = run.dense(rec, run.flight.image_dir, masks, run.out, run.settings,
+                               times=run.times)
+        except Exception as exc:  # the sparse model stays usable
+            log.exception("dense stereo failed; points.ply holds the sparse points")
+            record["error"] = f"{type(exc).__name__}: {exc}"
+            result = None
     dense = None
     if result is not None:
         points = np.asarray(result[0], np.float64).reshape(-1, 3)
@@ -247,7 +247,7 @@ def _densify(run: Run, rec: Any) -> tuple[np.ndarray, np.ndarray] | None:
         if len(points):
             dense = points, colours
     record["n_points"] = 0 if dense is None else len(dense[0])
-    log.info("dense: %d points in %.1f s", record["n_points"], run.timings["dense"])
+    log.info("dense: %d points in %.1f s", record["n_points"], run.times.wall_s["dense"])
     return dense
 
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import time
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -31,6 +30,7 @@ from vpsim.core.artifacts import (
 from vpsim.core.errors import InputError
 from vpsim.core.records import SceneRecord
 from vpsim.core.settings import SceneSettings
+from vpsim.core.timing import StepTimes
 from vpsim.scene import exterior, remesh, texture
 from vpsim.scene.loading import load_mesh, normalise, one_line, referenced_files
 from vpsim.scene.materials import Material
@@ -141,19 +141,14 @@ def build_scene(
     for owner, missing_name in references.missing:
         log.warning("%s: the file %s it refers to is missing; a procedural texture is used "
                     "instead", owner, missing_name)
-    timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    loaded = load_mesh(mesh_path)
-    world, transform, scale = normalise(loaded, settings, mesh_path)
-    timings["load_s"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    repaired, bounds, diagonal, ground = _repaired(world, mesh_path)
-    timings["repair_s"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    hidden, hidden_record = _hidden(repaired, ground, settings.patches, mesh_path)
-    timings["hidden_s"] = time.perf_counter() - t0
+    times = StepTimes()
+    with times.step("load"):
+        loaded = load_mesh(mesh_path)
+        world, transform, scale = normalise(loaded, settings, mesh_path)
+    with times.step("repair"):
+        repaired, bounds, diagonal, ground = _repaired(world, mesh_path)
+    with times.step("hidden"):
+        hidden, hidden_record = _hidden(repaired, ground, settings.patches, mesh_path)
     visible = repaired.without_faces(hidden.hidden)
     target = visible.mesh
     ground_all, ground = ground, ground[~hidden.hidden]
@@ -161,21 +156,22 @@ def build_scene(
         log.info("%d ground-contact faces are not part of the surface to cover",
                  int(np.count_nonzero(ground)))
 
-    t0 = time.perf_counter()
-    try:
-        result, patch_record = make_patches(repaired.mesh, ground_all, hidden.hidden,
-                                            settings.patches)
-    except InputError as exc:
-        raise InputError(exc.problem, mesh_path) from exc
-    patches = result.mesh()
-    timings["remesh_s"] = time.perf_counter() - t0
+    with times.step("remesh"):
+        try:
+            result, patch_record = make_patches(repaired.mesh, ground_all, hidden.hidden,
+                                                settings.patches)
+        except InputError as exc:
+            raise InputError(exc.problem, mesh_path) from exc
+        patches = result.mesh()
     n = len(patches.faces)
     misses = _patch_shortfalls(result, patch_record, settings.patches)
 
-    t0 = time.perf_counter()
-    render, render_note = _render_mesh(world, visible, result.edge_length, settings, diagonal)
-    timings["texture_s"] = time.perf_counter() - t0
-    preview = _write_meshes(out_dir, target, patches, render)
+    with times.step("texture"):
+        render, render_note = _render_mesh(world, visible, result.edge_length, settings,
+                                           diagonal)
+    with times.step("write"):
+        preview = _write_meshes(out_dir, target, patches, render)
+    times.total()
 
     info: dict[str, Any] = {
         "name": name or mesh_path.stem,
@@ -224,7 +220,8 @@ def build_scene(
             **render_note,
         },
         "preview": preview,
-        "timings_s": timings,
+        "timings_s": times.wall_s,
+        "cpu_s": times.cpu_s,
     }
     names = ["target.ply", "patches.ply", "render.obj", "render.mtl", "texture.png"]
     info["outputs"] = output_digests(out_dir, [out_dir / n for n in names + [preview] if n])
