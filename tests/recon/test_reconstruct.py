@@ -8,6 +8,7 @@ import json
 import shutil
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -27,12 +28,15 @@ from vpsim.recon.align import (
     robust_scale,
     umeyama,
 )
+from vpsim.recon.flight import load_flight
 from vpsim.recon.model import read_points_ply
+from vpsim.recon.run import Run
 from vpsim.recon.sfm import (
     CHUNK_FILE,
     EXTRACTED_LINE,
     MIN_CHUNK_PAIRS,
     _log_progress,
+    extract,
     spatial_pairs,
 )
 from vpsim.recon.stage import ReconstructionFailed, run_reconstruction
@@ -183,6 +187,16 @@ def test_matching_in_chunks_verifies_what_exhaustive_matching_does(sfm, tmp_path
     chunked, reference = _verified_pairs(out / "database.db"), _verified_pairs(exhaustive)
     assert chunked == reference and len(reference[1]) > N_VIEWS
     assert summary["matching"]["n_verified_pairs"] == len(reference[1])  # with inliers
+
+
+def test_sift_without_upsampling_finds_fewer_keypoints(sfm, flight, tmp_path):
+    """--no-sift-upsampling (first octave 0) extracts from the images as they are: fewer,
+    coarser features than COLMAP's default, which doubles each image first."""
+    upsampled = json.loads(sfm.read_text())["n_keypoints"]
+    run = Run(load_flight(flight), tmp_path, replace(SFM_SETTINGS, sift_upsampling=False),
+              None)
+    extract(run)
+    assert 0 < run.summary.n_keypoints < 0.8 * upsampled
 
 
 def _wait_for(bar: tqdm, n: int) -> int:
