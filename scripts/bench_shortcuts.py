@@ -3,6 +3,7 @@ the full pipeline (exhaustive matching, SIFT on images upsampled 2x: COLMAP's de
 with each shortcut, each evaluated against the ground truth.
 
     python scripts/bench_shortcuts.py [--work DIR] [--scenes statue statue-field]
+                                      [--variants full sift-native overlap both]
 
 Prints per scene and variant: registered images, matched / verified pairs, dense
 completeness, realised vs claimed coverage, median accuracy and the reconstruction's wall
@@ -15,6 +16,7 @@ completeness stays within 0.5 points and median accuracy within 10 % (issue 16).
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -23,24 +25,30 @@ from bench_common import vpsim_measured
 
 from vpsim.core.records import MetricsRecord, ReconSummary
 
-#: the variants: name -> `vpsim reconstruct` options
+#: the variants: name -> (what it is, `vpsim reconstruct` options); "full" runs first (the
+#: reference, and the pairs it verifies)
 VARIANTS = {
-    "full (exhaustive, upsampled SIFT)": ["--matching", "exhaustive", "--sift-upsampling"],
-    "SIFT at image resolution": ["--matching", "exhaustive", "--no-sift-upsampling"],
-    "overlap pairs": ["--matching", "overlap", "--sift-upsampling"],
-    "both (overlap pairs, SIFT at image resolution)": ["--matching", "overlap",
-                                                       "--no-sift-upsampling"],
+    "full": ("full (exhaustive, upsampled SIFT)",
+             ["--matching", "exhaustive", "--sift-upsampling"]),
+    "sift-native": ("SIFT at image resolution",
+                    ["--matching", "exhaustive", "--no-sift-upsampling"]),
+    "overlap": ("overlap pairs", ["--matching", "overlap", "--sift-upsampling"]),
+    "both": ("both (overlap pairs, SIFT at image resolution)",
+             ["--matching", "overlap", "--no-sift-upsampling"]),
 }
 
 
 def verified_pairs(database: Path) -> set[frozenset[str]]:
     """The image-name pairs with a geometrically verified relation (> 0 inliers) in a COLMAP
-    database."""
+    database (read from a copy: opening the database writes to it, and the reconstruction's
+    output digest would no longer match)."""
     import pycolmap
 
-    with pycolmap.Database.open(database) as db:
-        names = {image.image_id: image.name for image in db.read_all_images()}
-        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+    with tempfile.TemporaryDirectory() as tmp:
+        copy = Path(shutil.copy(database, Path(tmp) / database.name))
+        with pycolmap.Database.open(copy) as db:
+            names = {image.image_id: image.name for image in db.read_all_images()}
+            pair_ids, inliers = db.read_two_view_geometry_num_inliers()
     pairs = set()
     for pair_id, n in zip(pair_ids, inliers, strict=True):
         if n > 0:
@@ -58,6 +66,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, default=None)
     parser.add_argument("--scenes", nargs="+", default=["statue", "statue-field"])
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="vpsim-bench-shortcuts-"))
     for scene in args.scenes:
@@ -68,8 +77,9 @@ def main() -> int:
               "completeness | realised / claimed | accuracy (median) | reconstruct wall | "
               "extraction + matching | verified pairs lost |\n" + "|---" * 9 + "|", flush=True)
         exhaustive: set[frozenset[str]] = set()
-        for name, options in VARIANTS.items():
-            folder = work / scene / "".join(c if c.isalnum() else "-" for c in name)
+        for key in ["full", *(v for v in args.variants if v != "full")]:
+            name, options = VARIANTS[key]
+            folder = work / scene / key
             recon, out = folder / "recon", folder / "eval"
             measured = vpsim_measured("reconstruct", str(flight), "-o", str(recon),
                                       "--dense", "cpu", *options, check=False)

@@ -76,12 +76,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("target", nargs="?", default=None)
     parser.add_argument("--work", type=Path, default=None)
-    parser.add_argument("extra", nargs=argparse.REMAINDER,
-                        help="options passed on to vpsim run (after --)")
-    args = parser.parse_args()
+    args, extra = parser.parse_known_args()  # the rest: options passed on to vpsim run
     work = args.work or Path(tempfile.mkdtemp(prefix="vpsim-profile-"))
     run_dir = work / "run"
-    extra = [a for a in args.extra if a != "--"]
+    extra = [a for a in extra if a != "--"]
     target = [args.target] if args.target else []
     cpu_before = os.times()
     measured = vpsim_measured("run", *target, "-o", str(run_dir), *extra)

@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -47,3 +48,15 @@ def test_a_step_that_raises_is_still_timed():
         _burn(0.05)
         raise ValueError("boom")
     assert times.cpu_s["failing"] >= 0.04
+
+
+def test_a_thread_clock_counts_only_the_steps_own_thread():
+    """With cpu_clock=time.thread_time, a step that sleeps while another thread burns CPU
+    counts none of it (the process clock would count it all)."""
+    own, process = StepTimes(cpu_clock=time.thread_time), StepTimes()
+    burner = threading.Thread(target=_burn, args=(0.3,))
+    with own.step("waiting"), process.step("waiting"):
+        burner.start()
+        burner.join()
+    assert own.cpu_s["waiting"] < 0.05
+    assert process.cpu_s["waiting"] >= 0.25

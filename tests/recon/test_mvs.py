@@ -156,6 +156,40 @@ def test_each_view_of_a_pair_gets_its_depth_on_the_target(flight):
         assert np.median(dist) < 0.003 * diag
 
 
+def test_the_disparity_range_comes_from_the_sparse_points_on_the_target(flight):
+    """Each view's disparity range is taken from the sparse points it sees inside its target
+    mask (the only pixels whose depths are kept): points it sees beside the target (here
+    added behind it, outside its mask) do not widen it; without a mask, all of them count."""
+    import dataclasses
+
+    from vpsim.core.settings import ReconSettings as Settings
+    from vpsim.recon import mvs
+
+    work, mesh, captures = flight
+    rec = _reconstruction(captures, mesh)
+    ids = sorted(rec.point3D_ids())
+    xyz = np.array([rec.point3D(i).xyz for i in ids])
+    masks = {Path(c["image"]).name: work / "flight" / c["mask"] for c in captures["captures"]}
+    views = mvs._load_views(rec, work / "flight" / "images", masks, Settings(),
+                            {pid: k for k, pid in enumerate(ids)})
+    view = max(views, key=lambda v: len(v.point_ids))
+    assert view.mask is not None and len(view.point_ids) >= mvs.MIN_RANGE_POINTS
+    # 50 points off the target: pixels outside the mask, three times as far as the target
+    v, u = np.nonzero(~view.mask)
+    pick = np.random.default_rng(0).choice(len(u), 50, replace=False)
+    depth = 3.0 * float(np.median(view.to_cam(xyz[view.point_ids])[:, 2]))
+    rays = view.ray_grid()[v[pick], u[pick]]
+    cam = np.column_stack([rays, np.ones(len(pick))]) * depth
+    background = (cam - view.t) @ view.R
+    everything = np.vstack([xyz, background])
+    extra = np.arange(len(xyz), len(everything))
+    seeing_both = dataclasses.replace(view, point_ids=np.concatenate([view.point_ids, extra]))
+    chosen = mvs._target_point_ids(seeing_both, everything)
+    assert set(chosen) == set(view.point_ids)  # the target's, none of the background's
+    unmasked = dataclasses.replace(seeing_both, mask=None)
+    assert set(mvs._target_point_ids(unmasked, everything)) == set(seeing_both.point_ids)
+
+
 def test_working_scale_is_no_finer_than_the_fused_cloud_keeps(flight):
     """A box seen from 1-4 m keeps its images whole (a pixel there is far finer than a
     quarter voxel only at much larger focal lengths); a working focal length a quarter of

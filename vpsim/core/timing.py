@@ -12,7 +12,7 @@ from __future__ import annotations
 import contextlib
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 
 def cpu_seconds() -> float:
@@ -23,22 +23,27 @@ def cpu_seconds() -> float:
 
 class StepTimes:
     """The wall-clock (``wall_s``) and CPU (``cpu_s``) seconds of named steps; a step timed
-    more than once adds up. ``steps`` names the steps shown at 0.0 until they are timed."""
+    more than once adds up. ``steps`` names the steps shown at 0.0 until they are timed.
+    ``cpu_clock`` times the steps' CPU (default the whole process's, :func:`cpu_seconds`;
+    ``time.thread_time`` for steps run on several threads at once, each its own thread's);
+    ``total`` is always the process's."""
 
-    def __init__(self, steps: tuple[str, ...] = ()) -> None:
+    def __init__(self, steps: tuple[str, ...] = (),
+                 cpu_clock: Callable[[], float] | None = None) -> None:
         self.wall_s: dict[str, float] = dict.fromkeys(steps, 0.0)
         self.cpu_s: dict[str, float] = dict.fromkeys(steps, 0.0)
+        self._cpu_clock = cpu_clock or cpu_seconds
         self._start = (time.perf_counter(), cpu_seconds())
 
     @contextlib.contextmanager
     def step(self, name: str) -> Iterator[None]:
         """Time the block as step ``name`` (added to what it already had)."""
-        wall, cpu = time.perf_counter(), cpu_seconds()
+        wall, cpu = time.perf_counter(), self._cpu_clock()
         try:
             yield
         finally:
             self.wall_s[name] = self.wall_s.get(name, 0.0) + time.perf_counter() - wall
-            self.cpu_s[name] = self.cpu_s.get(name, 0.0) + cpu_seconds() - cpu
+            self.cpu_s[name] = self.cpu_s.get(name, 0.0) + self._cpu_clock() - cpu
 
     def total(self, name: str = "total") -> None:
         """Record the time since this object was made as step ``name``."""

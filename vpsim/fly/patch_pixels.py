@@ -56,7 +56,7 @@ class PatchPixels:
             return np.zeros((0, 2), dtype=np.int32)
         camera = rays[target].astype(np.float64) * depth_m[target][:, None]
         world = (camera - np.asarray(translation, dtype=np.float64)) @ np.asarray(rotation)
-        _, nearest = self.tree.query(world, k=min(CANDIDATES, len(self.owner)))
+        _, nearest = self.tree.query(world, k=min(CANDIDATES, len(self.owner)), workers=-1)
         candidates = self.owner[nearest.reshape(len(world), -1)]
         patch = candidates[:, 0].copy()
         mixed = np.flatnonzero(np.any(candidates != candidates[:, :1], axis=1))

@@ -16,9 +16,12 @@ import csv
 import dataclasses
 import io
 import logging
+import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -44,13 +47,19 @@ from vpsim.fly.sim.sensor import CameraMotion
 from vpsim.fly.tour import LoadedPlan, PlannedView, Tour, flight_limits, plan_tour
 from vpsim.fly.wind import Wind
 
+if TYPE_CHECKING:
+    from vpsim.fly.sim.render import Frame
+
 log = logging.getLogger(__name__)
 
 LANDING_HEIGHT_M = 0.15  # a flight ends hovering this low over the take-off point
 REST_HEIGHT_M = 0.05  # the body's centre over the ground, resting on its feet
 
 #: the steps timed in captures.json's summary "timings_s" and "cpu_s" (with "total")
+#: ("patches", "camera" and "write" run on the capture thread, beside the flight; each step's
+#: CPU seconds are its own thread's)
 CAPTURE_STEPS = ("tour", "render", "patches", "camera", "write")
+MAX_DEVELOPING = 2  # rendered frames waiting for or in the capture thread
 TELEMETRY_COLUMNS = ["time_s", "x", "y", "z", "roll_deg", "pitch_deg", "yaw_deg", "vx", "vy",
                      "vz", "gimbal_yaw_deg", "gimbal_roll_deg", "gimbal_pitch_deg",
                      "rotor1_rad_s", "rotor2_rad_s", "rotor3_rad_s", "rotor4_rad_s", "leg"]
@@ -102,7 +111,9 @@ class FlightSession:
         self.photometry = Photometry.of(settings.conditions)
         self.telemetry: list[list[float]] = []
         #: the captures' steps (wall and CPU s); "total": since the session began
-        self.times = StepTimes(CAPTURE_STEPS)
+        self.times = StepTimes(CAPTURE_STEPS, cpu_clock=time.thread_time)
+        self._developer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="capture")
+        self._developing: list[Future] = []  # the captures being developed, oldest first
         self.world = self.renderer = None
         self.rotors = np.zeros(4)
 
@@ -146,7 +157,8 @@ class FlightSession:
         self._log_row(self.world.state(), leg)
 
     def close(self) -> None:
-        """Release the renderer and the world (idempotent)."""
+        """Finish the captures under way, release the renderer and the world (idempotent)."""
+        self._developer.shutdown(wait=True)
         if self.world is not None:
             self.renderer.close()
             self.world.close()
@@ -281,40 +293,29 @@ class FlightSession:
         return self._settle
 
     def capture(self, view: PlannedView) -> Capture:
-        """Render the camera's view now as ``view``'s image and mask (images/, masks/), count
-        the patches it shows (patches/, vpsim.fly.patch_pixels) and return its captures.json
-        entry: planned, actual and noisy telemetry poses."""
+        """Render the camera's view now as ``view``'s image and return its captures.json
+        entry: planned, actual and noisy telemetry poses. What follows the rendering (the
+        patches it shows, vpsim.fly.patch_pixels; the camera's effects; images/, masks/,
+        patches/) runs on the session's capture thread while the flight goes on, fills the
+        entry's ``camera`` and is done by ``finish_captures``."""
         s = self.settings
         rotation, translation = self.world.camera_pose()
         velocity, angular = self.world.camera_twist()
         with self.times.step("render"):
             frame = self.renderer.render(self.plan.intrinsics, rotation, translation,
                                          self._distortion())
-        with self.times.step("patches"):
-            seen = self.patch_pixels.count(frame.depth_m, frame.mask, self.pixel_rays,
-                                           rotation, translation)
-        with self.times.step("camera"):
-            image, camera = self.photometry.develop(
-                frame.rgb, frame.depth_m, self.plan.intrinsics.matrix,
-                CameraMotion(velocity, angular), self.sensor_rng)
         stem = f"vp_{view.id:04d}"
         name = stem + self.photometry.suffix
-        patches = f"patches/{stem}.npy"
-        with self.times.step("write"):
-            artifacts.write_bytes(self.out_dir / "images" / name, image)
-            artifacts.write_bytes(self.out_dir / "masks" / f"{stem}.png",
-                                  png_bytes(frame.mask.astype(np.uint8) * 255))
-            write_patch_pixels(self.out_dir / patches, seen)
         position = camera_centre(rotation, translation)
         tel_position = position + self.rng.normal(
             0.0, [s.gnss_noise_m, s.gnss_noise_m, s.gnss_vertical_noise_m])
         tel_rotation = _perturb(rotation, np.radians(s.attitude_noise_deg), self.rng)
         axis_error = np.degrees(np.arccos(np.clip(rotation[2] @ view.direction, -1.0, 1.0)))
-        return Capture(
+        capture = Capture(
             viewpoint_id=view.id,
             image=f"images/{name}",
             mask=f"masks/{stem}.png",
-            patches=patches,
+            patches=f"patches/{stem}.npy",
             planned={"position": view.position, "direction": view.direction},
             actual={"position": position, "cam_from_world": {"R": rotation, "t": translation}},
             telemetry={"position": tel_position,
@@ -322,8 +323,36 @@ class FlightSession:
             time_s=self.world.time_s,
             error={"position_m": float(np.linalg.norm(position - view.position)),
                    "direction_deg": float(axis_error)},
-            camera={key: float(value) for key, value in camera.items()},
+            camera={},
         )
+        while len(self._developing) >= MAX_DEVELOPING:  # bound the frames held in memory
+            self._developing.pop(0).result()
+        self._developing.append(self._developer.submit(
+            self._develop, frame, capture, rotation, translation,
+            CameraMotion(velocity, angular)))
+        return capture
+
+    def _develop(self, frame: Frame, capture: Capture, rotation: np.ndarray,
+                 translation: np.ndarray, motion: CameraMotion) -> None:
+        """A rendered ``frame``'s patch pixels, camera effects and files (on the capture
+        thread, one frame after another: the sensor's noise draws stay in capture order)."""
+        with self.times.step("patches"):
+            seen = self.patch_pixels.count(frame.depth_m, frame.mask, self.pixel_rays,
+                                           rotation, translation)
+        with self.times.step("camera"):
+            image, camera = self.photometry.develop(
+                frame.rgb, frame.depth_m, self.plan.intrinsics.matrix, motion, self.sensor_rng)
+        with self.times.step("write"):
+            artifacts.write_bytes(self.out_dir / capture.image, image)
+            artifacts.write_bytes(self.out_dir / capture.mask,
+                                  png_bytes(frame.mask.astype(np.uint8) * 255))
+            write_patch_pixels(self.out_dir / capture.patches, seen)
+        capture.camera.update({key: float(value) for key, value in camera.items()})
+
+    def finish_captures(self) -> None:
+        """Wait until every capture's files are written (raising what writing one raised)."""
+        while self._developing:
+            self._developing.pop(0).result()
 
     def _distortion(self) -> tuple[float, float] | None:
         """The lens's (k1, k2), None without distortion."""
@@ -358,11 +387,13 @@ class FlightSession:
         the files it lists (``flight_outputs``; written last, so every file is written
         before)."""
         s = self.settings
+        self.finish_captures()
         pos_err = [c.error["position_m"] for c in outcome.captures]
         dir_err = [c.error["direction_deg"] for c in outcome.captures]
         self.times.total()
-        render_wall_s = sum(self.times.wall_s[k] for k in ("render", "patches", "camera"))
-        loop_wall_s = outcome.flight_wall_s - render_wall_s - self.times.wall_s["write"]
+        # the flight loop waits only for the rendering (the rest runs beside it)
+        render_wall_s = self.times.wall_s["render"]
+        loop_wall_s = outcome.flight_wall_s - render_wall_s
         record = CapturesRecord(
             plan=artifacts.relative_path(self.plan.path, self.out_dir),
             camera=self.plan.intrinsics.to_json(),
@@ -386,7 +417,7 @@ class FlightSession:
                 "n_sorties": len(outcome.sorties),
                 "sorties": outcome.sorties,
                 "flight_time_s": float(sum(x["flight_time_s"] for x in outcome.sorties)),
-                # the flight loop's wall time without the captures, and the rendering's
+                # the flight loop's wall time without the rendering, and the rendering's
                 "simulation_wall_s": loop_wall_s,
                 "render_wall_s": render_wall_s,
                 "simulation_realtime_factor": outcome.sim_time_s / max(1e-9, loop_wall_s),

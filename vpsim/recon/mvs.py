@@ -3,12 +3,12 @@
 pycolmap's PatchMatch stereo needs CUDA (:func:`vpsim.recon.mvs_cuda.dense_cuda` runs it where
 pycolmap has CUDA), so the CPU path (:func:`dense_cpu`) is pairwise rectified stereo:
 
-1. neighbours: for every reference view, the (up to 6) views that share the most sparse points
+1. neighbours: for every reference view, the (up to 4) views that share the most sparse points
    at a usable triangulation angle (5-55 degrees at the scene) with a baseline across both
    optical axes;
 2. pairwise stereo: rectify the pair (``cv2.initUndistortRectifyMap`` + ``cv2.remap``, with the
    camera's distortion where it has some), semi-global matching (``cv2.StereoSGBM``) over the
-   disparity range that the sparse points imply, a left-right consistency check, then
+   disparity range that the sparse points on the target imply, a left-right consistency check, then
    disparity -> depth along the reference camera's rays (matching a pair once for both of
    its views, from the check's right disparity, measured 0.8 points less realised coverage
    on the statue: each view matches its own partners);
@@ -51,7 +51,7 @@ from vpsim.recon.model import median_depth
 log = logging.getLogger(__name__)
 
 # Neighbour selection.
-MAX_NEIGHBOURS = 6  # stereo partners per reference view (4: -0.6 points of completeness)
+MAX_NEIGHBOURS = 4  # stereo partners per reference view (6: 25 % more time, +0.1 point)
 MIN_ANGLE = np.radians(5.0)  # triangulation angle at the scene, lower and upper bound
 MAX_ANGLE = np.radians(55.0)
 BEST_ANGLE = np.radians(20.0)  # preferred angle (accuracy against matching difficulty)
@@ -67,6 +67,7 @@ SPECKLE_RANGE = 2  # disparity units (OpenCV multiplies by 16)
 LR_MAX_DIFF = 1.0  # px, left-right consistency
 DISPARITY_MARGIN = 0.15  # relative widening of the sparse points' disparity range
 MAX_DISPARITIES = 256
+MIN_RANGE_POINTS = 10  # sparse points a disparity range is taken from (fewer: all points)
 
 # Working scale: no finer than the fused cloud keeps (a pixel at the median depth a quarter of
 # its voxel: the statue's images stay whole, a tower's seen from 40 m shrink to about half)
@@ -349,12 +350,13 @@ def _rectification(ref: _View, other: _View) -> _Rectification | None:
 def _disparity_range(ref: _View, xyz: np.ndarray,
                      rect: _Rectification) -> tuple[int, int] | None:
     """(d0, number of disparities): the range (px, widened by DISPARITY_MARGIN, a multiple of
-    16 up to MAX_DISPARITIES) that the sparse points (K, 3) in front of both rectified cameras
-    imply; None when there are none."""
+    16 up to MAX_DISPARITIES) that the sparse points (K, 3) on the view's target
+    (:func:`_target_point_ids`) in front of both rectified cameras imply; None when there are
+    none."""
     depths = _scene_depths(ref, xyz)
     if len(depths) == 0:
         return None
-    ids = ref.point_ids if len(ref.point_ids) >= 10 else np.arange(len(xyz))
+    ids = _target_point_ids(ref, xyz)
     P = (xyz[ids] - ref.centre) @ rect.R_rect.T
     P = P[P[:, 2] > 0]
     if len(P) == 0:
@@ -366,6 +368,26 @@ def _disparity_range(ref: _View, xyz: np.ndarray,
     d0 = int(np.floor(d_lo))
     num_disp = int(np.ceil((d_hi - d0) / 16.0)) * 16
     return d0, min(max(num_disp, 16), MAX_DISPARITIES)
+
+
+def _target_point_ids(view: _View, xyz: np.ndarray) -> np.ndarray:
+    """The sparse points (indices into ``xyz`` (K, 3)) whose disparities bound the view's
+    stereo: those it observes inside its target mask (only those pixels' depths are kept),
+    else all it observes, else every point. At least MIN_RANGE_POINTS of them."""
+    ids = view.point_ids
+    if len(ids) < MIN_RANGE_POINTS:
+        return np.arange(len(xyz))
+    if view.mask is None:
+        return ids
+    Xc = view.to_cam(xyz[ids])
+    front = Xc[:, 2] > 0
+    uv = np.rint(view.project(Xc[front])).astype(np.int64)
+    w, h = view.size
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    on_target = np.zeros(len(uv), bool)
+    on_target[inside] = view.mask[uv[inside, 1], uv[inside, 0]]
+    target = ids[front][on_target]
+    return target if len(target) >= MIN_RANGE_POINTS else ids
 
 
 def _rectified_extent(view: _View, R_view: np.ndarray, f: float
