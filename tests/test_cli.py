@@ -289,15 +289,18 @@ def test_ctrl_c_during_the_guarded_imports_waits_for_them_then_interrupts():
     """A SIGINT inside cli._interrupts_held (the imports that swallow KeyboardInterrupt) is
     held until the block has run to its end, then raised; an ignored SIGINT stays ignored."""
     finished = False
-    with pytest.raises(KeyboardInterrupt):
-        with _interrupts_held():
-            os.kill(os.getpid(), signal.SIGINT)
-            finished = True
-    assert finished
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # as in a terminal (a CI job started in the background inherits SIGINT ignored)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
+        with pytest.raises(KeyboardInterrupt):
+            with _interrupts_held():
+                os.kill(os.getpid(), signal.SIGINT)
+                finished = True
+        assert finished
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         with _interrupts_held():
             os.kill(os.getpid(), signal.SIGINT)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGINT, previous)
-    assert signal.getsignal(signal.SIGINT) is previous
