@@ -45,9 +45,9 @@ def test_a_waited_for_child_process_counts_as_the_steps_cpu():
 def test_a_step_that_raises_is_still_timed():
     times = StepTimes()
     with pytest.raises(ValueError), times.step("failing"):
-        _burn(0.05)
+        _burn(0.1)
         raise ValueError("boom")
-    assert times.cpu_s["failing"] >= 0.04
+    assert times.cpu_s["failing"] >= 0.07  # os.times counts in ticks of 10 ms
 
 
 def test_a_thread_clock_counts_only_the_steps_own_thread():
