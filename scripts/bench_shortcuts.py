@@ -24,6 +24,7 @@ from pathlib import Path
 from bench_common import vpsim_measured
 
 from vpsim.core.records import MetricsRecord, ReconSummary
+from vpsim.recon.sfm import verified_pairs
 
 #: the variants: name -> (what it is, `vpsim reconstruct` options); "full" runs first (the
 #: reference, and the pairs it verifies)
@@ -38,23 +39,12 @@ VARIANTS = {
 }
 
 
-def verified_pairs(database: Path) -> set[frozenset[str]]:
-    """The image-name pairs with a geometrically verified relation (> 0 inliers) in a COLMAP
-    database (read from a copy: opening the database writes to it, and the reconstruction's
-    output digest would no longer match)."""
-    import pycolmap
-
+def verified_pairs_of(database: Path) -> set[frozenset[str]]:
+    """:func:`vpsim.recon.sfm.verified_pairs` of a finished reconstruction's database, read
+    from a copy (opening it writes to it, and the reconstruction's output digest would no
+    longer match)."""
     with tempfile.TemporaryDirectory() as tmp:
-        copy = Path(shutil.copy(database, Path(tmp) / database.name))
-        with pycolmap.Database.open(copy) as db:
-            names = {image.image_id: image.name for image in db.read_all_images()}
-            pair_ids, inliers = db.read_two_view_geometry_num_inliers()
-    pairs = set()
-    for pair_id, n in zip(pair_ids, inliers, strict=True):
-        if n > 0:
-            a, b = pycolmap.pair_id_to_image_pair(pair_id)
-            pairs.add(frozenset((names[a], names[b])))
-    return pairs
+        return verified_pairs(Path(shutil.copy(database, Path(tmp) / database.name)))
 
 
 def listed_pairs(pairs_txt: Path) -> set[frozenset[str]]:
@@ -86,7 +76,7 @@ def main() -> int:
             vpsim_measured("evaluate", str(plan), str(recon), "-o", str(out))
             summary, metrics = ReconSummary.read(recon), MetricsRecord.read(out)
             if "exhaustive" in options:
-                exhaustive |= verified_pairs(recon / "database.db")
+                exhaustive |= verified_pairs_of(recon / "database.db")
                 lost = ""
             else:
                 lost = str(len(exhaustive - listed_pairs(recon / "pairs.txt")))

@@ -129,10 +129,9 @@ def test_dense_points_cover_the_visible_target(flight, dense):
     assert np.mean(gap < 0.01 * diag) >= 0.55
 
 
-def test_each_view_of_a_pair_gets_its_depth_on_the_target(flight):
-    """A pair matched each way round (each view with its partner as the reference): both
-    depth maps lie on the target and agree where both see it."""
-    from vpsim.core.settings import ReconSettings as Settings
+def _stereo_views(flight):
+    """(the sparse points (K, 3), the stereo views of dense_cpu) of the flight's
+    reconstruction at the true poses, with its masks."""
     from vpsim.recon import mvs
 
     work, mesh, captures = flight
@@ -140,8 +139,18 @@ def test_each_view_of_a_pair_gets_its_depth_on_the_target(flight):
     ids = sorted(rec.point3D_ids())
     xyz = np.array([rec.point3D(i).xyz for i in ids])
     masks = {Path(c["image"]).name: work / "flight" / c["mask"] for c in captures["captures"]}
-    views = mvs._load_views(rec, work / "flight" / "images", masks, Settings(),
+    views = mvs._load_views(rec, work / "flight" / "images", masks, ReconSettings(),
                             {pid: k for k, pid in enumerate(ids)})
+    return xyz, views
+
+
+def test_each_view_of_a_pair_gets_its_depth_on_the_target(flight):
+    """A pair matched each way round (each view with its partner as the reference): both
+    depth maps lie on the target and agree where both see it."""
+    from vpsim.recon import mvs
+
+    mesh = flight[1]
+    xyz, views = _stereo_views(flight)
     a, b = next((i, j) for i, partners in enumerate(mvs._select_neighbours(views, xyz))
                 for j in partners)
     diag = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
@@ -162,16 +171,9 @@ def test_the_disparity_range_comes_from_the_sparse_points_on_the_target(flight):
     added behind it, outside its mask) do not widen it; without a mask, all of them count."""
     import dataclasses
 
-    from vpsim.core.settings import ReconSettings as Settings
     from vpsim.recon import mvs
 
-    work, mesh, captures = flight
-    rec = _reconstruction(captures, mesh)
-    ids = sorted(rec.point3D_ids())
-    xyz = np.array([rec.point3D(i).xyz for i in ids])
-    masks = {Path(c["image"]).name: work / "flight" / c["mask"] for c in captures["captures"]}
-    views = mvs._load_views(rec, work / "flight" / "images", masks, Settings(),
-                            {pid: k for k, pid in enumerate(ids)})
+    xyz, views = _stereo_views(flight)
     view = max(views, key=lambda v: len(v.point_ids))
     assert view.mask is not None and len(view.point_ids) >= mvs.MIN_RANGE_POINTS
     # 50 points off the target: pixels outside the mask, three times as far as the target

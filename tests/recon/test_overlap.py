@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pycolmap
 import pytest
 import trimesh
 
@@ -14,6 +13,7 @@ from vpsim.cli import main
 from vpsim.core.settings import ReconSettings
 from vpsim.recon.flight import Flight, FlightImage, load_flight
 from vpsim.recon.overlap import overlap_pairs, predicted_pairs, seen_patches
+from vpsim.recon.sfm import verified_pairs
 from vpsim.recon.stage import ReconstructionFailed, run_reconstruction
 
 CAMERA = {"fx": 100.0, "fy": 100.0, "cx": 49.5, "cy": 49.5, "width": 100, "height": 100}
@@ -83,16 +83,7 @@ def box_flight(box_plan, tmp_path_factory):
 def _verified_pairs(db_path: Path, names: list[str]) -> set[tuple[int, int]]:
     """Pairs (i < j, indices into ``names``) with a verified relation in the database."""
     index = {n: k for k, n in enumerate(names)}
-    with pycolmap.Database.open(db_path) as db:
-        by_id = {image.image_id: image.name for image in db.read_all_images()}
-        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
-    verified = set()
-    for pair_id, count in zip(pair_ids, inliers, strict=True):
-        if count > 0:
-            a, b = pycolmap.pair_id_to_image_pair(int(pair_id))
-            i, j = sorted((index[by_id[a]], index[by_id[b]]))
-            verified.add((i, j))
-    return verified
+    return {tuple(sorted(index[name] for name in pair)) for pair in verified_pairs(db_path)}
 
 
 def test_a_flight_matches_only_the_pairs_that_can_overlap_and_loses_no_verified_one(

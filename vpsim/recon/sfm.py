@@ -94,7 +94,6 @@ def _camera_options(run: Run) -> Any:
 def match(run: Run) -> None:
     """Match the exhaustive (all i < j) or spatial pairs, listed in pairs.txt, in about
     MATCH_CHUNKS calls of pycolmap.match_image_pairs so that a bar can follow them."""
-    import pycolmap
 
     method, pairs = _image_pairs(run)
     names = [im.name for im in run.flight.images]
@@ -102,14 +101,24 @@ def match(run: Run) -> None:
     artifacts.write_bytes(run.out / "pairs.txt", "".join(lines).encode("utf-8"))
     with run.times.step("matching"):
         _match_in_chunks(run, lines)
-        with pycolmap.Database.open(run.db_path) as db:
-            # pairs with a geometrically verified relation (num_verified_image_pairs also
-            # counts the pairs COLMAP recorded as degenerate, with no inliers)
-            verified = int(np.count_nonzero(db.read_two_view_geometry_num_inliers()[1]))
+        verified = len(verified_pairs(run.db_path))
     run.summary.matching = {"method": method, "n_pairs": len(pairs),
                                "n_verified_pairs": verified}
     log.info("matching: %d of %d pairs verified in %.1f s", verified, len(pairs),
              run.times.wall_s["matching"])
+
+
+def verified_pairs(db_path: Path) -> set[frozenset[str]]:
+    """The image-name pairs of a COLMAP database with a geometrically verified relation: some
+    inliers (num_verified_image_pairs also counts the pairs COLMAP recorded as degenerate,
+    with none). Opening a database writes to it: read a finished one from a copy."""
+    import pycolmap
+
+    with pycolmap.Database.open(db_path) as db:
+        names = {image.image_id: image.name for image in db.read_all_images()}
+        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+    return {frozenset(names[i] for i in pycolmap.pair_id_to_image_pair(int(pair_id)))
+            for pair_id, n in zip(pair_ids, inliers, strict=True) if n > 0}
 
 
 def _image_pairs(run: Run) -> tuple[str, list[tuple[int, int]]]:
