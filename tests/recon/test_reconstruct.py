@@ -149,9 +149,12 @@ def test_sfm_points_lie_on_the_target_and_the_ground(sfm, target):
     assert len(above) > 20
     _, distance, _ = trimesh.proximity.closest_point(mesh, above[:2000])
     assert np.median(distance) < 0.01 * diagonal
+    # the ground's points within the same 1 % as the target's: SfM is multi-threaded, and a
+    # CI run once put its 16 ground points 1.4 cm (0.57 %) off the plane, well inside the
+    # Sim3's 5 cm
     ground = points[points[:, 2] <= 0.01 * diagonal]
     if len(ground):
-        assert np.median(np.abs(ground[:, 2])) < 0.005 * diagonal
+        assert np.median(np.abs(ground[:, 2])) < 0.01 * diagonal
     np.testing.assert_array_equal(read_points_ply(sfm.parent / "points.ply")[0], points)
     log_text = (sfm.parent / "colmap.log").read_text(errors="replace")
     assert "sift" in log_text.lower() and "bundle" in log_text.lower()
