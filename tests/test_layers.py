@@ -21,11 +21,13 @@ MAY_IMPORT = {
     "eval": {"core", "scene", "plan", "recon", "fly"},
     "mavlink": {"core", "scene", "plan", "fly"},
     "pipeline": {"core", "scene", "plan", "fly", "recon", "eval"},
-    "cli": {"core", "scene", "plan", "fly", "recon", "eval", "mavlink", "pipeline"},
+    "sweep": {"core", "scene", "eval", "pipeline"},
+    "cli": {"core", "scene", "plan", "fly", "recon", "eval", "mavlink", "pipeline", "sweep"},
 }
 #: third-party packages only some vpsim packages may import
 ONLY_IN = {"pybullet": {"fly.sim"}, "pycolmap": {"recon"}, "pymavlink": {"mavlink"},
-           "embreex": {"core"}, "highspy": {"plan"}}
+           "embreex": {"core"}, "highspy": {"plan"}, "distributed": {"sweep"},
+           "dask": {"sweep"}}
 ARCHITECTURE = PACKAGE.parent / "docs" / "architecture.md"
 
 

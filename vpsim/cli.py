@@ -249,6 +249,12 @@ def _add_recon_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--sift-upsampling", action=argparse.BooleanOptionalAction,
                        help="extract SIFT features from each image upsampled 2x first (more, "
                             "finer features; slower)")
+    group.add_argument("--max-features", type=int, metavar="N",
+                       help="SIFT features kept per image (matching costs grow with their "
+                            "square)")
+    group.add_argument("--stereo-lr-check", action=argparse.BooleanOptionalAction,
+                       help="CPU dense stereo: match each pair both ways and keep the depths "
+                            "where they agree (the other views check them anyway)")
     group.add_argument("--no-masks", action="store_true",
                        help="dense stereo over whole images, not only the target's masks")
 
@@ -258,6 +264,29 @@ def _add_eval_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("evaluation")
     group.add_argument("--tau", type=float, metavar="M",
                        help="distance threshold (default 0.5 %% of the bounding diagonal)")
+
+
+def _add_sweep_parser(sub) -> None:
+    sweep = sub.add_parser("sweep", help="many runs over a grid of settings and seeds, on "
+                                         "Dask (resumable)")
+    sweep.add_argument("spec", type=Path, help="sweep spec (.toml): base, axes, seeds, draws")
+    sweep.add_argument("-o", "--output", required=True, type=Path, help="sweep folder")
+    sweep.add_argument("--workers", type=int, metavar="N",
+                       help="local workers (default: cores / --threads-per-run)")
+    sweep.add_argument("--scheduler", metavar="ADDRESS",
+                       help="a running Dask scheduler (tcp://HOST:8786 or tls://...) instead "
+                            "of a local cluster")
+    sweep.add_argument("--retries", type=int, default=2, metavar="K",
+                       help="times a run whose worker died is tried again (default 2)")
+    sweep.add_argument("--threads-per-run", type=int, default=2, metavar="T",
+                       help="cores each local run is pinned to (default 2)")
+    sweep.add_argument("--keep-images", action="store_true",
+                       help="bring the flights' images back from workers that share no "
+                            "filesystem with this machine")
+    sweep.add_argument("--no-shared-fs", action="store_true",
+                       help="workers do not write the sweep folder: they send their records "
+                            "back (default: found out)")
+    sweep.add_argument("--dry-run", action="store_true", help="list the runs; run nothing")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -277,6 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "scene .toml")
     run.add_argument("--force", choices=STAGES, metavar="STAGE",
                      help=f"rerun this stage and all after it ({', '.join(STAGES)})")
+    run.add_argument("--until", choices=STAGES, metavar="STAGE", default=STAGES[-1],
+                     help="stop after this stage (default: evaluate, the whole run)")
     run.add_argument("--seed", type=int, help="seed of the plan, the flight and the mapping")
     for add in (_add_plan_options, _add_fly_options, _add_recon_options, _add_eval_options):
         add(run)
@@ -340,6 +371,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("scenes", help="list the built-in scenes (a TARGET can name one)")
 
+
+    _add_sweep_parser(sub)
+
     _add_sitl_parser(sub)
     return parser
 
@@ -380,7 +414,9 @@ def recon_settings_from_args(args: argparse.Namespace,
                              base: ReconSettings | None = None) -> ReconSettings:
     settings = _override(base or ReconSettings(), {"mode": args.mode, "dense": args.dense,
                                                    "matching": args.matching,
-                                                   "sift_upsampling": args.sift_upsampling})
+                                                   "sift_upsampling": args.sift_upsampling,
+                                                   "max_features": args.max_features,
+                                                   "stereo_lr_check": args.stereo_lr_check})
     if args.no_masks:
         settings = dataclasses.replace(settings, use_masks=False)
     settings.validate()
@@ -646,29 +682,39 @@ def run_config_from_args(args: argparse.Namespace) -> SceneFile:
                                reconstruct=recon, evaluate=evaluate, variants={})
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    from vpsim.pipeline import run_pipeline
-
-    config = run_config_from_args(args)
-    out = args.output
-    out.mkdir(parents=True, exist_ok=True)
-    handler = logging.FileHandler(out / "vpsim.log", encoding="utf-8")
+@contextlib.contextmanager
+def _logged_to(path: Path):
+    """vpsim's log at DEBUG into ``path`` (the console keeps its level) for the block."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(path, encoding="utf-8")
     handler.setLevel(logging.DEBUG)
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     vpsim_log = logging.getLogger("vpsim")
     vpsim_log.addHandler(handler)
     vpsim_log.setLevel(logging.DEBUG)
     try:
-        log.info("vpsim run %s -> %s (log: %s)", config.name, out, out / "vpsim.log")
-        result = run_pipeline(config, out, force=args.force)
+        yield
     finally:
         vpsim_log.removeHandler(handler)
         handler.close()
-    m = MetricsRecord.read(result.records["evaluate"])
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from vpsim.pipeline import run_pipeline
+
+    config = run_config_from_args(args)
+    out = args.output
+    with _logged_to(out / "vpsim.log"):
+        log.info("vpsim run %s -> %s (log: %s)", config.name, out, out / "vpsim.log")
+        result = run_pipeline(config, out, force=args.force, until=args.until)
     ran = ", ".join(result.ran) or "nothing"
     skipped = ", ".join(result.skipped) or "none"
+    until = f"until {args.until}, " if args.until != STAGES[-1] else ""
     print(f"run {config.name}: ran {ran}; up to date: {skipped} "
-          f"({sum(result.seconds.values()):.0f} s)")
+          f"({until}{sum(result.seconds.values()):.0f} s)")
+    if until:
+        return 0
+    m = MetricsRecord.read(result.records["evaluate"])
     print(f"claimed coverage {100 * m.claimed_coverage:.1f} % of patches; realised "
           f"{100 * m.realised_coverage:.1f} %; completeness {100 * m.completeness:.1f} % "
           f"at tau = {1000 * m.tau_m:.1f} mm")
@@ -678,6 +724,42 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"vpsim: reconstruction failed: {result.failure}", file=sys.stderr)
     print(f"report: {result.report}")
     return 1 if result.failure else 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from vpsim.sweep.engine import SweepOptions
+    from vpsim.sweep.spec import expand, load_spec
+    from vpsim.sweep.stage import run_sweep_stage
+
+    options = SweepOptions(workers=args.workers, scheduler=args.scheduler,
+                           retries=args.retries, threads_per_run=args.threads_per_run,
+                           keep_images=args.keep_images,
+                           shared_fs=False if args.no_shared_fs else None)
+    options.validate()
+    spec = load_spec(args.spec, resolve_target)
+    runs = expand(spec)
+    if args.dry_run:
+        columns = spec.columns
+        print(f"{'run':<16}  {'scene':<16}  {'plan':<16}  " + "  ".join(columns))
+        for run in runs:
+            print(f"{run.key:<16}  {run.scene_key:<16}  {run.plan_key:<16}  "
+                  + "  ".join(repr(run.values.get(c)) for c in columns))
+        print(f"{len(runs)} runs; {len({r.plan_key for r in runs})} plans, "
+              f"{len({r.scene_key for r in runs})} scenes")
+        return 0
+    with _logged_to(args.output / "sweep.log"):
+        log.info("vpsim sweep %s -> %s (log: %s)", args.spec, args.output,
+                 args.output / "sweep.log")
+        result = run_sweep_stage(spec, runs, args.output, options)
+    counts = result.counts
+    print(f"sweep: {len(runs)} runs: {counts['ok']} ok, {counts['failed']} failed, "
+          f"{counts['error']} refused or given up; {result.ran} ran now, "
+          f"{result.already_done} already done, {result.retried} retried "
+          f"({result.wall_s:.0f} s)")
+    for what, name in (("runs", "sweep.csv"), ("patches", "patches.csv"),
+                       ("report", "sweep.html")):
+        print(f"{what}: {args.output / name}")
+    return 1 if counts["error"] else 0
 
 
 def cmd_scenes(args: argparse.Namespace) -> int:
@@ -690,7 +772,7 @@ def cmd_scenes(args: argparse.Namespace) -> int:
 
 COMMANDS = {"run": cmd_run, "plan": cmd_plan, "fly": cmd_fly, "reconstruct": cmd_reconstruct,
             "evaluate": cmd_evaluate, "mission": cmd_mission, "sitl": cmd_sitl,
-            "scenes": cmd_scenes}
+            "scenes": cmd_scenes, "sweep": cmd_sweep}
 
 
 @contextlib.contextmanager

@@ -62,8 +62,10 @@ def stage_record(out_dir: Path, stage: str) -> Path:
     return Path(out_dir) / FOLDERS[stage] / RECORDS[stage]
 
 
-def run_pipeline(config: SceneFile, out_dir: Path, force: str | None = None) -> RunResult:
-    """Run every stage of ``config`` into ``out_dir``; see the module docstring.
+def run_pipeline(config: SceneFile, out_dir: Path, force: str | None = None,
+                 until: str = STAGES[-1]) -> RunResult:
+    """Run the stages of ``config`` into ``out_dir``, every one up to and including ``until``;
+    see the module docstring.
 
     Raises InputError for bad input (naming the file). A reconstruction that registers too
     few images is not an exception here: the evaluation still writes its report, and
@@ -71,10 +73,12 @@ def run_pipeline(config: SceneFile, out_dir: Path, force: str | None = None) -> 
     """
     if force is not None and force not in STAGES:
         raise InputError(f"--force takes one of {', '.join(STAGES)}, not {force!r}")
+    if until not in STAGES:
+        raise InputError(f"--until takes one of {', '.join(STAGES)}, not {until!r}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     with _exclusive(out_dir):
-        return _run_stages(config, out_dir, force)
+        return _run_stages(config, out_dir, force, STAGES[:STAGES.index(until) + 1])
 
 
 @contextlib.contextmanager
@@ -109,7 +113,8 @@ def reconstruction_settings(config: SceneFile) -> ReconSettings:
     return settings
 
 
-def _run_stages(config: SceneFile, out_dir: Path, force: str | None) -> RunResult:
+def _run_stages(config: SceneFile, out_dir: Path, force: str | None,
+                stages: tuple[str, ...]) -> RunResult:
     from vpsim.eval.stage import run_evaluation
     from vpsim.fly.stage import run_flight
     from vpsim.plan.stage import run_plan
@@ -145,10 +150,10 @@ def _run_stages(config: SceneFile, out_dir: Path, force: str | None) -> RunResul
                                            samples=config.evaluate.samples,
                                            seed=config.evaluate.seed),
     }
-    for number, stage in enumerate(STAGES, start=1):
+    for number, stage in enumerate(stages, start=1):
         record = stage_record(out_dir, stage)
         before = _stamp(record)
-        log.info("stage %d/%d: %s", number, len(STAGES), stage)
+        log.info("stage %d/%d: %s", number, len(stages), stage)
         start = time.perf_counter()
         result.records[stage] = steps[stage]()
         result.seconds[stage] = time.perf_counter() - start

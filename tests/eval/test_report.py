@@ -6,32 +6,18 @@ from __future__ import annotations
 import base64
 import json
 import re
-import shutil
-import subprocess
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import trimesh
+from browser import PNG_MAGIC, browser
 
 from vpsim.core.settings import ConditionsSettings, SceneSettings
 from vpsim.eval.report import pct, pct_pair
 from vpsim.eval.stage import run_evaluation
 from vpsim.scene.stage import build_scene, load_scene
-
-CHROMIUM = next((p for p in (shutil.which(n) for n in ("chromium", "chromium-browser",
-                                                        "google-chrome")) if p), None)
-PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-def browser(tmp: Path, *args: str) -> subprocess.CompletedProcess:
-    if CHROMIUM is None:
-        pytest.skip("no chromium binary (apt-get install chromium) to open the report in")
-    command = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-               "--no-first-run", "--disable-background-networking",
-               "--disable-component-update", "--disable-sync", f"--user-data-dir={tmp}", *args]
-    return subprocess.run(command, capture_output=True, text=True, timeout=120, check=True)
 
 
 @pytest.fixture(scope="module")

@@ -477,6 +477,7 @@ class ReconSettings:
     sift_upsampling: bool = True  # SIFT from an image upsampled 2x first (COLMAP's default)
     min_registered: int = 3  # fewer registered images is a failure
     dense_max_image_size: int = 1000  # CPU MVS works on images at most this wide
+    stereo_lr_check: bool = True  # CPU MVS: each pair matched both ways, kept where they agree
     use_masks: bool = True  # dense stereo only where the flight's masks say the target is
     seed: int = 0
 
@@ -644,6 +645,13 @@ def load_run_config(path: Path) -> SceneFile:
         raise InputError("no such file", path) from exc
     except (ValueError, UnicodeDecodeError) as exc:
         raise InputError(f"not a valid JSON run config ({exc})", path) from exc
+    return run_config_from_json(data, path)
+
+
+def run_config_from_json(data: Any, path: Path) -> SceneFile:
+    """The settings of a parsed config.json (as :meth:`SceneFile.to_json` writes it); the
+    mesh path is relative to ``path``'s folder, which errors name."""
+    path = Path(path)
     if not isinstance(data, dict) or data.get("schema") != CONFIG_SCHEMA:
         raise InputError(f"not a vpsim run config (schema must be {CONFIG_SCHEMA!r})", path)
     unknown = sorted(set(data) - set(STAGE_SECTIONS)

@@ -91,11 +91,11 @@ def length(x: float | None) -> str:
     return f"{1000 * x:.3g} mm"
 
 
-def _e(text: Any) -> str:
+def escape(text: Any) -> str:
     return html.escape(str(text))
 
 
-def _figure(**kwargs: Any) -> Figure:
+def new_figure(**kwargs: Any) -> Figure:
     """A figure drawn on its own Agg canvas (nothing registered with pyplot: no figure is left
     open when a report fails halfway)."""
     fig = Figure(**kwargs)
@@ -103,14 +103,14 @@ def _figure(**kwargs: Any) -> Figure:
     return fig
 
 
-def _png(fig: Figure) -> str:
+def png_base64(fig: Figure) -> str:
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=100, bbox_inches="tight")
     return base64.b64encode(buffer.getvalue()).decode("ascii")
 
 
-def _img(b64: str, alt: str, cls: str = "fig") -> str:
-    return f'<img class="{cls}" alt="{_e(alt)}" src="data:image/png;base64,{b64}">'
+def img_tag(b64: str, alt: str, cls: str = "fig") -> str:
+    return f'<img class="{cls}" alt="{escape(alt)}" src="data:image/png;base64,{b64}">'
 
 
 # -- figures --------------------------------------------------------------------------------
@@ -133,13 +133,13 @@ def _setup_axes(ax, corners: np.ndarray, azimuth: float, extra: np.ndarray | Non
     ax.set_axis_off()
 
 
-def _patch_views(corners: np.ndarray, rgba: np.ndarray, title: str, colourbar=None) -> str:
+def patch_views(corners: np.ndarray, rgba: np.ndarray, title: str, colourbar=None) -> str:
     """The patches coloured ``rgba`` (P, 4) from four sides, with an optional colour bar
     (a ScalarMappable and its label) or a legend (a dict label -> colour)."""
     shade = _shade(corners)
     shaded = rgba.copy()
     shaded[:, :3] *= shade[:, None]
-    fig = _figure(figsize=(16, 4.6))
+    fig = new_figure(figsize=(16, 4.6))
     for k, azimuth in enumerate(VIEW_AZIMUTHS):
         ax = fig.add_subplot(1, 4, k + 1, projection="3d")
         ax.add_collection3d(Poly3DCollection(corners, facecolors=shaded, edgecolors=shaded,
@@ -155,7 +155,7 @@ def _patch_views(corners: np.ndarray, rgba: np.ndarray, title: str, colourbar=No
     elif isinstance(colourbar, dict):
         handles = [Rectangle((0, 0), 1, 1, color=c) for c in colourbar.values()]
         fig.legend(handles, list(colourbar), loc="center right", fontsize=10, frameon=False)
-    return _png(fig)
+    return png_base64(fig)
 
 
 def heat_maps(data: ReportData) -> dict[str, str]:
@@ -165,14 +165,14 @@ def heat_maps(data: ReportData) -> dict[str, str]:
     top = max(int(np.percentile(views, 99)) if len(views) else 1, gamma + 1, 1)
     cmap = colormaps.get_cmap("viridis")
     norm = mcolors.Normalize(0, top)
-    claimed_fig = _patch_views(
+    claimed_fig = patch_views(
         corners, cmap(norm(views)),
         f"Claimed: selected viewpoints seeing each patch (planner's model; claim is >= {gamma})",
         (ScalarMappable(norm=norm, cmap=cmap), "viewpoints (colour capped at p99)"))
     share = np.nan_to_num(np.asarray(data.realised_share, float), nan=0.0)
     rcmap = colormaps.get_cmap("RdYlGn")
     rnorm = mcolors.Normalize(0, 1)
-    realised_fig = _patch_views(
+    realised_fig = patch_views(
         corners, rcmap(rnorm(share)),
         "Realised: share of each patch's surface within \N{GREEK SMALL LETTER TAU} of a "
         "reconstructed point (realised at >= 0.5)",
@@ -182,7 +182,7 @@ def heat_maps(data: ReportData) -> dict[str, str]:
     palette = np.array([mcolors.to_rgba(c) for c in CATEGORY_COLOURS.values()])
     labels = {f"{name} ({int((category == i).sum())})": colour
               for i, (name, colour) in enumerate(CATEGORY_COLOURS.items())}
-    gap_fig = _patch_views(corners, palette[category], "Claimed but not realised (red)", labels)
+    gap_fig = patch_views(corners, palette[category], "Claimed but not realised (red)", labels)
     return {"claimed": claimed_fig, "realised": realised_fig, "gap": gap_fig}
 
 
@@ -215,7 +215,7 @@ def route_figure(data: ReportData) -> str | None:
         np.array([v["direction"] for v in vps], float), legs, straight,
         None if takeoff is None else np.asarray(takeoff, float), np.zeros(0, int),
         np.zeros(0, int), title, leg_sorties))
-    return _png(fig)
+    return png_base64(fig)
 
 
 def view_graph_figure(data: ReportData) -> str | None:
@@ -229,7 +229,7 @@ def view_graph_figure(data: ReportData) -> str | None:
     labels = np.asarray(graph["components"], int)
     edges = np.asarray(graph.get("edges") or np.zeros((0, 3)), float).reshape(-1, 3)
     palette = colormaps.get_cmap("tab10")
-    fig = _figure(figsize=(6.5, 4.8))
+    fig = new_figure(figsize=(6.5, 4.8))
     ax = fig.add_subplot(1, 1, 1, projection="3d")
     corners = data.patch_corners
     grey = np.tile([0.8, 0.8, 0.82, 0.35], (len(corners), 1))
@@ -249,7 +249,7 @@ def view_graph_figure(data: ReportData) -> str | None:
     _setup_axes(ax, corners, -60.0, positions)
     ax.view_init(elev=28, azim=-60.0)
     fig.suptitle(view_graph_caption(graph, len(vps)), fontsize=10)
-    return _png(fig)
+    return png_base64(fig)
 
 
 def view_graph_caption(graph: dict, n_views: int) -> str:
@@ -273,7 +273,7 @@ def histograms(data: ReportData) -> str | None:
     rot = np.asarray(data.pose_rotation_deg, float)
     if len(acc) == 0 and len(pos) == 0:
         return None
-    fig = _figure(figsize=(15, 3.8))
+    fig = new_figure(figsize=(15, 3.8))
     axes = fig.subplots(1, 3)
     ax = axes[0]
     if len(acc):
@@ -297,13 +297,13 @@ def histograms(data: ReportData) -> str | None:
                     transform=ax.transAxes)
         ax.set_title(f"{label} ({len(values)} cameras)")
     fig.tight_layout()
-    return _png(fig)
+    return png_base64(fig)
 
 
 def curve_figure(data: ReportData) -> str:
     curve = data.metrics.curve
     taus = np.array([c["tau_m"] for c in curve]) * 1000
-    fig = _figure(figsize=(7, 4))
+    fig = new_figure(figsize=(7, 4))
     ax = fig.subplots()
     for key, colour in (("precision", "#4a7fc1"), ("completeness", "#2ca25f"),
                         ("f_score", "#333333")):
@@ -318,7 +318,7 @@ def curve_figure(data: ReportData) -> str:
     ax.legend(loc="lower right")
     ax.set_title("Precision, completeness and F-score vs \N{GREEK SMALL LETTER TAU}")
     fig.tight_layout()
-    return _png(fig)
+    return png_base64(fig)
 
 
 def thumbnail(path: Path, width: int = THUMB_WIDTH) -> str | None:
@@ -420,24 +420,24 @@ def _chain(metrics: MetricsRecord) -> str:
               chain["flown"]),
              ("inspected", "and inspected in the images", chain["inspected"]),
              ("realised", "and reconstructed", chain["realised"])]
-    cells = "".join(f"<tr><th class=l>{_e(label)}</th><td>{'n/a' if count is None else count}"
+    cells = "".join(f"<tr><th class=l>{escape(label)}</th><td>{'n/a' if count is None else count}"
                     f"</td><td>{'n/a' if count is None else pct(count / n)}</td></tr>"
                     for _, label, count in steps)
     table = ("<table><tr><th class=l>patches</th><th>count</th><th>of all</th></tr>"
              f"{cells}</table>")
-    parts = [f"{lost[key]} {_e(name)} ({_e(why)})" for key, name, why in LINKS
+    parts = [f"{lost[key]} {escape(name)} ({escape(why)})" for key, name, why in LINKS
              if lost.get(key)]
     if parts:
         worst = max((k for k, _, _ in LINKS if lost.get(k)), key=lambda k: lost[k])
         name = next(label for k, label, _ in LINKS if k == worst)
         verdict = (f"Of the {chain['claimed']} claimed patches, " + "; ".join(parts)
-                   + f". The link that lost the most: <b>{_e(name)}</b>.")
+                   + f". The link that lost the most: <b>{escape(name)}</b>.")
     else:
         verdict = "Every claimed patch survived every link measured."
     missing = [label for key, label, _ in LINKS if lost.get(key) is None]
     if missing:
-        verdict += f" Not measured: {_e(', '.join(missing))}"
-        verdict += f" ({_e(ins['note'])})." if ins.get("note") else "."
+        verdict += f" Not measured: {escape(', '.join(missing))}"
+        verdict += f" ({escape(ins['note'])})." if ins.get("note") else "."
     return (f'<h2>Claimed \N{RIGHTWARDS ARROW} flown \N{RIGHTWARDS ARROW} inspected '
             f'\N{RIGHTWARDS ARROW} realised</h2>{table}<p id="verdict">{verdict}</p>')
 
@@ -461,7 +461,7 @@ def _cards(metrics: MetricsRecord) -> str:
         (length(pose["position_m"]["median"]), "camera position error (median)"),
     ]
     return '<div class="cards">' + "".join(
-        f'<div class="card"><b>{_e(v)}</b><span>{_e(k)}</span></div>' for v, k in items) + \
+        f'<div class="card"><b>{escape(v)}</b><span>{escape(k)}</span></div>' for v, k in items) + \
         "</div>"
 
 
@@ -512,8 +512,8 @@ def _failures(data: ReportData) -> str:
         if missed or skipped:
             parts.append("<table><tr><th>viewpoint</th><th class=l>what</th>"
                          "<th class=l>reason</th></tr>" + "".join(
-                             f"<tr><td>{_e(x.get('viewpoint_id'))}</td><td class=l>{what}</td>"
-                             f"<td class=l>{_e(x.get('reason'))}</td></tr>"
+                             f"<tr><td>{escape(x.get('viewpoint_id'))}</td><td class=l>{what}</td>"
+                             f"<td class=l>{escape(x.get('reason'))}</td></tr>"
                              for what, items in (("missed", missed), ("skipped", skipped))
                              for x in items) + "</table>")
     unregistered = [im for im in m.images if not im["registered"]]
@@ -530,11 +530,11 @@ def _failures(data: ReportData) -> str:
             if path.is_file():
                 b64 = thumbnail(path)
                 why = _why_unregistered(path, cameras.get(path.name))
-        label = _e(Path(str(im["image"])).name)
+        label = escape(Path(str(im["image"])).name)
         if b64:
             thumbs.append(f'<figure><img alt="unregistered {label}" '
                           f'src="data:image/jpeg;base64,{b64}"><figcaption>{label}'
-                          f"{_e(why)}</figcaption></figure>")
+                          f"{escape(why)}</figcaption></figure>")
         else:
             thumbs.append(f"<figure><figcaption>{label} (image not found)</figcaption></figure>")
     if thumbs:
@@ -565,7 +565,7 @@ def _sorties_table(data: ReportData) -> str:
         f"<td>{length(x['length_m'])}</td><td>{_minutes(x['est_time_s'])}</td>"
         f"<td>{_minutes(x['flight_time_s'])}</td><td>{pct(x['battery_used'], 0)}</td></tr>"
         for k, x in enumerate(sorties, start=1))
-    return (f'<p class=note id="sorties">{_e(text)}</p><table><tr><th>sortie</th>'
+    return (f'<p class=note id="sorties">{escape(text)}</p><table><tr><th>sortie</th>'
             "<th>viewpoints</th><th>captured</th><th>path</th><th>estimated</th>"
             f"<th>flown</th><th>battery used</th></tr>{rows}</table>")
 
@@ -599,11 +599,11 @@ def _conditions_section(data: ReportData) -> str:
         for k, label in picks.items():
             b64 = thumbnail(Path(data.flight_dir) / captures[k].image)
             if b64:
-                name = _e(Path(captures[k].image).name)
+                name = escape(Path(captures[k].image).name)
                 figures.append(f'<figure><img alt="sample {name}" src="data:image/jpeg;'
                                f'base64,{b64}"><figcaption>{name}: {label}</figcaption>'
                                "</figure>")
-    return (f'<h3>Conditions</h3><p class=note id="conditions">{_e(text)}</p>'
+    return (f'<h3>Conditions</h3><p class=note id="conditions">{escape(text)}</p>'
             + ('<div class="thumbs">' + "".join(figures) + "</div>" if figures else ""))
 
 
@@ -653,7 +653,7 @@ def _gsd_note(gsd: dict | None) -> str:
         text += (f" Asked for {gsd['asked_mm']:g} mm/px (stand-off at most "
                  f"{length(gsd['stand_off_m'])}): {pct(gsd['share_meeting_asked'])} of the "
                  "patches reach it.")
-    return f'<p class=note id="gsd">{_e(text)}</p>'
+    return f'<p class=note id="gsd">{escape(text)}</p>'
 
 
 def _surface_note(surface: dict, n_patches: int) -> str:
@@ -676,21 +676,21 @@ def _surface_note(surface: dict, n_patches: int) -> str:
                  f"{surface.get('hidden_enclosed_faces', 0)} enclosed (inside another part or "
                  f"a sealed cavity), {surface.get('hidden_below_ground_faces', 0)} below the "
                  "ground. Coverage figures are over the patches.")
-    return f'<p class=note id="surface">{_e(text)}</p>'
+    return f'<p class=note id="surface">{escape(text)}</p>'
 
 
 def render_html(data: ReportData) -> str:
     m = data.metrics
     title = f"vpsim evaluation: {m.scene or 'target'}"
-    body = [f"<h1>{_e(title)}</h1>",
-            f"<p class=sub>plan method {_e(m.method)}, \N{GREEK SMALL LETTER GAMMA} = "
+    body = [f"<h1>{escape(title)}</h1>",
+            f"<p class=sub>plan method {escape(m.method)}, \N{GREEK SMALL LETTER GAMMA} = "
             f"{m.gamma}, {m.n_patches} patches, \N{GREEK SMALL LETTER TAU} = "
-            f"{length(m.tau_m)} ({_e(m.tau_definition)})</p>"]
+            f"{length(m.tau_m)} ({escape(m.tau_definition)})</p>"]
     if m.surface:
         body.append(_surface_note(m.surface, m.n_patches))
     if m.failure:
         body.append(f'<div class="failure" id="failure">The reconstruction failed: '
-                    f"{_e(m.failure)}. Nothing of the claimed coverage is realised "
+                    f"{escape(m.failure)}. Nothing of the claimed coverage is realised "
                     "(realised coverage 0 %).</div>")
     text, cls = headline(m)
     inspection = inspection_headline(m)
@@ -710,17 +710,17 @@ def render_html(data: ReportData) -> str:
         body.append(f"<p>Claimed but not realised: patches {shown}{more} "
                     "(ids as in patches.ply and patches.csv).</p>")
     figures = heat_maps(data)
-    body.append(_img(figures["claimed"], "claimed views per patch"))
-    body.append(_img(figures["realised"], "realised share per patch"))
-    body.append(_img(figures["gap"], "claimed but not realised"))
+    body.append(img_tag(figures["claimed"], "claimed views per patch"))
+    body.append(img_tag(figures["realised"], "realised share per patch"))
+    body.append(img_tag(figures["gap"], "claimed but not realised"))
     body.append(f"<h2>Worst claimed patches (lowest realised share, {WORST_ROWS} shown)</h2>"
                 "<p class=note>All patches are in patches.csv beside this report.</p>"
                 + _patch_table(data))
     body.append("<h2>Reconstruction quality</h2>")
     hist = histograms(data)
     if hist:
-        body.append(_img(hist, "accuracy and pose error histograms"))
-    body.append(_img(curve_figure(data), "precision completeness F-score vs tau"))
+        body.append(img_tag(hist, "accuracy and pose error histograms"))
+    body.append(img_tag(curve_figure(data), "precision completeness F-score vs tau"))
     pts = m.points
     body.append(
         f"<p class=note>{pts['loaded']} points loaded"
@@ -732,16 +732,16 @@ def render_html(data: ReportData) -> str:
         f"({length(m.surface_samples['mean_spacing_m'])} apart on average).</p>")
     body.append("<h2>Viewpoints and route</h2>" + _gsd_note(data.plan_gsd))
     route = route_figure(data)
-    body.append(_img(route, "viewpoints and route") if route else "<p>No viewpoints.</p>")
+    body.append(img_tag(route, "viewpoints and route") if route else "<p>No viewpoints.</p>")
     body.append(_sorties_table(data))
     body.append(_conditions_section(data))
     graph_fig = view_graph_figure(data)
     if graph_fig:
         body.append("<h3>View graph</h3><p class=note>Views joined when they share enough "
                     "patches at a usable triangulation angle; structure from motion needs "
-                    "one connected graph.</p>" + _img(graph_fig, "view graph"))
+                    "one connected graph.</p>" + img_tag(graph_fig, "view graph"))
     body.append("<h2>What failed</h2>" + _failures(data))
-    page = (f"<!DOCTYPE html><html lang=en><head><meta charset=utf-8><title>{_e(title)}"
+    page = (f"<!DOCTYPE html><html lang=en><head><meta charset=utf-8><title>{escape(title)}"
             f"</title><style>{CSS}</style></head><body><main>{''.join(body)}</main></body>"
             "</html>\n")
     return page

@@ -302,9 +302,11 @@ class _Rectification:
     B: float  # m, the baseline
 
 
-def _pair_depth(ref: _View, other: _View, xyz: np.ndarray) -> np.ndarray | None:
-    """Depth map (H, W) float32 of ``ref`` from stereo with ``other``; NaN where unknown.
-    None when the pair cannot be rectified or gives no disparity range or region."""
+def _pair_depth(ref: _View, other: _View, xyz: np.ndarray,
+                lr_check: bool = True) -> np.ndarray | None:
+    """Depth map (H, W) float32 of ``ref`` from stereo with ``other`` (matched both ways with
+    ``lr_check``); NaN where unknown. None when the pair cannot be rectified or gives no
+    disparity range or region."""
     rect = _rectification(ref, other)
     if rect is None:
         return None
@@ -325,7 +327,7 @@ def _pair_depth(ref: _View, other: _View, xyz: np.ndarray) -> np.ndarray | None:
     cy = -v_lo + 1
     canvas = (width + 2 * num_disp, height)
     left, right = _rectify(ref, other, rect, (cx_l, cy, d0), canvas)
-    disp_l, valid = _disparity(left, right, num_disp, d0, canvas)
+    disp_l, valid = _disparity(left, right, num_disp, d0, canvas, lr_check)
     return _reference_depth(ref, rect.R_ref, rect, disp_l, valid, cx_l, cy)
 
 
@@ -435,20 +437,21 @@ def _rectify(ref: _View, other: _View, rect: _Rectification,
 
 
 def _disparity(left: np.ndarray, right: np.ndarray, num_disp: int, d0: int,
-               canvas: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Semi-global matching of a rectified pair with a left-right check: the left image's
-    disparity (H', W') float32 px (d0 added; 0 where invalid) and where it is valid (bool)."""
+               canvas: tuple[int, int], lr_check: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Semi-global matching of a rectified pair, with ``lr_check`` a left-right check (the
+    pair matched a second time, right to left): the left image's disparity (H', W') float32
+    px (d0 added; 0 where invalid) and where it is valid (bool)."""
     matcher = _sgbm(num_disp)
     disp_l = matcher.compute(left, right).astype(np.float32) / 16.0
-    disp_r = matcher.compute(right[:, ::-1].copy(), left[:, ::-1].copy())
-    disp_r = (disp_r.astype(np.float32) / 16.0)[:, ::-1]
     valid = disp_l >= 0
-    # left-right check: the right view's disparity at the matched pixel must agree
-    cols = np.arange(canvas[0], dtype=np.float32)[None, :] - disp_l
-    rows = np.broadcast_to(np.arange(canvas[1], dtype=np.float32)[:, None], disp_l.shape)
-    back = cv2.remap(disp_r, np.ascontiguousarray(cols), np.ascontiguousarray(rows),
-                     cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
-    valid &= (back >= 0) & (np.abs(back - disp_l) <= LR_MAX_DIFF)
+    if lr_check:  # the right view's disparity at the matched pixel must agree
+        disp_r = matcher.compute(right[:, ::-1].copy(), left[:, ::-1].copy())
+        disp_r = (disp_r.astype(np.float32) / 16.0)[:, ::-1]
+        cols = np.arange(canvas[0], dtype=np.float32)[None, :] - disp_l
+        rows = np.broadcast_to(np.arange(canvas[1], dtype=np.float32)[:, None], disp_l.shape)
+        back = cv2.remap(disp_r, np.ascontiguousarray(cols), np.ascontiguousarray(rows),
+                         cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+        valid &= (back >= 0) & (np.abs(back - disp_l) <= LR_MAX_DIFF)
     valid[:, :num_disp] = False
     return np.where(valid, disp_l + d0, 0.0).astype(np.float32), valid
 
@@ -566,7 +569,8 @@ def dense_cpu(reconstruction: pycolmap.Reconstruction, image_dir: Path,
     depth_dir.mkdir(parents=True, exist_ok=True)
 
     def work(i: int) -> np.ndarray | None:
-        pairs = (_pair_depth(views[i], views[j], xyz) for j in neighbours[i])
+        pairs = (_pair_depth(views[i], views[j], xyz, settings.stereo_lr_check)
+                 for j in neighbours[i])
         stack = [d for d in pairs if d is not None]
         if not stack:
             return None
