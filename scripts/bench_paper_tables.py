@@ -3,6 +3,7 @@ four settings, gamma = 1) and statue (Table II's two settings, gamma = 2), over 
 
     python scripts/bench_paper_tables.py [--seeds 5] [--work DIR] [--json FILE]
                                          [--scenes tower statue] [--default-scenes ...]
+                                         [--tuned-values 5]
 
 Prints n_res and delta (mean +- sd) per method in the paper's layout, the share of coverable
 patches each method covers, the time split (candidates, visibility, cover), the visibility
@@ -11,6 +12,12 @@ whole stage, in a fresh process) with its wall time and peak memory, and the def
 (triangulation rule, view graph, improvement) with every method on the built-in scenes, its
 cover split into the iterations' greedy covers, the improvement and the view graph.
 
+The baselines tuned: for each setting, `vpsim sweep` (a planner-only sweep, until = "plan")
+plans the offset baseline at --tuned-values offset distances across the FOD range and the view
+sphere at as many radii from the target's enclosing radius + FOD min to + FOD max; the best
+tuned baseline is the fewest views among those within 0.5 points of the sampling planner's
+coverage (else the highest coverage), set beside the paper's defaults.
+
 "Coverable" (for one setting): a patch seen by >= gamma viewpoints among all candidates that
 all methods and seeds generated for that setting, under the same visibility model.
 """
@@ -18,6 +25,8 @@ all methods and seeds generated for that setting, under the same visibility mode
 from __future__ import annotations
 
 import argparse
+import csv
+import dataclasses
 import json
 import logging
 import resource
@@ -63,6 +72,8 @@ def main() -> int:
                         help="scenes of the paper's tables (none: skip the tables)")
     parser.add_argument("--default-scenes", nargs="*", default=list(DEFAULT_SCENES),
                         help="built-in scenes planned with the default planner")
+    parser.add_argument("--tuned-values", type=int, default=5,
+                        help="settings of each baseline's one parameter swept (0: none)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     work = args.work or Path(tempfile.mkdtemp(prefix="vpsim-bench-"))
@@ -89,7 +100,13 @@ def main() -> int:
                     plan = json.loads(plan_json.read_text())
                     runs.append({"method": method, "seed": seed, "dir": out, "wall_s": wall,
                                  "plan": plan})
-            results["settings"].append(summarise(scene_name, variant, base.gamma, runs))
+            summary = summarise(scene_name, variant, base.gamma, runs)
+            if args.tuned_values:
+                summary["tuned"] = tuned_baselines(work / scene_name / variant / "tuned",
+                                                   scene_file, variant, runs,
+                                                   summary["rows"]["sampling"]["delta"][0],
+                                                   args.tuned_values)
+            results["settings"].append(summary)
     results["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print_tables(results)
     if args.json:
@@ -131,6 +148,41 @@ def default_planner(work: Path, scenes: list[str]) -> list[dict]:
                          "timings_s": plan["timings_s"], "cover_times_s": cover["times_s"],
                          "improve": cover["improve"]})
     return rows
+
+
+def tuned_baselines(work: Path, scene_file, variant: str, runs: list[dict],
+                    sampling_delta: float, values: int) -> dict:
+    """The offset and view-sphere baselines swept over their one parameter by `vpsim sweep`
+    (planner only): per method every (value, n_res, delta) and the best tuned one."""
+    camera, base = apply_variant(scene_file, variant)
+    plan = dataclasses.replace(base, **PAPER)
+    work.mkdir(parents=True, exist_ok=True)
+    config = dataclasses.replace(scene_file, camera=camera, plan=plan).to_json(work)
+    (work / "config.json").write_text(json.dumps(config))
+    sphere = next(r for r in runs if r["method"] == "sphere")["plan"]
+    enclosing = sphere["details"]["sphere_radius_m"] - plan.fod_min_m
+    grids = {
+        "offset": ("offset_distance_m", np.linspace(plan.fod_min_m, plan.fod_max_m, values)),
+        "sphere": ("sphere_radius_m", enclosing + np.linspace(plan.fod_min_m, plan.fod_max_m,
+                                                              values)),
+    }
+    out = {}
+    for method, (key, grid) in grids.items():
+        spec = work / f"{method}.toml"
+        listed = ", ".join(f"{v:.4g}" for v in grid)
+        spec.write_text(f'base = "config.json"\nuntil = "plan"\n[axes]\n'
+                        f'"plan.method" = ["{method}"]\n"plan.{key}" = [{listed}]\n')
+        vpsim("sweep", str(spec), "-o", str(work / method))
+        with open(work / method / "sweep.csv", newline="") as handle:
+            rows = [{"value": float(r[f"plan.{key}"]), "n_res": int(r["n_views"]),
+                     "delta": float(r["plan_coverage"])} for r in csv.DictReader(handle)
+                    if r["status"] == "ok"]
+        close = [r for r in rows if r["delta"] >= sampling_delta - 0.005]
+        best = (min(close, key=lambda r: (r["n_res"], -r["delta"])) if close
+                else max(rows, key=lambda r: (r["delta"], -r["n_res"])))
+        out[method] = {"parameter": key, "rows": rows, "best": best,
+                       "matches_sampling": bool(close)}
+    return out
 
 
 def summarise(scene_name: str, variant: str, gamma: int, runs: list[dict]) -> dict:
@@ -240,7 +292,28 @@ def print_tables(results: dict) -> None:
         print(f"{s['scene']} {s['variant']}: sampling needs {fewer[0]:.1f} % / {fewer[1]:.1f} % "
               f"fewer viewpoints than offset / view sphere ({common[0]:.1f} % / {common[1]:.1f} "
               f"% at equal coverage)")
+    tuned = [s for s in results["settings"] if "tuned" in s]
+    if tuned:
+        print("\nTuned baselines (vpsim sweep over the offset distance / the sphere radius): "
+              "n_res (delta %) of the paper's default and of the best tuned value")
+        print(f"{'scene':7} {'setting':11} | {'sampling':>15} | {'offset default':>15} "
+              f"{'offset tuned':>24} | {'sphere default':>15} {'sphere tuned':>24}")
+        for s in tuned:
+            cells = [_n_delta(s["rows"]["sampling"]["n_res"][0], s["rows"]["sampling"]["delta"][0])]
+            for method in ("offset", "sphere"):
+                r, best = s["rows"][method], s["tuned"][method]["best"]
+                mark = "" if s["tuned"][method]["matches_sampling"] else "*"
+                cells.append(f"{_n_delta(r['n_res'][0], r['delta'][0])} "
+                             f"{_n_delta(best['n_res'], best['delta'])} at {best['value']:.2f} m"
+                             f"{mark}")
+            print(f"{s['scene']:7} {s['variant']:11} | " + " | ".join(cells))
+        print("*: no tuned value reaches the sampling planner's coverage - 0.5 points; the "
+              "highest coverage shown")
     print(f"\npeak RSS of the benchmark process: {results['peak_rss_mb']:.0f} MB")
+
+
+def _n_delta(n: float, delta: float) -> str:
+    return f"{n:5.1f} ({100 * delta:5.1f} %)"
 
 
 if __name__ == "__main__":

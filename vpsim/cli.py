@@ -283,6 +283,9 @@ def _add_sweep_parser(sub) -> None:
     sweep.add_argument("--keep-images", action="store_true",
                        help="bring the flights' images back from workers that share no "
                             "filesystem with this machine")
+    sweep.add_argument("--keep-depth-maps", action="store_true",
+                       help="keep each run's dense depth maps (recon/depth/, most of a run's "
+                            "disk; nothing downstream reads them)")
     sweep.add_argument("--no-shared-fs", action="store_true",
                        help="workers do not write the sweep folder: they send their records "
                             "back (default: found out)")
@@ -734,6 +737,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     options = SweepOptions(workers=args.workers, scheduler=args.scheduler,
                            retries=args.retries, threads_per_run=args.threads_per_run,
                            keep_images=args.keep_images,
+                           keep_depth_maps=args.keep_depth_maps,
                            shared_fs=False if args.no_shared_fs else None)
     options.validate()
     spec = load_spec(args.spec, resolve_target)

@@ -155,7 +155,7 @@ def test_each_view_of_a_pair_gets_its_depth_on_the_target(flight):
                 for j in partners)
     diag = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
     for ref, other in ((views[a], views[b]), (views[b], views[a])):
-        depth = mvs._pair_depth(ref, other, xyz)
+        depth = mvs._pair_depth(ref, other, xyz, lr_check=False)
         assert depth is not None and np.isfinite(depth).sum() > 1000
         v, u = np.nonzero(np.isfinite(depth))
         rays = ref.ray_grid()[v, u]
@@ -163,6 +163,23 @@ def test_each_view_of_a_pair_gets_its_depth_on_the_target(flight):
         world = (cam - ref.t) @ ref.R  # X = R^T (X_cam - t)
         _, dist, _ = trimesh.proximity.closest_point(mesh, world[::max(1, len(world) // 3000)])
         assert np.median(dist) < 0.003 * diag
+
+
+def test_the_left_right_check_keeps_a_subset_of_the_depths(flight):
+    """Matching the pair a second time, right to left, only removes depths (where the two
+    matchings disagree), and the ones it keeps are the same (to the bilinear resampling's
+    0.1 %, where a neighbouring disparity it removed weighed in)."""
+    from vpsim.recon import mvs
+
+    xyz, views = _stereo_views(flight)
+    a, b = next((i, j) for i, partners in enumerate(mvs._select_neighbours(views, xyz))
+                for j in partners)
+    one_way = mvs._pair_depth(views[a], views[b], xyz, lr_check=False)
+    checked = mvs._pair_depth(views[a], views[b], xyz, lr_check=True)
+    kept, found = np.isfinite(checked), np.isfinite(one_way)
+    assert not np.any(kept & ~found)
+    assert 0.3 * found.sum() < kept.sum() < found.sum()
+    np.testing.assert_allclose(checked[kept], one_way[kept], rtol=2e-3)
 
 
 def test_the_disparity_range_comes_from_the_sparse_points_on_the_target(flight):

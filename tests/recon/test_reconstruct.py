@@ -202,6 +202,27 @@ def test_sift_without_upsampling_finds_fewer_keypoints(sfm, flight, tmp_path):
     assert 0 < run.summary.n_keypoints < 0.8 * upsampled
 
 
+def test_max_features_caps_each_images_keypoints(sfm, flight, tmp_path):
+    """--max-features N keeps at most N SIFT features an image (matching's cost grows with
+    their square); COLMAP gives a feature up to two orientations, each a keypoint."""
+    run = Run(load_flight(flight), tmp_path, replace(SFM_SETTINGS, max_features=500), None)
+    extract(run)
+    assert 500 * N_VIEWS <= run.summary.n_keypoints <= 2 * 500 * N_VIEWS
+    assert json.loads(sfm.read_text())["n_keypoints"] > 2 * run.summary.n_keypoints
+
+
+def test_the_command_line_sets_the_features_and_the_stereo_check():
+    from vpsim.cli import build_parser, recon_settings_from_args
+
+    args = build_parser().parse_args(["reconstruct", "F", "-o", "O", "--max-features", "1500",
+                                      "--stereo-lr-check"])
+    settings = recon_settings_from_args(args)
+    assert settings.max_features == 1500 and settings.stereo_lr_check
+    default = recon_settings_from_args(build_parser().parse_args(["reconstruct", "F", "-o",
+                                                                  "O"]))
+    assert default.max_features == ReconSettings().max_features and not default.stereo_lr_check
+
+
 def _wait_for(bar: tqdm, n: int) -> int:
     deadline = time.monotonic() + 5.0
     while bar.n < n and time.monotonic() < deadline:

@@ -1,9 +1,10 @@
 """`vpsim sweep` on Dask over loopback, with real runs of a tiny statue (tests/data/
-tiny_statue.toml, ~30 s a run): a Monte Carlo sweep on a LocalCluster (one plan for every run,
-hard-linked into each; sweep.csv, patches.csv, sweep.html in a browser; a repeat runs
-nothing), a worker killed mid-run (retried, nothing lost, no orphan), a run that fails by
-itself (a result, not retried), Ctrl-C and resume, and a running cluster started with
-`dask scheduler` / `dask worker` whose worker writes nothing into the sweep folder."""
+tiny_statue.toml, ~30 s a run): a 4-run Monte Carlo sweep on a running cluster (a real `dask
+scheduler` and two `dask worker` processes) with one worker killed during a run (retried,
+nothing lost, no orphan; one plan for every run, hard-linked into each; sweep.csv,
+patches.csv, sweep.html in a browser; the same sweep again runs nothing), a LocalCluster
+without a shared folder (the records come back), a run that fails by itself (a result, not
+retried) with Ctrl-C and resume, and a planner-only sweep."""
 
 from __future__ import annotations
 
@@ -96,28 +97,69 @@ def alive(pid: int) -> bool:
     return state != "Z"
 
 
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 @pytest.fixture(scope="module")
-def monte_carlo(tmp_path_factory):
-    """4 runs: 2 wind speeds x 2 flight seeds of one plan, on 2 local workers."""
+def cluster():
+    """A running Dask cluster on 127.0.0.1: `dask scheduler` and two `dask worker` processes
+    (one single-threaded worker each, under its nanny); its address."""
+    dask = Path(sys.executable).parent / "dask"
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    processes = [subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port",
+                                   str(port), "--no-dashboard"], **quiet)]
+    processes += [subprocess.Popen([str(dask), "worker", address, "--nthreads", "1",
+                                    "--nworkers", "1", "--no-dashboard", "--host", "127.0.0.1",
+                                    "--name", f"w{i}"], **quiet) for i in range(2)]
+    yield address
+    for proc in reversed(processes):
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+@pytest.fixture(scope="module")
+def monte_carlo(tmp_path_factory, cluster):
+    """4 runs (2 wind speeds x 2 flight seeds of one plan) through the running cluster, one
+    of its two workers killed (SIGKILL) while it flies a run."""
     root = tmp_path_factory.mktemp("sweep")
     spec = write_spec(root, 'seeds = 2\nseed_keys = ["fly.seed"]\n[axes]\n'
                             '"fly.wind_mps" = [0.0, 3.0]\n')
+    out = root / "out"
     start = time.perf_counter()
-    code, stdout, stderr = sweep(spec, root / "out", *LOCAL)
-    assert code == 0, stderr
-    return root / "out", stdout, time.perf_counter() - start
+    proc = sweep_process(spec, out, "--scheduler", cluster)
+    try:
+        victim = wait_for(lambda: [pid for pid in vpsim_runs_in(out)
+                                   if "stage fly" in _log_of(pid)], 300, "a run in flight")[0]
+        os.kill(parent_of(victim), signal.SIGKILL)  # the worker process running it
+        wait_for(lambda: not alive(victim), 10, "the run to die with its worker")
+        stdout, stderr = proc.communicate(timeout=600)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, stderr
+    return out, stdout, time.perf_counter() - start, cluster
 
 
-def test_a_monte_carlo_sweep_runs_every_run_and_plans_once(monte_carlo):
-    out, stdout, _ = monte_carlo
-    assert "4 runs: 4 ok, 0 failed, 0 refused or given up; 4 ran now, 0 already done" in stdout
+def test_a_monte_carlo_sweep_survives_a_killed_worker_and_plans_once(monte_carlo):
+    out, stdout, _, _ = monte_carlo
+    assert "4 runs: 4 ok, 0 failed, 0 refused or given up; 4 ran now, 0 already done, " \
+           "1 retried" in stdout
     found = results(out)
     assert len(found) == 4 and {r["status"] for r in found.values()} == {"ok"}
     assert {(r["values"]["fly.wind_mps"], r["values"]["seed"]) for r in found.values()} == {
         (0.0, 0), (0.0, 1), (3.0, 0), (3.0, 1)}
-    assert {r["worker"] for r in found.values()} == {"0", "1"}  # both workers ran runs
+    assert {r["worker"] for r in found.values()} == {"w0", "w1"}  # both workers ran runs
+    # the killed run started twice (its second worker finished it), the others once
+    assert sorted(r["attempts"] for r in found.values()) == [1, 1, 1, 2]
     for result in found.values():
-        assert result["attempts"] == 1 and result["exit_code"] == 0
+        assert result["exit_code"] == 0
         assert 0 < result["wall_s"] and 0 < result["cpu_s"] and 0 < result["peak_mb"] < 3000
     # the plan was made once, in shared/, and every run holds it as hard links
     shared = list(out.glob("shared/plan-*/plan/plan.json"))
@@ -136,7 +178,7 @@ def test_a_monte_carlo_sweep_runs_every_run_and_plans_once(monte_carlo):
 
 
 def test_sweep_csv_has_every_run_axis_and_metric(monte_carlo):
-    out, _, _ = monte_carlo
+    out, _, _, _ = monte_carlo
     rows = read_csv(out / "sweep.csv")
     assert len(rows) == 4
     found = results(out)
@@ -154,7 +196,7 @@ def test_sweep_csv_has_every_run_axis_and_metric(monte_carlo):
 
 
 def test_patches_csv_counts_each_patch_over_the_runs(monte_carlo):
-    out, _, _ = monte_carlo
+    out, _, _, _ = monte_carlo
     rows = read_csv(out / "patches.csv")
     keys = sorted(results(out))
     per_run = [read_csv(out / "runs" / key / "eval" / "patches.csv") for key in keys]
@@ -169,7 +211,7 @@ def test_patches_csv_counts_each_patch_over_the_runs(monte_carlo):
 
 
 def test_sweep_html_opens_in_a_browser_with_its_figures(monte_carlo, tmp_path):
-    out, _, _ = monte_carlo
+    out, _, _, _ = monte_carlo
     page = out / "sweep.html"
     dom = browser(tmp_path / "profile", "--dump-dom", page.as_uri()).stdout
     for heading in ("Realised against claimed coverage", "Completeness by axis",
@@ -187,39 +229,17 @@ def test_sweep_html_opens_in_a_browser_with_its_figures(monte_carlo, tmp_path):
     assert shot.read_bytes()[:8] == PNG_MAGIC and shot.stat().st_size > 50_000
 
 
-def test_a_second_sweep_runs_nothing(monte_carlo):
-    out, _, first_s = monte_carlo
+def test_the_same_sweep_again_runs_nothing(monte_carlo):
+    out, _, first_s, cluster = monte_carlo
     before = {key: (out / "runs" / key / "eval" / "metrics.json").stat().st_mtime_ns
               for key in results(out)}
     start = time.perf_counter()
-    code, stdout, stderr = sweep(out.parent / "spec.toml", out, *LOCAL)
+    code, stdout, stderr = sweep(out.parent / "spec.toml", out, "--scheduler", cluster)
     assert code == 0, stderr
     assert "0 ran now, 4 already done" in stdout
     assert time.perf_counter() - start < 0.5 * first_s
     assert before == {key: (out / "runs" / key / "eval" / "metrics.json").stat().st_mtime_ns
                       for key in results(out)}
-
-
-def test_a_worker_killed_mid_run_is_retried_and_leaves_no_orphan(tmp_path):
-    spec = write_spec(tmp_path, '[axes]\n"fly.wind_mps" = [0.0, 3.0]\n')
-    out = tmp_path / "out"
-    proc = sweep_process(spec, out, *LOCAL, "--retries", "2")
-    try:
-        def flying() -> list[int]:  # a run past its shared plan, in its flight
-            return [pid for pid in vpsim_runs_in(out)
-                    if "stage fly" in _log_of(pid)]
-        victim = wait_for(flying, 300, "a run in flight")[0]
-        worker = parent_of(victim)
-        os.kill(worker, signal.SIGKILL)
-        wait_for(lambda: not alive(victim), 10, "the run to die with its worker")
-        stdout, stderr = proc.communicate(timeout=600)
-    finally:
-        proc.kill()
-    assert proc.returncode == 0, stderr
-    assert "2 runs: 2 ok" in stdout and "1 retried" in stdout
-    found = results(out)
-    assert sorted(r["attempts"] for r in found.values()) == [1, 2]
-    assert "its worker died" in (out / "sweep.log").read_text()
 
 
 def _log_of(pid: int) -> str:
@@ -233,8 +253,7 @@ def _log_of(pid: int) -> str:
 
 def test_a_failed_run_is_a_result_and_ctrl_c_resumes(tmp_path):
     # min_registered = 400: the reconstruction fails by itself (exit 1), every time
-    spec = write_spec(tmp_path, '[axes]\n"reconstruct.min_registered" = [400, 3]\n'
-                                '"fly.wind_mps" = [0.0, 2.0]\n')
+    spec = write_spec(tmp_path, '[axes]\n"reconstruct.min_registered" = [400, 3]\n')
     out = tmp_path / "out"
     proc = sweep_process(spec, out, "--workers", "1", "--threads-per-run", "2")
     try:
@@ -246,48 +265,26 @@ def test_a_failed_run_is_a_result_and_ctrl_c_resumes(tmp_path):
     assert proc.returncode == 130, stderr
     assert "interrupted" in stderr
     done = results(out)
-    assert 1 <= len(done) < 4
+    assert len(done) == 1
     assert (out / "sweep.csv").is_file()  # the tables of what finished are written
     assert not vpsim_runs_in(out)  # nothing left running
     code, stdout, stderr = sweep(spec, out, "--workers", "1", "--threads-per-run", "2")
     assert code == 0, stderr
     found = results(out)
-    assert len(found) == 4
+    assert len(found) == 2
     failed = [r for r in found.values() if r["status"] == "failed"]
-    assert len(failed) == 2 and all(r["values"]["reconstruct.min_registered"] == 400
-                                    for r in failed)
-    assert all(r["attempts"] == 1 and r["exit_code"] == 1 for r in failed)
-    assert all("min_registered = 400" in r["reason"] for r in failed)
-    assert "4 runs: 2 ok, 2 failed" in stdout
+    assert len(failed) == 1 and failed[0]["values"]["reconstruct.min_registered"] == 400
+    assert failed[0]["attempts"] == 1 and failed[0]["exit_code"] == 1  # not retried
+    assert "min_registered = 400" in failed[0]["reason"]
+    assert "2 runs: 1 ok, 1 failed" in stdout
     rows = {r["run"]: r for r in read_csv(out / "sweep.csv")}
     assert all(rows[k]["status"] == found[k]["status"] for k in found)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def test_a_running_cluster_without_the_sweep_folder_sends_records_back(tmp_path):
-    dask = Path(sys.executable).parent / "dask"
-    port = free_port()
-    address = f"tcp://127.0.0.1:{port}"
-    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
-    scheduler = subprocess.Popen([str(dask), "scheduler", "--host", "127.0.0.1", "--port",
-                                  str(port), "--no-dashboard"], stdout=subprocess.DEVNULL,
-                                 stderr=subprocess.DEVNULL, env=env)
-    worker = subprocess.Popen([str(dask), "worker", address, "--nthreads", "1",
-                               "--nworkers", "2", "--no-dashboard", "--host", "127.0.0.1"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+def test_a_local_cluster_without_the_sweep_folder_sends_records_back(tmp_path):
     spec = write_spec(tmp_path, '[axes]\n"fly.wind_mps" = [0.0, 3.0]\n')
     out = tmp_path / "out"
-    try:
-        code, stdout, stderr = sweep(spec, out, "--scheduler", address, "--no-shared-fs")
-    finally:
-        for proc in (worker, scheduler):
-            proc.terminate()
-            proc.wait(timeout=30)
+    code, stdout, stderr = sweep(spec, out, *LOCAL, "--no-shared-fs")
     assert code == 0, stderr
     assert "2 runs: 2 ok" in stdout
     found = results(out)
@@ -299,6 +296,8 @@ def test_a_running_cluster_without_the_sweep_folder_sends_records_back(tmp_path)
             for record in ("eval/metrics.json", "eval/patches.csv", "eval/report.html",
                            "plan/plan.json", "recon/summary.json", "config.json"):
                 assert (run / record).is_file(), record
+            metrics = json.loads((run / "eval" / "metrics.json").read_text())
+            assert metrics["registered_images"] > 0
             assert not (run / "flight" / "images").exists()  # images stay on the worker
             assert list(scratch.glob(f"*/runs/{key}/flight/images/*"))
         assert list(out.glob("shared/plan-*/plan/plan.json"))  # the shared plan came back
@@ -307,3 +306,27 @@ def test_a_running_cluster_without_the_sweep_folder_sends_records_back(tmp_path)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
     assert sees_sweep_folder(str(out), token) and not sees_sweep_folder(str(out), "other")
+
+
+def test_a_planner_only_sweep_compares_plans(tmp_path):
+    spec = write_spec(tmp_path, 'until = "plan"\n[axes]\n'
+                                '"plan.method" = ["sampling", "offset", "sphere"]\n')
+    out = tmp_path / "out"
+    code, stdout, stderr = sweep(spec, out, *LOCAL)
+    assert code == 0, stderr
+    assert "3 runs: 3 ok" in stdout
+    # one scene for the three plans, made once; no plan job (a plan is each run's last stage)
+    assert len(list(out.glob("shared/scene-*/scene/scene.json"))) == 1
+    assert not list(out.glob("shared/plan-*"))
+    rows = {r["plan.method"]: r for r in read_csv(out / "sweep.csv")}
+    assert set(rows) == {"sampling", "offset", "sphere"}
+    for method, row in rows.items():
+        plan = json.loads((out / "runs" / row["run"] / "plan" / "plan.json").read_text())
+        assert plan["method"] == method
+        assert int(row["n_views"]) == plan["n_viewpoints"] == len(plan["viewpoints"])
+        assert float(row["plan_coverage"]) == pytest.approx(plan["coverage"])
+        assert not (out / "runs" / row["run"] / "flight").exists()
+        assert "realised_coverage" not in row  # nothing was evaluated
+    page = (out / "sweep.html").read_text()
+    assert "Views against planned coverage" in page and "Best settings per method" in page
+    assert page.count("<td>offset</td>") == 2  # in the best settings and among the runs

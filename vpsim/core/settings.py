@@ -473,11 +473,11 @@ class ReconSettings:
     #                         pairs that can overlap, vpsim.recon.overlap), "exhaustive",
     #                         "spatial" (pairs from telemetry positions)
     exhaustive_max: int = 60
-    max_features: int = 4096  # SIFT features per image (8192 doubles matching for ~no gain)
+    max_features: int = 4096  # SIFT features per image (matching grows with their square)
     sift_upsampling: bool = True  # SIFT from an image upsampled 2x first (COLMAP's default)
     min_registered: int = 3  # fewer registered images is a failure
     dense_max_image_size: int = 1000  # CPU MVS works on images at most this wide
-    stereo_lr_check: bool = True  # CPU MVS: each pair matched both ways, kept where they agree
+    stereo_lr_check: bool = False  # CPU MVS: each pair matched both ways, kept where they agree
     use_masks: bool = True  # dense stereo only where the flight's masks say the target is
     seed: int = 0
 

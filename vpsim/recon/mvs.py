@@ -8,13 +8,16 @@ pycolmap has CUDA), so the CPU path (:func:`dense_cpu`) is pairwise rectified st
    optical axes;
 2. pairwise stereo: rectify the pair (``cv2.initUndistortRectifyMap`` + ``cv2.remap``, with the
    camera's distortion where it has some), semi-global matching (``cv2.StereoSGBM``) over the
-   disparity range that the sparse points on the target imply, a left-right consistency check, then
-   disparity -> depth along the reference camera's rays (matching a pair once for both of
-   its views, from the check's right disparity, measured 0.8 points less realised coverage
-   on the statue: each view matches its own partners);
-3. masks: only depths inside the (slightly dilated) target mask of the reference view;
+   disparity range that the sparse points on the target imply, then disparity -> depth along
+   the reference camera's rays (each view matches its own partners: matching a pair once for
+   both of its views measured 0.8 points less realised coverage on the statue). A left-right
+   check (``stereo_lr_check``: the pair matched again, right to left) is off by default: the
+   multi-view checks of step 4 at 0.5 % keep the accuracy it gave at 1 %, in half the time
+   (docs/benchmarks.md);
+3. masks: only depths inside the target mask of the reference view (grown by a pixel for the
+   working scale's resampling: a wider margin keeps background at the silhouette);
 4. fusion: per reference view the median of the neighbours' consistent depths; a pixel survives
-   only if its 3D point re-projects into >= 1 other view whose depth map agrees within 1 %;
+   only if its 3D point re-projects into >= 1 other view whose depth map agrees within 0.5 %;
    the survivors, averaged with the agreeing views' points, are subsampled to a voxel grid.
 
 The images are matched at a working scale no finer than the fused cloud keeps (a pixel at the
@@ -75,9 +78,12 @@ SAMPLES_PER_VOXEL = 4.0
 MIN_WORKING_SIZE = 480  # px, the longer side: semi-global matching's blocks stay small
 
 # Fusion.
-MASK_DILATION = 4  # px
-MERGE_TOLERANCE = 0.01  # relative depth agreement between pairs of one reference view
-CHECK_TOLERANCE = 0.01  # relative depth agreement between views
+MASK_DILATION = 1  # px (4: background at the silhouettes, statue 1.31 mm against 1.24 mm)
+# relative depth agreement between the pairs of one reference view, and between views: 0.5 %
+# keeps the accuracy the left-right check gave at 1 % (statue: 1.43 mm against 1.42 mm, +1.0
+# points of completeness), at half the stereo time
+MERGE_TOLERANCE = 0.005
+CHECK_TOLERANCE = 0.005
 MIN_CONSISTENT = 1  # other views that must agree (2 loses ~10 % completeness on gamma=2 plans)
 VOXEL_FRACTION = 1e-3  # voxel edge as a fraction of the sparse scene's diagonal
 
@@ -303,7 +309,7 @@ class _Rectification:
 
 
 def _pair_depth(ref: _View, other: _View, xyz: np.ndarray,
-                lr_check: bool = True) -> np.ndarray | None:
+                lr_check: bool) -> np.ndarray | None:
     """Depth map (H, W) float32 of ``ref`` from stereo with ``other`` (matched both ways with
     ``lr_check``); NaN where unknown. None when the pair cannot be rectified or gives no
     disparity range or region."""
@@ -437,7 +443,7 @@ def _rectify(ref: _View, other: _View, rect: _Rectification,
 
 
 def _disparity(left: np.ndarray, right: np.ndarray, num_disp: int, d0: int,
-               canvas: tuple[int, int], lr_check: bool = True) -> tuple[np.ndarray, np.ndarray]:
+               canvas: tuple[int, int], lr_check: bool) -> tuple[np.ndarray, np.ndarray]:
     """Semi-global matching of a rectified pair, with ``lr_check`` a left-right check (the
     pair matched a second time, right to left): the left image's disparity (H', W') float32
     px (d0 added; 0 where invalid) and where it is valid (bool)."""

@@ -38,7 +38,7 @@ from vpsim.recon.run import DenseFn, Run
 
 log = logging.getLogger(__name__)
 
-RECON_ALGORITHM_VERSION = 4
+RECON_ALGORITHM_VERSION = 5
 OUTPUTS = ("database.db", "pairs.txt", "sparse", "sparse.ply", "points.ply")  # in "outputs"
 #: removed before a run: what a run writes, bar the model and points
 STALE = ("database.db", "database.db-wal", "database.db-shm", "summary.json", "pairs.txt",

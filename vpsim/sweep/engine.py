@@ -34,6 +34,7 @@ from typing import Any
 from vpsim.core import artifacts
 from vpsim.core.errors import InputError
 from vpsim.core.progress import progress
+from vpsim.pipeline import STAGES
 from vpsim.scene.loading import referenced_files
 from vpsim.sweep.spec import Run, Spec
 from vpsim.sweep.tasks import Job, Outcome, Place, execute, sees_sweep_folder, unpack
@@ -50,13 +51,15 @@ DEFAULT_THREADS_PER_RUN = 2  # reconstruction's steps keep two cores busy (docs/
 class SweepOptions:
     """How to run a sweep: the cluster (``workers`` local ones, or a ``scheduler`` address),
     retries after a worker's death, the cores a local run uses, whether the flights' images
-    come back from workers that share no filesystem, and ``shared_fs`` (None: found out)."""
+    come back from workers that share no filesystem, whether runs keep their depth maps, and
+    ``shared_fs`` (None: found out)."""
 
     workers: int | None = None
     scheduler: str | None = None
     retries: int = 2
     threads_per_run: int = DEFAULT_THREADS_PER_RUN
     keep_images: bool = False
+    keep_depth_maps: bool = False
     shared_fs: bool | None = None
 
     def validate(self) -> None:
@@ -116,7 +119,7 @@ def run_sweep(spec: Spec, runs: list[Run], out_dir: Path, options: SweepOptions)
     (out_dir / "runs").mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     results = {run.key: r for run in runs if (r := read_result(out_dir, run.key)) is not None
-               and r["status"] == "ok"}
+               and r["status"] == "ok" and _reached(r, spec.until)}
     todo = [run for run in runs if run.key not in results]
     sweep = SweepResult(results, already_done=len(results))
     log.info("sweep: %d runs, %d already done, %d to run", len(runs), len(results), len(todo))
@@ -126,9 +129,16 @@ def run_sweep(spec: Spec, runs: list[Run], out_dir: Path, options: SweepOptions)
             if sweep.dashboard:
                 log.info("Dask dashboard: %s", sweep.dashboard)
             place = _place(client, out_dir, todo, options, cores)
-            _Walker(client, place, todo, options.retries, sweep).walk()
+            _Walker(client, place, todo, options.retries, sweep, spec.until).walk()
     sweep.wall_s = time.perf_counter() - start
     return sweep
+
+
+def _reached(result: dict[str, Any], until: str) -> bool:
+    """Whether a finished run ran as far as ``until`` (a planner-only sweep's runs are not a
+    whole sweep's)."""
+    done = result.get("until", STAGES[-1])
+    return done in STAGES and STAGES.index(done) >= STAGES.index(until)
 
 
 # -- the cluster -----------------------------------------------------------------------------
@@ -195,7 +205,8 @@ def _place(client: Any, out_dir: Path, todo: list[Run], options: SweepOptions,
         shared = bool(seen) and all(seen.values())
         log.info("sweep: the workers %s the sweep folder", "share" if shared else "do not see")
     inputs = None if shared else _mesh_files(todo[0].mesh)
-    return Place(str(out_dir), token, shared, inputs, options.keep_images, cores)
+    return Place(str(out_dir), token, secrets.token_hex(6), shared, inputs, options.keep_images,
+                 options.keep_depth_maps, cores)
 
 
 def _mesh_files(mesh: Path) -> dict[str, bytes]:
@@ -218,8 +229,10 @@ class _Walker:
     died, and records every run's result."""
 
     def __init__(self, client: Any, place: Place, runs: list[Run], retries: int,
-                 sweep: SweepResult) -> None:
+                 sweep: SweepResult, until: str) -> None:
         self.client, self.place, self.retries, self.sweep = client, place, retries, sweep
+        self.until = until
+        last = STAGES.index(until)
         self.root = Path(place.root)
         self.runs = {run.key: run for run in runs}
         plans_of_scene: dict[str, set[str]] = defaultdict(set)
@@ -228,8 +241,11 @@ class _Walker:
             plans_of_scene[run.scene_key].add(run.plan_key)
             runs_of_plan[run.plan_key].append(run)
         # an upstream job only where several jobs share it: a lone one costs a process start
-        self.scene_jobs = {k for k, plans in plans_of_scene.items() if len(plans) > 1}
-        self.plan_jobs = {k for k, rs in runs_of_plan.items() if len(rs) > 1}
+        # (and only for a stage before the runs' last one)
+        self.scene_jobs = {k for k, plans in plans_of_scene.items()
+                           if len(plans) > 1 and last > STAGES.index("scene")}
+        self.plan_jobs = {k for k, rs in runs_of_plan.items()
+                          if len(rs) > 1 and last > STAGES.index("plan")}
         self.runs_of_plan = runs_of_plan
         self.plans_of_scene = plans_of_scene
         self.attempts: Counter = Counter()
@@ -270,7 +286,7 @@ class _Walker:
             return Job("plan", key, run.config, "plan", f"shared/plan-{key}", reuse)
         reuse = (("scene", "plan") if run.plan_key in self.plan_jobs
                  else ("scene",) if run.scene_key in self.scene_jobs else ())
-        return Job("run", run.key, run.config, "evaluate", f"runs/{run.key}", reuse)
+        return Job("run", run.key, run.config, self.until, f"runs/{run.key}", reuse)
 
     def _submit(self, job: Job, upstream: tuple[Any, ...]) -> None:
         self.attempts[(job.kind, job.key)] += 1
@@ -298,12 +314,14 @@ class _Walker:
             if self.attempts[(job.kind, job.key)] <= self.retries:
                 log.warning("%s %s: %s; trying again (%d of %d retries)", job.kind, job.key,
                             _describe(exc), self.attempts[(job.kind, job.key)], self.retries)
-                self.sweep.retried += 1
                 self._submit(job, upstream)
                 return
             outcome = _gave_up(job, exc, self.attempts[(job.kind, job.key)])
         else:
             outcome = future.result()
+        # a job's starts: the client's submissions, or more where a scheduler reran it
+        outcome.starts = max(outcome.starts, self.attempts[(job.kind, job.key)])
+        self.sweep.retried += outcome.starts - 1
         if job.kind == "run":
             self._record(self.runs[job.key], outcome)
             return
@@ -315,7 +333,7 @@ class _Walker:
                 self._record(run, dataclasses.replace(
                     outcome, kind="run", key=run.key, folder=f"runs/{run.key}",
                     reason=f"the shared {job.kind} stage failed: {outcome.reason}",
-                    wall_s=0.0, cpu_s=0.0, files={}))
+                    wall_s=0.0, cpu_s=0.0, starts=0, files={}))
             return
         scattered = (self.client.scatter(outcome, direct=False, hash=False)
                      if outcome.files else outcome)
@@ -335,8 +353,8 @@ class _Walker:
         if not self.place.shared and outcome.files:
             _write_files(folder, outcome.files)
         result = {"schema": RESULT_SCHEMA, "key": run.key, "values": run.values,
-                  "status": outcome.status, "exit_code": outcome.exit_code,
-                  "reason": outcome.reason, "attempts": self.attempts[("run", run.key)],
+                  "until": self.until, "status": outcome.status, "exit_code": outcome.exit_code,
+                  "reason": outcome.reason, "attempts": outcome.starts,
                   "worker": outcome.worker, "wall_s": round(outcome.wall_s, 3),
                   "cpu_s": round(outcome.cpu_s, 3), "peak_mb": round(outcome.peak_mb, 1),
                   "engine_s": round(outcome.engine_s, 3), "scene_key": run.scene_key,

@@ -21,6 +21,7 @@ from vpsim.eval.report import CSS, escape, img_tag, new_figure, patch_views, pct
 from vpsim.sweep.results import PatchTable
 
 MAX_RUN_ROWS = 300  # the table of runs shows at most this many (sweep.csv has all)
+METRIC_NAMES = {"realised_coverage": "realised coverage", "plan_coverage": "planned coverage"}
 METHOD_COLOURS = ("#1b9e77", "#d95f02", "#7570b3", "#e7298a", "#66a61e", "#e6ab02")
 
 
@@ -36,25 +37,31 @@ def pareto_front(views: np.ndarray, realised: np.ndarray) -> np.ndarray:
     return np.array(front, dtype=np.int64)
 
 
-def best_settings(rows: list[dict[str, Any]], axes: list[str]) -> list[dict[str, Any]]:
+def best_settings(rows: list[dict[str, Any]], axes: list[str],
+                  metric: str = "realised_coverage") -> list[dict[str, Any]]:
     """Per planning method, the grid point (axis values, seeds pooled) with the highest mean
-    realised coverage (ties: fewer views): its values, runs and means."""
+    ``metric`` (ties: fewer views): its values, runs and means."""
     groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
     for row in rows:
-        if row["status"] in ("ok", "failed") and row.get("realised_coverage") is not None:
+        if row.get(metric) is not None:
             groups[(row["plan.method"], *(repr(row.get(a)) for a in axes))].append(row)
     best: dict[str, dict[str, Any]] = {}
     for key, members in groups.items():
         entry = {"method": key[0], "values": {a: members[0].get(a) for a in axes},
-                 "runs": len(members)}
-        for metric in ("realised_coverage", "claimed_coverage", "completeness", "n_views"):
-            values = [m[metric] for m in members if m.get(metric) is not None]
-            entry[metric] = float(np.mean(values)) if values else None
+                 "runs": len(members), "metric": metric}
+        for name in (metric, "claimed_coverage", "completeness", "n_views"):
+            values = [m[name] for m in members if m.get(name) is not None]
+            entry[name] = float(np.mean(values)) if values else None
         current = best.get(key[0])
-        rank = (entry["realised_coverage"], -(entry["n_views"] or 0))
-        if current is None or rank > (current["realised_coverage"], -(current["n_views"] or 0)):
+        if current is None or _rank(entry, metric) > _rank(current, metric):
             best[key[0]] = entry
     return list(best.values())
+
+
+def _rank(entry: dict[str, Any], metric: str) -> tuple[float, float]:
+    """Higher is better: the mean metric (to 1e-9: a mean's rounding is no lead), then fewer
+    views."""
+    return round(entry[metric], 9), -(entry["n_views"] or 0)
 
 
 def write_sweep_report(path: Path, title: str, rows: list[dict[str, Any]], axes: list[str],
@@ -64,18 +71,25 @@ def write_sweep_report(path: Path, title: str, rows: list[dict[str, Any]], axes:
     ``patches`` each target's table with its patch corners (P, 3, 3) m (None: not drawn),
     ``summary`` the sweep's counts and times."""
     body = [f"<h1>{escape(title)}</h1>", _summary(summary)]
-    done = [r for r in rows if r["status"] in ("ok", "failed")
-            and r.get("realised_coverage") is not None]
-    if done:
+    evaluated = [r for r in rows if r["status"] in ("ok", "failed")
+                 and r.get("realised_coverage") is not None]
+    if evaluated:
         body += ["<h2>Realised against claimed coverage</h2>",
-                 img_tag(_claim_figure(done), "realised vs claimed per run")]
+                 img_tag(_claim_figure(evaluated), "realised vs claimed per run")]
         if axes:
             body += ["<h2>Completeness by axis</h2>",
-                     img_tag(_axes_figure(done, axes), "completeness by each axis")]
-        body += ["<h2>Views against realised coverage</h2><p class=note>The Pareto front: "
-                 "the runs no other run beats with as few views and as much realised "
-                 "coverage.</p>", img_tag(_pareto_figure(done), "views vs realised coverage")]
-        body += ["<h2>Best settings per method</h2>", _best_table(best_settings(done, axes))]
+                     img_tag(_axes_figure(evaluated, axes), "completeness by each axis")]
+    # a planner-only sweep (until = "plan") is judged by the plans' own coverage
+    metric = "realised_coverage" if evaluated else "plan_coverage"
+    planned = evaluated or [r for r in rows if r["status"] == "ok"
+                            and r.get("plan_coverage") is not None]
+    if planned:
+        what = METRIC_NAMES[metric]
+        body += [f"<h2>Views against {what}</h2><p class=note>The Pareto front: the runs no "
+                 f"other run beats with as few views and as much {what}.</p>",
+                 img_tag(_pareto_figure(planned, metric), f"views vs {what}")]
+        body += ["<h2>Best settings per method</h2>",
+                 _best_table(best_settings(planned, axes, metric), what)]
     for table, corners in patches:
         if corners is None or len(corners) != len(table.patch_ids):
             continue
@@ -156,22 +170,22 @@ def _axes_figure(rows: list[dict[str, Any]], axes: list[str]) -> str:
     return png_base64(fig)
 
 
-def _pareto_figure(rows: list[dict[str, Any]]) -> str:
+def _pareto_figure(rows: list[dict[str, Any]], metric: str) -> str:
     fig = new_figure(figsize=(6.5, 5))
     ax = fig.add_subplot()
     usable = [r for r in rows if r.get("n_views") is not None]
     for method, colour in _method_colours(usable).items():
         mine = [r for r in usable if r["plan.method"] == method]
-        ax.scatter([r["n_views"] for r in mine], [100 * r["realised_coverage"] for r in mine],
+        ax.scatter([r["n_views"] for r in mine], [100 * r[metric] for r in mine],
                    s=28, color=colour, label=method, alpha=0.8)
     if usable:
         views = np.array([r["n_views"] for r in usable], dtype=float)
-        realised = np.array([100 * r["realised_coverage"] for r in usable])
-        front = pareto_front(views, realised)
-        ax.step(views[front], realised[front], where="post", color="#000", lw=1.2,
+        value = np.array([100 * r[metric] for r in usable])
+        front = pareto_front(views, value)
+        ax.step(views[front], value[front], where="post", color="#000", lw=1.2,
                 label="Pareto front")
     ax.set_xlabel("viewpoints")
-    ax.set_ylabel("realised coverage (%)")
+    ax.set_ylabel(f"{METRIC_NAMES[metric]} (%)")
     ax.legend(fontsize=9)
     ax.grid(alpha=0.3)
     return png_base64(fig)
@@ -185,17 +199,17 @@ def _probability_figure(table: PatchTable, corners: np.ndarray) -> str:
                        (ScalarMappable(norm=norm, cmap=cmap), "realisation probability"))
 
 
-def _best_table(best: list[dict[str, Any]]) -> str:
+def _best_table(best: list[dict[str, Any]], what: str) -> str:
     if not best:
         return "<p>No run finished.</p>"
-    head = ("<tr><th>method</th><th>settings</th><th>runs</th><th>realised (mean)</th>"
+    head = (f"<tr><th>method</th><th>settings</th><th>runs</th><th>{escape(what)} (mean)</th>"
             "<th>claimed (mean)</th><th>completeness (mean)</th><th>views (mean)</th></tr>")
     rows = []
     for b in best:
         settings = ", ".join(f"{k} = {v}" for k, v in b["values"].items()) or "the base"
         views = f"{b['n_views']:.1f}" if b["n_views"] is not None else "–"
         rows.append(f"<tr><td>{escape(b['method'])}</td><td>{escape(settings)}</td>"
-                    f"<td>{b['runs']}</td><td>{pct(b['realised_coverage'])}</td>"
+                    f"<td>{b['runs']}</td><td>{pct(b[b['metric']])}</td>"
                     f"<td>{pct(b['claimed_coverage'])}</td><td>{pct(b['completeness'])}</td>"
                     f"<td>{views}</td></tr>")
     return f"<table id=best>{head}{''.join(rows)}</table>"

@@ -59,7 +59,7 @@ def flatten(record: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 def run_rows(out_dir: Path, columns: list[str], runs: list[Run],
              results: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
     """A row per run (in the runs' order): key, status, reason, the axis values, the plan's
-    view count, every metric and the run's cost."""
+    view count and coverage, every metric and the run's cost."""
     rows = []
     for run in runs:
         result = results.get(run.key, {"status": "not run"})
@@ -68,7 +68,7 @@ def run_rows(out_dir: Path, columns: list[str], runs: list[Run],
                                "reason": result.get("reason")}
         row.update({column: run.values.get(column) for column in columns})
         row["plan.method"] = run.config["plan"]["method"]
-        row["n_views"] = _view_count(folder / "plan" / "plan.json")
+        row.update(_plan_summary(folder / "plan" / "plan.json"))
         metrics = _read_json(folder / "eval" / "metrics.json")
         if metrics is not None and result["status"] != "not run":
             row.update(flatten(metrics))
@@ -141,10 +141,12 @@ def _read_json(path: Path) -> dict[str, Any] | None:
     return value if isinstance(value, dict) else None
 
 
-def _view_count(plan_path: Path) -> int | None:
-    plan = _read_json(plan_path)
-    views = plan.get("viewpoints") if plan else None
-    return len(views) if isinstance(views, list) else None
+def _plan_summary(plan_path: Path) -> dict[str, Any]:
+    """The plan's view count, candidates and coverage (what a planner-only sweep compares)."""
+    plan = _read_json(plan_path) or {}
+    views = plan.get("viewpoints")
+    return {"n_views": len(views) if isinstance(views, list) else None,
+            "n_candidates": plan.get("n_candidates"), "plan_coverage": plan.get("coverage")}
 
 
 def _read_patches(path: Path) -> tuple[np.ndarray, ...] | None:

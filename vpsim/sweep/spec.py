@@ -2,6 +2,7 @@
 :func:`expand`).
 
     base = "scenes/statue.toml"  # a scene file, a run's config.json, a mesh or a built-in scene
+    until = "evaluate"           # the last stage each run runs ("plan": a planner-only sweep)
     seeds = 20                   # Monte Carlo: each grid point with seeds 0 .. 19
     seed_keys = ["plan.seed", "fly.seed", "reconstruct.seed"]  # what a seed sets (the default)
     [axes]                       # a grid: every combination of the values listed
@@ -43,6 +44,7 @@ from vpsim.core.settings import (
     load_run_config,
     run_config_from_json,
 )
+from vpsim.pipeline import STAGES
 from vpsim.scene.loading import referenced_files
 
 if sys.version_info >= (3, 11):
@@ -50,7 +52,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-SPEC_KEYS = {"base", "seeds", "seed_keys", "axes", "draws"}
+SPEC_KEYS = {"base", "until", "seeds", "seed_keys", "axes", "draws"}
 DEFAULT_SEED_KEYS = ("plan.seed", "fly.seed", "reconstruct.seed")  # as `vpsim run --seed`
 DISTRIBUTIONS = {"uniform": "[low, high]", "normal": "[mean, standard deviation]",
                  "choice": "[value, value, ...]"}
@@ -84,6 +86,7 @@ class Spec:
     seeds: int | None = None
     seed_keys: tuple[str, ...] = DEFAULT_SEED_KEYS
     draws: dict[str, dict[str, Any]] = field(default_factory=dict)
+    until: str = STAGES[-1]  # the last stage of every run
 
     @property
     def columns(self) -> list[str]:
@@ -115,7 +118,10 @@ def load_spec(path: Path, resolve_target: Callable[[str], SceneFile]) -> Spec:
     for key in seed_keys:
         _check_key(key, template, path, "seed_keys")
     draws = _draws(data.get("draws", {}), template, path, seeds)
-    spec = Spec(path, base, axes, seeds, seed_keys, draws)
+    until = data.get("until", STAGES[-1])
+    if until not in STAGES:
+        raise InputError(f"until must be one of {', '.join(STAGES)}, not {until!r}", path)
+    spec = Spec(path, base, axes, seeds, seed_keys, draws, until)
     for key, values in axes.items():  # each value alone, so that the error names its key
         for value in values:
             _checked(_with(template, {key: value}), path, f"axis {key!r} = {value!r}")

@@ -39,11 +39,12 @@ log = logging.getLogger(__name__)
 
 #: what a run hands back without a shared filesystem (relative to its folder); the flight's
 #: images only with keep_images
-RUN_RECORDS = ("config.json", "vpsim.log", "vpsim.out", "scene/scene.json",
+RUN_RECORDS = ("config.json", "vpsim.log", "vpsim.out", "attempts.log", "scene/scene.json",
                "scene/patches.ply", "plan/plan.json",
                "flight/captures.json", "recon/summary.json", "eval/metrics.json",
                "eval/patches.csv", "eval/report.html")
 OUTPUT_FILE = "vpsim.out"  # the subprocess's stdout and stderr, in the job's folder
+ATTEMPTS_FILE = "attempts.log"  # a line per start of a job in its folder: sweep, time, worker
 PR_SET_PDEATHSIG = 1  # prctl(2)
 
 
@@ -65,13 +66,17 @@ class Job:
 class Place:
     """Where and how workers work: the sweep folder ``root`` (the client's path), whether the
     workers see it (``shared``), the mesh's files for workers that do not ({name: bytes}, the
-    mesh first), the cores each local worker's runs are pinned to (worker name -> cores)."""
+    mesh first), whether a finished run keeps its dense depth maps (recon/depth/: most of a
+    run's disk, read by nothing downstream), the cores each local worker's runs are pinned to
+    (worker name -> cores)."""
 
     root: str
     token: str
+    sweep_id: str = ""  # this invocation of the sweep (a job's starts are counted per sweep)
     shared: bool = True
     inputs: dict[str, bytes] | None = None
     keep_images: bool = False
+    keep_depth_maps: bool = False
     cores: dict[str, list[int]] | None = None
 
 
@@ -94,6 +99,7 @@ class Outcome:
     peak_mb: float
     worker: str
     engine_s: float = 0.0  # the job's own time around the subprocess (links, files)
+    starts: int = 1  # times this sweep started the job (a scheduler reruns a dead worker's)
     files: dict[str, bytes] = field(default_factory=dict)
 
 
@@ -109,6 +115,7 @@ def execute(job: Job, place: Place, *upstream: Outcome) -> Outcome:
     root = Path(place.root) if place.shared else scratch_root(place.token, worker)
     folder = root / job.folder
     folder.mkdir(parents=True, exist_ok=True)
+    starts = _count_start(folder, place.sweep_id, worker)
     config = dict(job.config)
     if not place.shared:
         config["mesh"] = str(_materialise_inputs(root, job, place))
@@ -127,8 +134,11 @@ def execute(job: Job, place: Place, *upstream: Outcome) -> Outcome:
         raise RunCrashed(f"vpsim run in {job.folder} exited {_exit_name(code)}: "
                          f"{_last_error(folder) or 'no message'}")
     status = {0: "ok", 1: "failed", 2: "error"}[code]
+    if job.kind == "run" and not place.keep_depth_maps:
+        shutil.rmtree(folder / "recon" / "depth", ignore_errors=True)
     outcome = Outcome(job.kind, job.key, job.folder, status, code,
-                      _last_error(folder) if code else None, wall, cpu, peak, worker)
+                      _last_error(folder) if code else None, wall, cpu, peak, worker,
+                      starts=starts)
     if not place.shared:
         outcome.files = (_run_files(folder, place.keep_images) if job.kind == "run"
                          else {"stages.tar": pack(folder, _made_stages(job))})
@@ -197,6 +207,14 @@ def unpack(data: bytes, folder: Path) -> None:
 # -- helpers ---------------------------------------------------------------------------------
 
 _RECORD_NAMES = {stage_record(Path("."), stage).name for stage in FOLDERS}
+
+
+def _count_start(folder: Path, sweep_id: str, worker: str) -> int:
+    """Note a start of the job in its folder's attempts.log; the starts of this sweep's."""
+    with open(folder / ATTEMPTS_FILE, "a", encoding="utf-8") as handle:
+        handle.write(f"{sweep_id} {time.strftime('%Y-%m-%dT%H:%M:%S')} worker {worker}\n")
+    lines = (folder / ATTEMPTS_FILE).read_text(encoding="utf-8").splitlines()
+    return sum(1 for line in lines if line.split(" ", 1)[0] == sweep_id)
 
 
 def _record_in(folder: Path) -> Path | None:
