@@ -29,6 +29,7 @@ import csv
 import dataclasses
 import json
 import logging
+import os
 import resource
 import sys
 import tempfile
@@ -172,7 +173,9 @@ def tuned_baselines(work: Path, scene_file, variant: str, runs: list[dict],
         listed = ", ".join(f"{v:.4g}" for v in grid)
         spec.write_text(f'base = "config.json"\nuntil = "plan"\n[axes]\n'
                         f'"plan.method" = ["{method}"]\n"plan.{key}" = [{listed}]\n')
-        vpsim("sweep", str(spec), "-o", str(work / method))
+        # plans are single-threaded: a worker a core
+        vpsim("sweep", str(spec), "-o", str(work / method), "--workers",
+              str(len(os.sched_getaffinity(0))), "--threads-per-run", "1")
         with open(work / method / "sweep.csv", newline="") as handle:
             rows = [{"value": float(r[f"plan.{key}"]), "n_res": int(r["n_views"]),
                      "delta": float(r["plan_coverage"])} for r in csv.DictReader(handle)

@@ -6,11 +6,13 @@ one run alone on the same cores.
                                   [--layouts 1x2 2x1]
 
 A layout WxT is W workers with T cores each (each run pinned to its worker's cores). For each
-it prints: one run alone on T cores (wall, and its scene + plan stages), the sweep's wall
-time against N x one run / W (the naive bound: every run planning for itself) and against
-(one plan + N x the rest) / W (the plan made once and reused), the shared plan job's own
-time, the engine's overhead per run ((sweep wall - the plan job - the runs' wall / W) x W / N,
-and the time a job spends around its subprocess), and the largest run's peak memory.
+it prints: one run alone on T cores (wall, and its scene + plan stages), one run of W run at
+once without Dask (each on its own T cores: what the machine gives W runs side by side),
+the sweep's wall time against N x that run / W (the bound with every run planning for
+itself) and against (one plan + N x the rest) / W (the plan made once and reused), the
+shared plan job's own time, the engine's overhead per run ((sweep wall - the plan job - the
+runs' wall / W) x W / N, and the time a job spends around its subprocess), and the largest
+run's peak memory.
 Targets (issue 17, 2 cores): the sweep within 10 % of N x one run / parallelism, the reuse
 visible, peak memory per worker <= 3 GB, overhead <= 2 s a run.
 """
@@ -33,15 +35,26 @@ SMALL = ROOT / "tests" / "data" / "small_statue.toml"
 
 def timed(command: list[str], cores: list[int] | None = None) -> tuple[float, float]:
     """(wall s, peak MB) of a fresh process, pinned to ``cores``."""
-    def pin() -> None:
-        if cores:
-            os.sched_setaffinity(0, cores)
+    return timed_together([command], [cores])[0]
+
+
+def timed_together(commands: list[list[str]],
+                   cores: list[list[int] | None]) -> list[tuple[float, float]]:
+    """(wall s, peak MB) of each of several fresh processes run at once, each pinned to its
+    cores."""
+    def pin(mine: list[int] | None):
+        return lambda: os.sched_setaffinity(0, mine) if mine else None
     start = time.perf_counter()
-    proc = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, preexec_fn=pin)
-    _, status, usage = os.wait4(proc.pid, 0)
-    if os.waitstatus_to_exitcode(status) != 0:
-        raise subprocess.CalledProcessError(status, command)
-    return time.perf_counter() - start, usage.ru_maxrss / 1024
+    procs = [subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL,
+                              preexec_fn=pin(mine)) for command, mine in zip(commands, cores,
+                                                                           strict=True)]
+    out = {}
+    while len(out) < len(procs):
+        pid, status, usage = os.wait4(-1, 0)
+        if os.waitstatus_to_exitcode(status) != 0:
+            raise subprocess.CalledProcessError(status, commands[0])
+        out[pid] = (time.perf_counter() - start, usage.ru_maxrss / 1024)
+    return [out[proc.pid] for proc in procs]
 
 
 def stage_seconds(log: Path) -> dict[str, float]:
@@ -60,14 +73,21 @@ def main() -> int:
     work = args.work or Path(tempfile.mkdtemp(prefix="vpsim-bench-sweep-"))
     cores = sorted(os.sched_getaffinity(0))
     vpsim = [sys.executable, "-m", "vpsim.cli", "-q"]
-    print(f"| layout | one run alone (scene + plan) | sweep of {args.runs} | naive bound "
-          "N x run / W | with the plan reused | shared plan job | overhead a run (around "
-          "the subprocess) | largest run's peak |\n" + "|---" * 8 + "|", flush=True)
+    print(f"| layout | one run alone (scene + plan) | one run of W at once, no Dask | sweep "
+          f"of {args.runs} | N x run of W / W | with the plan reused | shared plan job | "
+          "overhead a run (around the subprocess) | largest run's peak |\n" + "|---" * 9
+          + "|", flush=True)
     for layout in args.layouts:
         workers, threads = (int(x) for x in layout.split("x"))
         folder = work / layout
         single = folder / "single"
         alone, _ = timed([*vpsim, "run", str(args.scene), "-o", str(single)], cores[:threads])
+        # W runs at once without Dask, each on its own cores: what the machine gives W runs
+        together = timed_together(
+            [[*vpsim, "run", str(args.scene), "-o", str(folder / f"together-{i}"), "--seed",
+              str(i)] for i in range(workers)],
+            [cores[i * threads:(i + 1) * threads] for i in range(workers)])
+        beside = sum(wall for wall, _ in together) / workers
         stages = stage_seconds(single / "vpsim.log")
         upstream = stages.get("scene", 0.0) + stages.get("plan", 0.0)
         spec = folder / "spec.toml"
@@ -84,10 +104,11 @@ def main() -> int:
         overhead = (wall - plan_job - sum(r["wall_s"] for r in results) / workers) \
             * workers / len(results)
         around = sum(r["engine_s"] for r in results) / len(results)
-        naive = args.runs * alone / workers
-        reused = (alone + (args.runs - 1) * (alone - upstream)) / workers
+        naive = args.runs * beside / workers
+        reused = (beside + (args.runs - 1) * (beside - upstream)) / workers
         peak = max(r["peak_mb"] for r in results)
         print(f"| {workers} workers x {threads} cores | {alone:.1f} s ({upstream:.1f} s) | "
+              f"{beside:.1f} s | "
               f"{wall:.1f} s | {naive:.1f} s ({100 * wall / naive:.0f} %) | {reused:.1f} s "
               f"({100 * wall / reused:.0f} %) | {plan_job:.1f} s | {overhead:.2f} s "
               f"({around:.2f} s) | {peak:.0f} MB |", flush=True)

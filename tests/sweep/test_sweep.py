@@ -138,12 +138,16 @@ def monte_carlo(tmp_path_factory, cluster):
     try:
         victim = wait_for(lambda: [pid for pid in vpsim_runs_in(out)
                                    if "stage fly" in _log_of(pid)], 300, "a run in flight")[0]
+        environ = Path(f"/proc/{victim}/environ").read_bytes().split(b"\0")
         os.kill(parent_of(victim), signal.SIGKILL)  # the worker process running it
         wait_for(lambda: not alive(victim), 10, "the run to die with its worker")
         stdout, stderr = proc.communicate(timeout=600)
     finally:
         proc.kill()
     assert proc.returncode == 0, stderr
+    # a Dask worker sets OMP_NUM_THREADS=1 for what it starts: a run gets its cores back
+    cores = len(os.sched_getaffinity(0))
+    assert f"OMP_NUM_THREADS={cores}".encode() in environ
     return out, stdout, time.perf_counter() - start, cluster
 
 
@@ -330,3 +334,13 @@ def test_a_planner_only_sweep_compares_plans(tmp_path):
     page = (out / "sweep.html").read_text()
     assert "Views against planned coverage" in page and "Best settings per method" in page
     assert page.count("<td>offset</td>") == 2  # in the best settings and among the runs
+
+
+def test_an_unreachable_scheduler_is_one_line_naming_it(tmp_path):
+    spec = write_spec(tmp_path, '[axes]\n"fly.wind_mps" = [0.0]\n')
+    address = f"tcp://127.0.0.1:{free_port()}"  # nothing listens there
+    code, stdout, stderr = sweep(spec, tmp_path / "out", "--scheduler", address, timeout=120)
+    assert code == 2
+    lines = stderr.strip().splitlines()
+    assert address in lines[-1] and lines[-1].startswith("vpsim: error: cannot reach")
+    assert "Traceback" not in stderr

@@ -575,15 +575,21 @@ def plan_from_table(table: dict[str, Any], source: Path) -> PlanSettings:
     return _build(PlanSettings, table, "plan", source)
 
 
-def load_scene_file(path: Path) -> SceneFile:
-    """Parse a scene TOML file; errors name the file and the key."""
-    path = Path(path)
+def read_toml(path: Path, what: str) -> dict[str, Any]:
+    """The tables of a TOML file; an InputError naming the file when it is missing or not
+    TOML (``what`` it should have been: "scene file")."""
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
         raise InputError("no such file", path) from exc
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"not a valid TOML scene file ({exc})", path) from exc
+        raise InputError(f"not a valid TOML {what} ({exc})", path) from exc
+
+
+def load_scene_file(path: Path) -> SceneFile:
+    """Parse a scene TOML file; errors name the file and the key."""
+    path = Path(path)
+    data = read_toml(path, "scene file")
     unknown = sorted(set(data) - set(STAGE_SECTIONS)
                      - {"variants", "name", "description", CONDITIONS_SECTION})
     if unknown:

@@ -44,6 +44,7 @@ log = logging.getLogger(__name__)
 RESULT_FILE = "result.json"  # runs/<key>/result.json: a finished run (ok or not)
 RESULT_SCHEMA = "vpsim.sweep-run/1"
 TOKEN_FILE = ".sweep-token"
+SCHEDULER_TIMEOUT = "15s"  # to reach a running scheduler
 DEFAULT_THREADS_PER_RUN = 2  # reconstruction's steps keep two cores busy (docs/benchmarks.md)
 
 
@@ -153,7 +154,7 @@ def _client(options: SweepOptions) -> Iterator[tuple[Any, dict[str, list[int]] |
     logging.getLogger("distributed").setLevel(logging.WARNING)  # its workers' comings, goings
     if options.scheduler is not None:
         try:
-            client = Client(options.scheduler, timeout="30s")
+            client = Client(options.scheduler, timeout=SCHEDULER_TIMEOUT)
         except (OSError, TimeoutError) as exc:
             raise InputError(f"cannot reach the Dask scheduler at {options.scheduler} "
                              f"({exc})") from exc
@@ -250,6 +251,9 @@ class _Walker:
         self.plans_of_scene = plans_of_scene
         self.attempts: Counter = Counter()
         self.jobs: dict[Any, tuple[Job, tuple[Any, ...]]] = {}
+        # the mesh's bytes go to each worker once, not with every job
+        self.place_arg = (client.scatter(place, broadcast=True, hash=False) if place.inputs
+                          else place)
 
     def walk(self) -> None:
         from distributed import as_completed
@@ -291,7 +295,7 @@ class _Walker:
     def _submit(self, job: Job, upstream: tuple[Any, ...]) -> None:
         self.attempts[(job.kind, job.key)] += 1
         future = self.client.submit(
-            execute, job, self.place, *upstream, pure=False,
+            execute, job, self.place_arg, *upstream, pure=False,
             key=f"{job.kind}-{job.key}-{self.attempts[(job.kind, job.key)]}")
         self.jobs[future] = (job, upstream)
         self.pending.add(future)

@@ -27,7 +27,6 @@ from __future__ import annotations
 import copy
 import itertools
 import math
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,15 +41,11 @@ from vpsim.core.settings import (
     STAGE_SECTIONS,
     SceneFile,
     load_run_config,
+    read_toml,
     run_config_from_json,
 )
 from vpsim.pipeline import STAGES
 from vpsim.scene.loading import referenced_files
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 SPEC_KEYS = {"base", "until", "seeds", "seed_keys", "axes", "draws"}
 DEFAULT_SEED_KEYS = ("plan.seed", "fly.seed", "reconstruct.seed")  # as `vpsim run --seed`
@@ -100,12 +95,7 @@ def load_spec(path: Path, resolve_target: Callable[[str], SceneFile]) -> Spec:
     the spec (a built-in scene name) into its settings. Raises InputError naming the spec
     file and the key."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError as exc:
-        raise InputError("no such file", path) from exc
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"not a valid TOML sweep spec ({exc})", path) from exc
+    data = read_toml(path, "sweep spec")
     unknown = sorted(set(data) - SPEC_KEYS)
     if unknown:
         raise InputError(f"unknown key {unknown[0]!r} (a spec has {', '.join(sorted(SPEC_KEYS))})",
@@ -133,6 +123,7 @@ def expand(spec: Spec) -> list[Run]:
     run's settings checked. Runs that resolve to the same settings are one run."""
     template = spec.base.to_json(spec.path.parent)
     template["mesh"] = str(spec.base.mesh.resolve())
+    mesh = mesh_digest(spec.base.mesh)
     grid = [dict(zip(spec.axes, point, strict=True))
             for point in itertools.product(*spec.axes.values())]
     runs: dict[str, Run] = {}
@@ -149,7 +140,7 @@ def expand(spec: Spec) -> list[Run]:
             config = _with(template, overrides)
             what = ", ".join(f"{k} = {v!r}" for k, v in values.items()) or "the base"
             _checked(config, spec.path, what)
-            run = _run(config, values)
+            run = _run(config, values, mesh)
             runs.setdefault(run.key, run)
     return list(runs.values())
 
@@ -266,11 +257,16 @@ def _drawn(draws: dict[str, dict[str, Any]], point: dict[str, Any], seed: int) -
     return {key: _draw(key, spec, seed) for key, spec in draws.items() if key not in point}
 
 
-def _run(config: dict[str, Any], values: dict[str, Any]) -> Run:
-    mesh = Path(config["mesh"])
+def mesh_digest(mesh: Path) -> str:
+    """The content hash of a mesh and the files it refers to (read once per sweep: every run
+    of a spec has the same mesh)."""
     references = referenced_files(mesh)
-    inputs = [mesh, *references.found, [name for _, name in references.missing]]
+    return settings_hash(mesh, *references.found, [name for _, name in references.missing])
+
+
+def _run(config: dict[str, Any], values: dict[str, Any], mesh: str) -> Run:
+    """A run of ``config``, named by its settings and ``mesh`` (:func:`mesh_digest`)."""
     settings = {k: v for k, v in config.items() if k != "mesh"}
-    scene_key = settings_hash(*inputs, config["name"], *(config[s] for s in SCENE_SECTIONS))
+    scene_key = settings_hash(mesh, config["name"], *(config[s] for s in SCENE_SECTIONS))
     plan_key = settings_hash(scene_key, *(config[s] for s in PLAN_SECTIONS))
-    return Run(config, values, settings_hash(*inputs, settings), scene_key, plan_key)
+    return Run(config, values, settings_hash(mesh, settings), scene_key, plan_key)

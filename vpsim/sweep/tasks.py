@@ -46,6 +46,7 @@ RUN_RECORDS = ("config.json", "vpsim.log", "vpsim.out", "attempts.log", "scene/s
 OUTPUT_FILE = "vpsim.out"  # the subprocess's stdout and stderr, in the job's folder
 ATTEMPTS_FILE = "attempts.log"  # a line per start of a job in its folder: sweep, time, worker
 PR_SET_PDEATHSIG = 1  # prctl(2)
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
 @dataclass(frozen=True)
@@ -279,6 +280,31 @@ def _child_setup(cores: list[int] | None):
     return setup
 
 
+def _run_environment(cores: list[int] | None) -> dict[str, str]:
+    """The run's environment: the worker's, less what a Dask nanny sets for its worker
+    (``distributed.nanny.pre-spawn-environ``): OMP_NUM_THREADS and the like go back to the
+    cores the run may use (COLMAP and OpenCV use them all), and MALLOC_TRIM_THRESHOLD_ goes
+    (glibc returning every freed block over 64 kB made a run's numpy-heavy steps a quarter
+    slower)."""
+    threads = len(cores) if cores else len(os.sched_getaffinity(0)) \
+        if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    env = dict(os.environ)
+    for name, value in _dask_worker_environment().items():
+        if env.get(name) == str(value):
+            del env[name]
+    env.update({name: str(threads) for name in THREAD_VARIABLES})
+    return env
+
+
+def _dask_worker_environment() -> dict[str, Any]:
+    try:
+        import dask
+        import distributed  # noqa: F401  (its configuration's defaults)
+    except ImportError:
+        return {}
+    return dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
+
+
 def _run_vpsim(folder: Path, until: str,
                cores: list[int] | None) -> tuple[int, float, float, float]:
     """``vpsim run --config folder/config.json -o folder --until until`` in a subprocess:
@@ -289,7 +315,7 @@ def _run_vpsim(folder: Path, until: str,
     with open(folder / OUTPUT_FILE, "wb") as output:
         proc = subprocess.Popen(command, stdout=output, stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, start_new_session=True,
-                                preexec_fn=_child_setup(cores))
+                                env=_run_environment(cores), preexec_fn=_child_setup(cores))
         try:
             _, status, usage = os.wait4(proc.pid, 0)
         except BaseException:
