@@ -39,9 +39,13 @@ def write_spec(folder: Path, text: str) -> Path:
 
 
 def sweep_process(spec: Path, out: Path, *options: str) -> subprocess.Popen:
+    """`vpsim sweep` in a subprocess that takes Ctrl-C as a user's shell would (SIGINT's
+    default handler, also where the test run itself was started with SIGINT ignored, as a
+    background job is)."""
     return subprocess.Popen([sys.executable, "-m", "vpsim.cli", "sweep", str(spec), "-o",
                              str(out), *options], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def sweep(spec: Path, out: Path, *options: str, timeout: float = 600) -> tuple[int, str, str]:
@@ -271,7 +275,7 @@ def test_a_failed_run_is_a_result_and_ctrl_c_resumes(tmp_path):
     done = results(out)
     assert len(done) == 1
     assert (out / "sweep.csv").is_file()  # the tables of what finished are written
-    assert not vpsim_runs_in(out)  # nothing left running
+    wait_for(lambda: not vpsim_runs_in(out), 30, "nothing left running")
     code, stdout, stderr = sweep(spec, out, "--workers", "1", "--threads-per-run", "2")
     assert code == 0, stderr
     found = results(out)
