@@ -101,6 +101,7 @@ class _View:
     mask: np.ndarray | None  # (H, W) bool, dilated target mask, or None
     point_ids: np.ndarray  # indices into the sparse point array of points it observes
     rays: np.ndarray | None = None  # (H, W, 2) float32 undistorted normalised coordinates
+    range_cache: tuple[int, np.ndarray | None] | None = None  # (id of xyz, range_point_ids)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -117,6 +118,15 @@ class _View:
         uv, _ = cv2.projectPoints(Xc.reshape(-1, 1, 3).astype(np.float64), np.zeros(3),
                                   np.zeros(3), self.K, self.dist)
         return uv.reshape(-1, 2)
+
+    def range_point_ids(self, xyz: np.ndarray) -> np.ndarray | None:
+        """The sparse points (indices into ``xyz``) whose disparities bound this view's stereo
+        (:func:`_target_point_ids`), None when it sees none in front of it; worked out once
+        for all of its pairs."""
+        if self.range_cache is None or self.range_cache[0] != id(xyz):
+            ids = _target_point_ids(self, xyz) if len(_scene_depths(self, xyz)) else None
+            self.range_cache = (id(xyz), ids)
+        return self.range_cache[1]
 
     def ray_grid(self) -> np.ndarray:
         if self.rays is None:
@@ -361,10 +371,9 @@ def _disparity_range(ref: _View, xyz: np.ndarray,
     16 up to MAX_DISPARITIES) that the sparse points (K, 3) on the view's target
     (:func:`_target_point_ids`) in front of both rectified cameras imply; None when there are
     none."""
-    depths = _scene_depths(ref, xyz)
-    if len(depths) == 0:
+    ids = ref.range_point_ids(xyz)
+    if ids is None:
         return None
-    ids = _target_point_ids(ref, xyz)
     P = (xyz[ids] - ref.centre) @ rect.R_rect.T
     P = P[P[:, 2] > 0]
     if len(P) == 0:
